@@ -1,0 +1,34 @@
+//! # flow-engine
+//!
+//! The core of flow: graph files ([`spec`]), their checking against the
+//! operators ([`plan`]), typed messages ([`payload`], [`message`]), bounded
+//! edge queues ([`queue`]), the timestamp-ordered input merge, the
+//! thread-per-node [`scheduler`], and the [`metrics`] every run reports.
+//!
+//! It knows no concrete operator and never depends on OpenCV: built-in
+//! operators live in `flow-operators`, custom ones in plugins; both register
+//! an [`operator::OperatorDescriptor`] in a [`operator::Registry`].
+
+pub mod diagnostic;
+pub mod dot;
+mod merge;
+pub mod message;
+pub mod metrics;
+pub mod node;
+pub mod operator;
+mod pacing;
+pub mod params;
+pub mod payload;
+pub mod plan;
+pub mod queue;
+pub mod scheduler;
+pub mod spec;
+
+pub use diagnostic::{Diagnostic, Diagnostics, SourceFile};
+pub use message::{Clock, Header, Message, Timestamp};
+pub use node::{NodeError, NodeImpl, Outputs, Sink, Source, SourceStatus, StopToken, Transform};
+pub use operator::{BuildContext, BuildError, BuiltinOperator, NodeKind, OperatorDescriptor, PortSpec, Registry};
+pub use payload::{Payload, PortType};
+pub use plan::{Plan, compile};
+pub use scheduler::{RunOptions, Running, run, start};
+pub use spec::{GraphSpec, LoadError};

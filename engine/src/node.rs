@@ -1,0 +1,223 @@
+//! What a running node is: the lifecycle traits operators implement, and the
+//! [`Outputs`] handle they send through.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
+
+use crate::message::{Header, Message, Timestamp, engine_now_ns};
+use crate::pacing::Pacer;
+use crate::payload::{Payload, PortType};
+use crate::queue::{EdgeCounters, EdgeSender};
+
+/// An operator's error while running; the engine names the node it came from.
+pub type NodeError = Box<dyn std::error::Error + Send + Sync>;
+
+/// What a source's [`Source::produce`] call achieved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SourceStatus {
+    /// It may have sent something; call again.
+    Continue,
+    /// Nothing is ready right now (a live device); the engine waits briefly and calls again.
+    Idle,
+    /// The stream has ended.
+    End,
+}
+
+/// Lets long-running calls notice that the run is stopping (Ctrl-C, or another node failed).
+#[derive(Debug, Clone, Default)]
+pub struct StopToken(Arc<AtomicBool>);
+
+impl StopToken {
+    /// Asks every source to stop.
+    pub fn stop(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether a stop was asked for.
+    pub fn is_stopped(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+}
+
+/// Produces messages: a device, a file replay, a simulator.
+pub trait Source: Send {
+    /// Called once before the first [`Source::produce`].
+    fn start(&mut self, _stop: &StopToken) -> Result<(), NodeError> {
+        Ok(())
+    }
+
+    /// Sends zero or more messages with [`Outputs::send_at`]. Stamps must not
+    /// decrease across calls: downstream merges rely on it.
+    fn produce(&mut self, out: &mut Outputs) -> Result<SourceStatus, NodeError>;
+
+    /// Called once after the last call, also when the run is stopped early.
+    fn stop(&mut self) -> Result<(), NodeError> {
+        Ok(())
+    }
+
+    /// How many messages the source will send in all, where it knows (for progress and ETA).
+    fn expected_messages(&self) -> Option<u64> {
+        None
+    }
+}
+
+/// Turns input messages into output messages.
+pub trait Transform: Send {
+    /// Handles one message that arrived on input port `input`, in timestamp order
+    /// across inputs.
+    fn process(&mut self, input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError>;
+
+    /// Called once when every input has ended; may send what it still holds.
+    fn finish(&mut self, _out: &mut Outputs) -> Result<(), NodeError> {
+        Ok(())
+    }
+}
+
+/// Consumes messages: files, reports, displays.
+pub trait Sink: Send {
+    /// Handles one message that arrived on input port `input`, in timestamp order.
+    fn consume(&mut self, input: usize, msg: &Message) -> Result<(), NodeError>;
+
+    /// Called once when every input has ended, or the run stopped: close files here.
+    fn finish(&mut self) -> Result<(), NodeError> {
+        Ok(())
+    }
+}
+
+/// A built node, ready to run.
+pub enum NodeImpl {
+    /// See [`Source`].
+    Source(Box<dyn Source>),
+    /// See [`Transform`].
+    Transform(Box<dyn Transform>),
+    /// See [`Sink`].
+    Sink(Box<dyn Sink>),
+}
+
+/// An operator sent a payload that does not match its port.
+#[derive(Debug, thiserror::Error)]
+pub enum SendError {
+    /// The port index does not exist.
+    #[error("sent on output port {port}, but the operator has only {count} outputs")]
+    NoSuchPort {
+        /// The index used.
+        port: usize,
+        /// How many outputs there are.
+        count: usize,
+    },
+    /// The payload's type differs from the port's.
+    #[error("sent a {sent} payload on output `{port}`, which carries {declared}")]
+    WrongType {
+        /// The port's name.
+        port: String,
+        /// What was sent.
+        sent: PortType,
+        /// What the port declares.
+        declared: PortType,
+    },
+}
+
+/// One output port: its type, its edges and its sequence counter.
+pub(crate) struct OutputPort {
+    pub(crate) name: String,
+    pub(crate) ty: PortType,
+    pub(crate) edges: Vec<(usize, EdgeSender)>,
+    pub(crate) next_seq: u64,
+}
+
+/// The handle an operator sends messages through.
+pub struct Outputs {
+    ports: Vec<OutputPort>,
+    /// Stamp and origin of the message being processed, inherited by [`Outputs::send`].
+    current: Option<(Timestamp, u64)>,
+    /// The largest stamp this node has sent; merging consumers read it to know
+    /// that nothing older can still come from this node.
+    watermark: Arc<AtomicI64>,
+    pacer: Option<Pacer>,
+    pub(crate) sent: u64,
+    pub(crate) out_of_order: u64,
+}
+
+impl Outputs {
+    pub(crate) fn new(ports: Vec<OutputPort>, watermark: Arc<AtomicI64>, pacer: Option<Pacer>) -> Self {
+        Self { ports, current: None, watermark, pacer, sent: 0, out_of_order: 0 }
+    }
+
+    /// A handle with no edges, for testing operators on their own: what is
+    /// sent is checked against `types` and then discarded.
+    pub fn detached(types: &[PortType]) -> Self {
+        let ports = types
+            .iter()
+            .enumerate()
+            .map(|(i, ty)| OutputPort { name: format!("#{i}"), ty: *ty, edges: Vec::new(), next_seq: 0 })
+            .collect();
+        Self::new(ports, Arc::default(), None)
+    }
+
+    pub(crate) fn set_current(&mut self, header: &Header) {
+        self.current = Some((header.stamp, header.origin_ns));
+    }
+
+    /// Sends `payload` on output `port`, stamped like the message being processed.
+    pub fn send(&mut self, port: usize, payload: Payload) -> Result<(), SendError> {
+        let (stamp, origin) = self.current.unwrap_or((Timestamp::dataset(0), engine_now_ns()));
+        self.emit(port, stamp, origin, payload)
+    }
+
+    /// Sends `payload` on output `port` with capture time `stamp` (for sources,
+    /// and for operators that make new timestamps).
+    pub fn send_at(&mut self, port: usize, stamp: Timestamp, payload: Payload) -> Result<(), SendError> {
+        if let Some(pacer) = &mut self.pacer {
+            pacer.wait_until_due(stamp.nanos);
+        }
+        let origin = self.current.map_or_else(engine_now_ns, |(_, origin)| origin);
+        self.emit(port, stamp, origin, payload)
+    }
+
+    fn emit(&mut self, port: usize, stamp: Timestamp, origin_ns: u64, payload: Payload) -> Result<(), SendError> {
+        let count = self.ports.len();
+        let out = self.ports.get_mut(port).ok_or(SendError::NoSuchPort { port, count })?;
+        if payload.port_type() != out.ty && out.ty != PortType::Any {
+            return Err(SendError::WrongType { port: out.name.clone(), sent: payload.port_type(), declared: out.ty });
+        }
+        // Raise the watermark before queueing: a consumer that sees it and
+        // then finds this edge empty knows the message is still on its way.
+        if self.watermark.fetch_max(stamp.nanos, Ordering::AcqRel) > stamp.nanos {
+            self.out_of_order += 1;
+        }
+        let header = Header { stamp, seq: out.next_seq, origin_ns };
+        out.next_seq += 1;
+        self.sent += 1;
+        if let Some(((_, last), rest)) = out.edges.split_last_mut() {
+            for (_, edge) in rest {
+                edge.push(Message { header, payload: payload.clone() });
+            }
+            last.push(Message { header, payload });
+        }
+        Ok(())
+    }
+
+    /// Time spent blocked on full queues so far, ns.
+    pub(crate) fn blocked_ns(&self) -> u64 {
+        self.ports.iter().flat_map(|p| &p.edges).map(|(_, e)| e.counters().blocked_ns).sum()
+    }
+
+    /// Every edge's counters, by edge index; drops the senders, which ends the
+    /// streams downstream.
+    pub(crate) fn close(self) -> Vec<(usize, EdgeCounters)> {
+        self.ports.into_iter().flat_map(|p| p.edges).map(|(id, e)| (id, e.counters())).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wrong_payload_type_is_an_error_not_a_panic() {
+        let mut out = Outputs::detached(&[PortType::Image]);
+        let err = out.send(0, Payload::Scalar(1.0)).unwrap_err();
+        assert_eq!(err.to_string(), "sent a scalar payload on output `#0`, which carries image");
+        assert!(matches!(out.send(3, Payload::Scalar(1.0)), Err(SendError::NoSuchPort { port: 3, count: 1 })));
+    }
+}

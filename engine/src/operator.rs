@@ -1,0 +1,272 @@
+//! Operator declarations: what an operator is called, its ports and
+//! parameters, and how to build it. Built-ins and plugins both end up as an
+//! [`OperatorDescriptor`] in the [`Registry`].
+
+use std::borrow::Cow;
+use std::collections::BTreeMap;
+use std::marker::PhantomData;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use schemars::JsonSchema;
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+use crate::diagnostic::nearest;
+use crate::node::NodeImpl;
+use crate::params::{ParamSpec, from_schema};
+use crate::payload::PortType;
+
+/// Which lifecycle a node follows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NodeKind {
+    /// No inputs; produces messages. `live` sources (cameras, sockets) cannot
+    /// be paused, so their edges default to dropping rather than blocking.
+    Source {
+        /// Whether the data comes from a device in real time.
+        live: bool,
+    },
+    /// Inputs and outputs.
+    Transform,
+    /// Inputs only.
+    Sink,
+}
+
+/// One declared port.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PortSpec {
+    /// The name used in `node.port`.
+    pub name: Cow<'static, str>,
+    /// What it carries.
+    #[serde(rename = "type")]
+    pub ty: PortType,
+    /// For inputs: whether the graph must feed it.
+    pub required: bool,
+    /// For outputs of type `any`: the input whose type this output takes.
+    pub same_as: Option<Cow<'static, str>>,
+    /// What it is for.
+    pub doc: Cow<'static, str>,
+}
+
+impl PortSpec {
+    /// A port of a fixed type (required, if an input).
+    pub fn new(name: &'static str, ty: PortType, doc: &'static str) -> Self {
+        Self { name: name.into(), ty, required: true, same_as: None, doc: doc.into() }
+    }
+
+    /// An input the graph may leave unfed.
+    pub fn optional(mut self) -> Self {
+        self.required = false;
+        self
+    }
+
+    /// An output that carries whatever type input `input` receives.
+    pub fn like_input(name: &'static str, input: &'static str, doc: &'static str) -> Self {
+        Self { name: name.into(), ty: PortType::Any, required: true, same_as: Some(input.into()), doc: doc.into() }
+    }
+}
+
+/// Where a node is built: what it may need to resolve paths.
+#[derive(Debug, Clone)]
+pub struct BuildContext {
+    /// The node's name, for messages.
+    pub node: String,
+    /// The graph file's folder: relative paths resolve from here.
+    pub graph_dir: PathBuf,
+}
+
+impl BuildContext {
+    /// Resolves a path written in the graph file.
+    pub fn resolve(&self, path: &Path) -> PathBuf {
+        if path.is_absolute() { path.to_owned() } else { self.graph_dir.join(path) }
+    }
+}
+
+/// Why a node could not be built; points at a parameter where it can.
+#[derive(Debug, thiserror::Error)]
+#[error("{message}")]
+pub struct BuildError {
+    /// What is wrong.
+    pub message: String,
+    /// The parameter at fault, if one is.
+    pub param: Option<String>,
+    /// What to do.
+    pub help: Option<String>,
+}
+
+impl BuildError {
+    /// An error about the node as a whole.
+    pub fn new(message: impl Into<String>) -> Self {
+        Self { message: message.into(), param: None, help: None }
+    }
+
+    /// An error about one parameter.
+    pub fn param(param: &str, message: impl Into<String>) -> Self {
+        Self { message: message.into(), param: Some(param.into()), help: None }
+    }
+
+    /// Adds what to do.
+    pub fn help(mut self, help: impl Into<String>) -> Self {
+        self.help = Some(help.into());
+        self
+    }
+}
+
+/// Builds nodes of one operator from their parameters.
+pub trait Factory: Send + Sync {
+    /// Checks the parameters and what they refer to (files, devices) without
+    /// starting anything: the second tier of `flow check`.
+    fn check(&self, params: &toml::Table, ctx: &BuildContext) -> Result<(), BuildError>;
+
+    /// Builds a node, ready to run.
+    fn build(&self, params: &toml::Table, ctx: &BuildContext) -> Result<NodeImpl, BuildError>;
+}
+
+/// Everything the engine knows about an operator.
+#[derive(Clone)]
+pub struct OperatorDescriptor {
+    /// The name graphs use in `op = "..."`.
+    pub name: String,
+    /// What it does (the config's doc comment for built-ins).
+    pub doc: String,
+    /// Source, transform or sink.
+    pub kind: NodeKind,
+    /// Input ports, by index.
+    pub inputs: Vec<PortSpec>,
+    /// Output ports, by index.
+    pub outputs: Vec<PortSpec>,
+    /// Parameters.
+    pub params: Vec<ParamSpec>,
+    /// Where it comes from: `built-in`, or a plugin's path.
+    pub origin: String,
+    /// Builds nodes.
+    pub factory: Arc<dyn Factory>,
+}
+
+impl std::fmt::Debug for OperatorDescriptor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OperatorDescriptor").field("name", &self.name).field("kind", &self.kind).finish_non_exhaustive()
+    }
+}
+
+/// A built-in operator, declared by its config struct: the struct's doc
+/// comment and fields become the operator's doc and parameters.
+pub trait BuiltinOperator: DeserializeOwned + JsonSchema + Send + Sync + 'static {
+    /// The name graphs use.
+    const NAME: &'static str;
+    /// Source, transform or sink.
+    const KIND: NodeKind;
+
+    /// Input ports, by index.
+    fn inputs() -> Vec<PortSpec> {
+        Vec::new()
+    }
+
+    /// Output ports, by index.
+    fn outputs() -> Vec<PortSpec> {
+        Vec::new()
+    }
+
+    /// Context checks beyond the parameters' types (files exist, ...).
+    fn check(&self, _ctx: &BuildContext) -> Result<(), BuildError> {
+        Ok(())
+    }
+
+    /// Builds the running node.
+    fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError>;
+}
+
+struct BuiltinFactory<O>(PhantomData<fn() -> O>);
+
+impl<O: BuiltinOperator> BuiltinFactory<O> {
+    fn config(params: &toml::Table) -> Result<O, BuildError> {
+        O::deserialize(toml::Value::Table(params.clone())).map_err(|e| BuildError::new(e.message().to_string()))
+    }
+}
+
+impl<O: BuiltinOperator> Factory for BuiltinFactory<O> {
+    fn check(&self, params: &toml::Table, ctx: &BuildContext) -> Result<(), BuildError> {
+        Self::config(params)?.check(ctx)
+    }
+
+    fn build(&self, params: &toml::Table, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        let config = Self::config(params)?;
+        config.check(ctx)?;
+        config.build(ctx)
+    }
+}
+
+/// Describes a built-in operator from its config type.
+pub fn describe<O: BuiltinOperator>() -> OperatorDescriptor {
+    let schema = schemars::generate::SchemaSettings::draft2020_12()
+        .with(|s| s.inline_subschemas = true)
+        .into_generator()
+        .into_root_schema_for::<O>();
+    let (doc, params) = from_schema(schema.as_value());
+    OperatorDescriptor {
+        name: O::NAME.to_string(),
+        doc,
+        kind: O::KIND,
+        inputs: O::inputs(),
+        outputs: O::outputs(),
+        params,
+        origin: "built-in".into(),
+        factory: Arc::new(BuiltinFactory::<O>(PhantomData)),
+    }
+}
+
+/// Two operators claimed the same name.
+#[derive(Debug, thiserror::Error)]
+#[error("operator `{name}` from {new} is already registered (from {existing})")]
+pub struct DuplicateOperator {
+    /// The name.
+    pub name: String,
+    /// Where the first came from.
+    pub existing: String,
+    /// Where the second came from.
+    pub new: String,
+}
+
+/// Every operator a graph may use, by name.
+#[derive(Debug, Default, Clone)]
+pub struct Registry {
+    operators: BTreeMap<String, Arc<OperatorDescriptor>>,
+}
+
+impl Registry {
+    /// Adds an operator; names are unique.
+    pub fn add(&mut self, op: OperatorDescriptor) -> Result<(), DuplicateOperator> {
+        if let Some(existing) = self.operators.get(&op.name) {
+            return Err(DuplicateOperator { name: op.name, existing: existing.origin.clone(), new: op.origin });
+        }
+        self.operators.insert(op.name.clone(), Arc::new(op));
+        Ok(())
+    }
+
+    /// Adds a built-in operator.
+    ///
+    /// # Panics
+    /// If the name is taken: built-in names are fixed at compile time, so that
+    /// is a bug in the list of built-ins.
+    pub fn register<O: BuiltinOperator>(&mut self) {
+        if let Err(err) = self.add(describe::<O>()) {
+            panic!("{err}");
+        }
+    }
+
+    /// The operator called `name`.
+    pub fn get(&self, name: &str) -> Option<&Arc<OperatorDescriptor>> {
+        self.operators.get(name)
+    }
+
+    /// Every operator, by name.
+    pub fn iter(&self) -> impl Iterator<Item = &Arc<OperatorDescriptor>> {
+        self.operators.values()
+    }
+
+    /// The registered name closest to `name`.
+    pub fn nearest(&self, name: &str) -> Option<&str> {
+        nearest(name, self.operators.keys().map(String::as_str))
+    }
+}

@@ -1,0 +1,356 @@
+//! The data that travels on edges, and the port types that name it.
+//!
+//! Large payloads sit behind `Arc` (or `Bytes` for pixel data), so cloning a
+//! [`Payload`] for a fan-out or a hop never copies the image itself.
+
+use std::fmt;
+use std::sync::Arc;
+
+use bytes::Bytes;
+use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// The type of a port: what an edge carries. Edges only join equal types
+/// (or an input declared [`PortType::Any`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PortType {
+    /// A left/right image pair from a stereo rig.
+    Stereo,
+    /// A single image.
+    Image,
+    /// A disparity map with its density.
+    Disparity,
+    /// A 6-DoF pose.
+    Pose,
+    /// An orientation quaternion (e.g. a phone's rotation vector).
+    Orientation,
+    /// A 3-axis acceleration sample.
+    Acceleration,
+    /// A GPS fix.
+    Gps,
+    /// A coloured 3D point cloud.
+    PointCloud,
+    /// A keep/drop decision about a frame.
+    Verdict,
+    /// Opaque bytes with a schema name.
+    Bytes,
+    /// A single number.
+    Scalar,
+    /// Any type; only valid on inputs (and on outputs that follow an input).
+    Any,
+}
+
+impl PortType {
+    /// Every concrete port type, for listings and parsers.
+    pub const ALL: [PortType; 12] = [
+        PortType::Stereo,
+        PortType::Image,
+        PortType::Disparity,
+        PortType::Pose,
+        PortType::Orientation,
+        PortType::Acceleration,
+        PortType::Gps,
+        PortType::PointCloud,
+        PortType::Verdict,
+        PortType::Bytes,
+        PortType::Scalar,
+        PortType::Any,
+    ];
+
+    /// The lowercase name used in listings and graph files.
+    pub fn name(self) -> &'static str {
+        match self {
+            PortType::Stereo => "stereo",
+            PortType::Image => "image",
+            PortType::Disparity => "disparity",
+            PortType::Pose => "pose",
+            PortType::Orientation => "orientation",
+            PortType::Acceleration => "acceleration",
+            PortType::Gps => "gps",
+            PortType::PointCloud => "pointcloud",
+            PortType::Verdict => "verdict",
+            PortType::Bytes => "bytes",
+            PortType::Scalar => "scalar",
+            PortType::Any => "any",
+        }
+    }
+
+    /// Whether an output of type `self` may feed an input of type `input`.
+    pub fn feeds(self, input: PortType) -> bool {
+        input == PortType::Any || self == input
+    }
+}
+
+impl fmt::Display for PortType {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// How the bytes of an [`Image`] are laid out per pixel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PixelFormat {
+    /// 8-bit gray.
+    Gray8,
+    /// 16-bit gray, native endian (also OpenCV's fixed-point disparity).
+    Gray16,
+    /// 8-bit RGB, interleaved.
+    Rgb8,
+    /// 8-bit BGR, interleaved (OpenCV's order).
+    Bgr8,
+}
+
+impl PixelFormat {
+    /// Bytes per pixel.
+    pub fn bytes_per_pixel(self) -> usize {
+        match self {
+            PixelFormat::Gray8 => 1,
+            PixelFormat::Gray16 => 2,
+            PixelFormat::Rgb8 | PixelFormat::Bgr8 => 3,
+        }
+    }
+}
+
+/// Why an [`Image`] could not be made from a buffer.
+#[derive(Debug, thiserror::Error)]
+#[error("a {width}x{height} {format:?} image with stride {stride} needs {needed} bytes, got {got}")]
+pub struct ImageSizeError {
+    width: u32,
+    height: u32,
+    stride: usize,
+    format: PixelFormat,
+    needed: usize,
+    got: usize,
+}
+
+/// An image whose pixels are shared, never copied, between the nodes that see it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Image {
+    width: u32,
+    height: u32,
+    stride: usize,
+    format: PixelFormat,
+    data: Bytes,
+}
+
+impl Image {
+    /// Wraps `data` (rows of `stride` bytes) as an image, checking its size.
+    pub fn new(
+        width: u32,
+        height: u32,
+        stride: usize,
+        format: PixelFormat,
+        data: Bytes,
+    ) -> Result<Self, ImageSizeError> {
+        let row = width as usize * format.bytes_per_pixel();
+        let needed = if height == 0 { 0 } else { stride * (height as usize - 1) + row };
+        if stride < row || data.len() < needed {
+            return Err(ImageSizeError { width, height, stride, format, needed, got: data.len() });
+        }
+        Ok(Self { width, height, stride, format, data })
+    }
+
+    /// Wraps a tightly packed buffer (stride = width × bytes per pixel).
+    pub fn packed(width: u32, height: u32, format: PixelFormat, data: impl Into<Bytes>) -> Result<Self, ImageSizeError> {
+        Self::new(width, height, width as usize * format.bytes_per_pixel(), format, data.into())
+    }
+
+    /// Width in pixels.
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Height in pixels.
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// Bytes from one row to the next.
+    pub fn stride(&self) -> usize {
+        self.stride
+    }
+
+    /// The pixel layout.
+    pub fn format(&self) -> PixelFormat {
+        self.format
+    }
+
+    /// The shared pixel buffer.
+    pub fn data(&self) -> &Bytes {
+        &self.data
+    }
+
+    /// One row's pixels, without the stride padding.
+    pub fn row(&self, y: u32) -> &[u8] {
+        let start = y as usize * self.stride;
+        &self.data[start..start + self.width as usize * self.format.bytes_per_pixel()]
+    }
+}
+
+/// A stereo pair, with how far the right image's capture lagged the left one's.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StereoPair {
+    /// The left image; the message timestamp is its capture time.
+    pub left: Image,
+    /// The right image.
+    pub right: Image,
+    /// Right capture time minus left capture time, in ns, where known (0 for hardware sync).
+    pub skew_ns: Option<i64>,
+}
+
+/// A disparity map in OpenCV's 16-bit fixed point (4 fractional bits).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Disparity {
+    /// The map, [`PixelFormat::Gray16`] holding `i16` values.
+    pub map: Image,
+    /// Percentage (0-100) of matched pixels over the valid region.
+    pub density: f32,
+    /// The left rectified image the map belongs to, for colouring point clouds.
+    pub left: Option<Image>,
+}
+
+/// A 6-DoF pose of `child` in `frame`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pose {
+    /// The transform from the child frame to `frame`.
+    pub transform: Isometry3<f64>,
+    /// The reference frame's name (e.g. `world`, `enu`).
+    pub frame: Arc<str>,
+}
+
+/// An orientation sample, e.g. Android's rotation vector (x east, y north, z up).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Orientation {
+    /// Device-to-world rotation.
+    pub rotation: UnitQuaternion<f64>,
+    /// Estimated heading accuracy in radians, where the sensor reports it.
+    pub accuracy_rad: Option<f64>,
+}
+
+/// A 3-axis acceleration sample in the device's axes, m/s².
+#[derive(Debug, Clone, PartialEq)]
+pub struct Acceleration {
+    /// Acceleration in m/s².
+    pub linear: Vector3<f64>,
+}
+
+/// A GPS fix.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GpsFix {
+    /// Latitude in degrees (WGS84).
+    pub latitude_deg: f64,
+    /// Longitude in degrees (WGS84).
+    pub longitude_deg: f64,
+    /// Altitude in metres above the ellipsoid, where known.
+    pub altitude_m: Option<f64>,
+    /// Reported horizontal accuracy (1 sigma), metres.
+    pub accuracy_m: Option<f64>,
+    /// Ground speed in m/s, where known.
+    pub speed_mps: Option<f64>,
+    /// Bearing in degrees from true north, where known.
+    pub bearing_deg: Option<f64>,
+}
+
+/// A point cloud with one colour per point.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PointCloud {
+    /// Points in metres.
+    pub points: Vec<Point3<f32>>,
+    /// RGB colour per point (same length as `points`).
+    pub colors: Vec<[u8; 3]>,
+}
+
+/// The density filter's decision about one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameVerdict {
+    /// Sequence number of the frame judged.
+    pub frame_seq: u64,
+    /// The frame's disparity density, percent.
+    pub density: f32,
+    /// Whether the frame was kept.
+    pub kept: bool,
+}
+
+/// Opaque bytes tagged with the name of their schema.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Blob {
+    /// Schema name, e.g. `foxglove.CompressedImage`.
+    pub schema: Arc<str>,
+    /// The encoded bytes.
+    pub data: Bytes,
+}
+
+/// What a message carries. Cloning is cheap: big variants are shared.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Payload {
+    /// See [`StereoPair`].
+    Stereo(Arc<StereoPair>),
+    /// See [`Image`].
+    Image(Image),
+    /// See [`Disparity`].
+    Disparity(Arc<Disparity>),
+    /// See [`Pose`].
+    Pose(Arc<Pose>),
+    /// See [`Orientation`].
+    Orientation(Orientation),
+    /// See [`Acceleration`].
+    Acceleration(Acceleration),
+    /// See [`GpsFix`].
+    Gps(Arc<GpsFix>),
+    /// See [`PointCloud`].
+    PointCloud(Arc<PointCloud>),
+    /// See [`FrameVerdict`].
+    Verdict(FrameVerdict),
+    /// See [`Blob`].
+    Bytes(Blob),
+    /// A single number.
+    Scalar(f64),
+}
+
+impl Payload {
+    /// The port type this payload travels on.
+    pub fn port_type(&self) -> PortType {
+        match self {
+            Payload::Stereo(_) => PortType::Stereo,
+            Payload::Image(_) => PortType::Image,
+            Payload::Disparity(_) => PortType::Disparity,
+            Payload::Pose(_) => PortType::Pose,
+            Payload::Orientation(_) => PortType::Orientation,
+            Payload::Acceleration(_) => PortType::Acceleration,
+            Payload::Gps(_) => PortType::Gps,
+            Payload::PointCloud(_) => PortType::PointCloud,
+            Payload::Verdict(_) => PortType::Verdict,
+            Payload::Bytes(_) => PortType::Bytes,
+            Payload::Scalar(_) => PortType::Scalar,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn image_rejects_short_buffers() {
+        let err = Image::packed(4, 4, PixelFormat::Gray16, vec![0u8; 31]).unwrap_err();
+        assert!(err.to_string().contains("needs 32 bytes, got 31"), "{err}");
+        assert!(Image::packed(4, 4, PixelFormat::Gray16, vec![0u8; 32]).is_ok());
+    }
+
+    #[test]
+    fn row_skips_stride_padding() {
+        let data: Vec<u8> = (0..12).collect();
+        let image = Image::new(2, 2, 6, PixelFormat::Gray8, Bytes::from(data)).unwrap();
+        assert_eq!(image.row(1), &[6, 7]);
+    }
+
+    #[test]
+    fn any_accepts_every_type() {
+        for ty in PortType::ALL {
+            assert!(ty.feeds(PortType::Any));
+        }
+        assert!(!PortType::Image.feeds(PortType::Stereo));
+    }
+}

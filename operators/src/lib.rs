@@ -1,0 +1,31 @@
+//! # flow-operators
+//!
+//! flow's built-in sources, transforms and sinks. Each operator is one module
+//! holding its config (doc comments become `flow list`'s reference), its
+//! build step, its runtime struct and its tests. [`register_builtin`] is the
+//! one list of them all.
+
+pub mod sinks;
+pub mod sources;
+pub mod transforms;
+
+use flow_engine::Registry;
+
+/// Registers every built-in operator.
+pub fn register_builtin(registry: &mut Registry) {
+    registry.register::<sources::counter::Counter>();
+    registry.register::<sources::ticker::Ticker>();
+    registry.register::<sources::pattern::Pattern>();
+    registry.register::<transforms::passthrough::Passthrough>();
+    registry.register::<transforms::fail::Fail>();
+    registry.register::<sinks::null::Null>();
+    registry.register::<sinks::slow::Slow>();
+    registry.register::<sinks::json::Json>();
+}
+
+/// A registry holding every built-in operator.
+pub fn builtin_registry() -> Registry {
+    let mut registry = Registry::default();
+    register_builtin(&mut registry);
+    registry
+}

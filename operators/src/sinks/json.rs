@@ -1,0 +1,107 @@
+//! `debug.json`: writes a JSON array describing every message it receives.
+
+use std::fs::File;
+use std::hash::{DefaultHasher, Hasher};
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
+
+use flow_engine::payload::Image;
+use flow_engine::{BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType, Sink};
+use schemars::JsonSchema;
+use serde::Deserialize;
+use serde_json::{Value, json};
+
+/// Writes one JSON record per message (input, sequence, stamp, type and a
+/// summary of the payload, with a digest of pixel data) into a JSON array.
+/// The array is closed when the stream ends or the run is stopped, so the
+/// file is valid JSON after any orderly stop: handy for golden tests.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Json {
+    /// Output file; relative paths resolve from the graph file's folder.
+    pub path: PathBuf,
+}
+
+const INPUTS: [&str; 4] = ["in0", "in1", "in2", "in3"];
+
+impl BuiltinOperator for Json {
+    const NAME: &'static str = "debug.json";
+    const KIND: NodeKind = NodeKind::Sink;
+
+    fn inputs() -> Vec<PortSpec> {
+        let first = PortSpec::new(INPUTS[0], PortType::Any, "Messages of any type");
+        let more = INPUTS[1..].iter().map(|name| PortSpec::new(name, PortType::Any, "More messages, merged by timestamp").optional());
+        std::iter::once(first).chain(more).collect()
+    }
+
+    fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
+        let path = ctx.resolve(&self.path);
+        match path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            Some(dir) if !dir.is_dir() => Err(BuildError::param("path", format!("folder `{}` does not exist", dir.display()))
+                .help("create it, or write somewhere that exists")),
+            _ => Ok(()),
+        }
+    }
+
+    fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        let path = ctx.resolve(&self.path);
+        let file = File::create(&path)
+            .map_err(|e| BuildError::param("path", format!("cannot create `{}`: {e}", path.display())))?;
+        let mut out = BufWriter::new(file);
+        out.write_all(b"[").map_err(|e| BuildError::param("path", e.to_string()))?;
+        Ok(NodeImpl::Sink(Box::new(JsonSink { out, records: 0 })))
+    }
+}
+
+struct JsonSink {
+    out: BufWriter<File>,
+    records: u64,
+}
+
+impl Sink for JsonSink {
+    fn consume(&mut self, input: usize, msg: &Message) -> Result<(), NodeError> {
+        let record = json!({
+            "input": INPUTS[input],
+            "seq": msg.header.seq,
+            "stamp_ns": msg.header.stamp.nanos,
+            "clock": msg.header.stamp.clock,
+            "type": msg.payload.port_type(),
+            "value": summary(&msg.payload),
+        });
+        let separator = if self.records == 0 { "\n" } else { ",\n" };
+        self.out.write_all(separator.as_bytes())?;
+        serde_json::to_writer(&mut self.out, &record)?;
+        self.records += 1;
+        Ok(())
+    }
+
+    fn finish(&mut self) -> Result<(), NodeError> {
+        self.out.write_all(b"\n]\n")?;
+        self.out.flush()?;
+        self.out.get_ref().sync_all()?;
+        Ok(())
+    }
+}
+
+fn summary(payload: &Payload) -> Value {
+    match payload {
+        Payload::Scalar(v) => json!(v),
+        Payload::Image(image) => image_summary(image),
+        Payload::Stereo(pair) => json!({ "left": image_summary(&pair.left), "right": image_summary(&pair.right), "skew_ns": pair.skew_ns }),
+        Payload::Disparity(d) => json!({ "map": image_summary(&d.map), "density": d.density }),
+        Payload::Verdict(v) => json!({ "frame_seq": v.frame_seq, "density": v.density, "kept": v.kept }),
+        Payload::Bytes(blob) => json!({ "schema": &*blob.schema, "len": blob.data.len(), "digest": digest(&blob.data) }),
+        other => json!(format!("{other:?}")),
+    }
+}
+
+fn image_summary(image: &Image) -> Value {
+    json!({ "width": image.width(), "height": image.height(), "format": image.format(), "digest": digest(image.data()) })
+}
+
+/// A hash of the bytes, stable from run to run, to compare outputs without storing pixels.
+fn digest(bytes: &[u8]) -> String {
+    let mut hasher = DefaultHasher::new();
+    hasher.write(bytes);
+    format!("{:016x}", hasher.finish())
+}

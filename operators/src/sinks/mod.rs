@@ -1,0 +1,5 @@
+//! Built-in sinks.
+
+pub mod json;
+pub mod null;
+pub mod slow;

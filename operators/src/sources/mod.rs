@@ -1,0 +1,5 @@
+//! Built-in sources.
+
+pub mod counter;
+pub mod pattern;
+pub mod ticker;

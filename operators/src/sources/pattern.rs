@@ -1,0 +1,81 @@
+//! `test.pattern`: synthetic stereo frames, until the simulator exists.
+
+use bytes::Bytes;
+use flow_engine::payload::{Image, PixelFormat, StereoPair};
+use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType, Source, SourceStatus, Timestamp};
+use schemars::JsonSchema;
+use serde::Deserialize;
+use std::sync::Arc;
+
+/// Emits gray stereo pairs of a moving test pattern at `fps` on the dataset
+/// clock; the right image is the left one shifted by `disparity` pixels.
+#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Pattern {
+    /// Image width, pixels.
+    #[schemars(range(min = 1, max = 16384))]
+    pub width: u32,
+    /// Image height, pixels.
+    #[schemars(range(min = 1, max = 16384))]
+    pub height: u32,
+    /// How many pairs to send.
+    pub frames: u64,
+    /// Frame rate of the stamps.
+    #[schemars(range(min = 0.001, max = 10000.0))]
+    pub fps: f64,
+    /// Horizontal shift of the right image, pixels.
+    pub disparity: u32,
+}
+
+impl Default for Pattern {
+    fn default() -> Self {
+        Self { width: 640, height: 360, frames: 90, fps: 30.0, disparity: 8 }
+    }
+}
+
+impl BuiltinOperator for Pattern {
+    const NAME: &'static str = "test.pattern";
+    const KIND: NodeKind = NodeKind::Source { live: false };
+
+    fn outputs() -> Vec<PortSpec> {
+        vec![PortSpec::new("stereo", PortType::Stereo, "Gray 8-bit stereo pairs")]
+    }
+
+    fn build(self, _ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        Ok(NodeImpl::Source(Box::new(PatternSource { config: self, next: 0 })))
+    }
+}
+
+struct PatternSource {
+    config: Pattern,
+    next: u64,
+}
+
+impl PatternSource {
+    fn image(&self, shift: u32) -> Result<Image, NodeError> {
+        let (w, h) = (self.config.width, self.config.height);
+        let t = self.next as u32;
+        let pixels: Vec<u8> = (0..h)
+            .flat_map(|y| (0..w).map(move |x| (x + shift + 2 * t, y)))
+            .map(|(x, y)| ((x / 16 + y / 16) % 2 * 160) as u8 ^ ((x * 7 + y * 3) % 64) as u8)
+            .collect();
+        Ok(Image::packed(w, h, PixelFormat::Gray8, Bytes::from(pixels))?)
+    }
+}
+
+impl Source for PatternSource {
+    fn produce(&mut self, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
+        if self.next >= self.config.frames {
+            return Ok(SourceStatus::End);
+        }
+        let pair = StereoPair { left: self.image(self.config.disparity)?, right: self.image(0)?, skew_ns: Some(0) };
+        let stamp = Timestamp::dataset((self.next as f64 * 1e9 / self.config.fps) as i64);
+        out.send_at(0, stamp, Payload::Stereo(Arc::new(pair)))?;
+        self.next += 1;
+        Ok(SourceStatus::Continue)
+    }
+
+    fn expected_messages(&self) -> Option<u64> {
+        Some(self.config.frames)
+    }
+}

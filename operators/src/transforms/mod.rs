@@ -1,0 +1,4 @@
+//! Built-in transforms.
+
+pub mod fail;
+pub mod passthrough;

@@ -1,0 +1,106 @@
+//! `flow`: check, draw, describe and run dataflow graphs declared in TOML.
+
+mod describe;
+mod run;
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context, bail};
+use clap::{Parser, Subcommand};
+use flow_engine::{Diagnostics, GraphSpec, LoadError, Plan, Registry, compile};
+
+/// Run stereo visual-odometry dataflow graphs declared in TOML.
+#[derive(Debug, Parser)]
+#[command(name = "flow", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run a graph until its sources end (or Ctrl-C), then print its metrics.
+    Run(run::RunArgs),
+    /// Validate a graph without running it; reports every problem at once.
+    Check {
+        /// The graph file.
+        graph: PathBuf,
+    },
+    /// Print a graph as Graphviz DOT (pipe into `dot -Tsvg`).
+    Graph {
+        /// The graph file.
+        graph: PathBuf,
+    },
+    /// List every operator with its ports and parameters.
+    List {
+        /// Print the Markdown reference (as in docs/operators.md).
+        #[arg(long)]
+        markdown: bool,
+    },
+    /// Show one operator's ports and parameters.
+    Inspect {
+        /// The operator's name, e.g. `passthrough`.
+        op: String,
+    },
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("FLOW_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match dispatch(Cli::parse()) {
+        Ok(code) => code,
+        Err(err) => {
+            // Diagnostics render themselves, positions and all.
+            match err.downcast_ref::<Diagnostics>() {
+                Some(diagnostics) => eprintln!("{diagnostics}"),
+                None => eprintln!("error: {err:#}"),
+            }
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
+    let registry = flow_operators::builtin_registry();
+    match cli.command {
+        Command::Run(args) => run::run(&registry, &args),
+        Command::Check { graph } => {
+            let plan = load_plan(&graph, &registry)?;
+            plan.check_context()?;
+            println!("{}: ok ({} nodes, {} edges)", graph.display(), plan.nodes.len(), plan.edges.len());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Graph { graph } => {
+            print!("{}", flow_engine::dot::to_dot(&load_plan(&graph, &registry)?));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::List { markdown } => {
+            print!("{}", if markdown { describe::markdown(&registry) } else { describe::text(&registry) });
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Inspect { op } => match registry.get(&op) {
+            Some(descriptor) => {
+                print!("{}", describe::operator_text(descriptor));
+                Ok(ExitCode::SUCCESS)
+            }
+            None => match registry.nearest(&op) {
+                Some(near) => bail!("unknown operator `{op}`: did you mean `{near}`? `flow list` shows every operator"),
+                None => bail!("unknown operator `{op}`: `flow list` shows every operator"),
+            },
+        },
+    }
+}
+
+/// Reads, parses and checks a graph file against the registry.
+fn load_plan(path: &Path, registry: &Registry) -> anyhow::Result<Plan> {
+    let spec = GraphSpec::load(path).map_err(|err| match err {
+        LoadError::Invalid(diagnostics) => anyhow::Error::new(diagnostics),
+        read => anyhow::Error::new(read),
+    })?;
+    compile(spec, registry).map_err(anyhow::Error::new).with_context(|| format!("checking {}", path.display()))
+}
