@@ -46,11 +46,21 @@ impl MergeInput {
         }
     }
 
-    /// Whether this (empty) input could still send something that sorts
-    /// before the candidate (`stamp`, from input `index`).
-    fn may_precede(&self, my_index: usize, stamp: i64, index: usize) -> bool {
+    /// Whether this input could still send something that sorts before the
+    /// candidate (`stamp`, from input `index`); it may take a head meanwhile.
+    fn may_precede(&mut self, my_index: usize, stamp: i64, index: usize) -> bool {
+        if self.head.is_some() || self.done {
+            return false;
+        }
+        // Read the watermark before looking at the queue again: the producer
+        // raises it before queueing, so a message sent before the value we
+        // read is already visible here.
         let watermark = self.watermark.load(Ordering::Acquire);
-        watermark < stamp || (watermark == stamp && my_index < index)
+        self.refill();
+        match &self.head {
+            Some(head) => (head.header.stamp.nanos, my_index) < (stamp, index),
+            None => !self.done && (watermark < stamp || (watermark == stamp && my_index < index)),
+        }
     }
 }
 
@@ -97,12 +107,12 @@ impl Merge {
                 self.wait(&self.open_inputs(), None);
                 continue;
             };
-            let blockers: Vec<usize> = (0..self.inputs.len())
-                .filter(|&j| {
-                    let input = &self.inputs[j];
-                    input.head.is_none() && !input.done && input.may_precede(j, stamp, index)
-                })
-                .collect();
+            let blockers: Vec<usize> =
+                (0..self.inputs.len()).filter(|&j| self.inputs[j].may_precede(j, stamp, index)).collect();
+            // A blocker that took a head meanwhile sorts first: pick again.
+            if blockers.iter().any(|&j| self.inputs[j].head.is_some()) {
+                continue;
+            }
             if blockers.is_empty() || self.lateness_expired(&blockers) {
                 return Some(self.deliver(index));
             }

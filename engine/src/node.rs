@@ -134,27 +134,37 @@ pub struct Outputs {
     /// that nothing older can still come from this node.
     watermark: Arc<AtomicI64>,
     pacer: Option<Pacer>,
+    /// What was sent, for [`Outputs::detached`] handles in operator tests.
+    captured: Option<Vec<(usize, Message)>>,
     pub(crate) sent: u64,
     pub(crate) out_of_order: u64,
 }
 
 impl Outputs {
     pub(crate) fn new(ports: Vec<OutputPort>, watermark: Arc<AtomicI64>, pacer: Option<Pacer>) -> Self {
-        Self { ports, current: None, watermark, pacer, sent: 0, out_of_order: 0 }
+        Self { ports, current: None, watermark, pacer, captured: None, sent: 0, out_of_order: 0 }
     }
 
     /// A handle with no edges, for testing operators on their own: what is
-    /// sent is checked against `types` and then discarded.
+    /// sent is checked against `types` and kept for [`Outputs::captured`].
     pub fn detached(types: &[PortType]) -> Self {
         let ports = types
             .iter()
             .enumerate()
             .map(|(i, ty)| OutputPort { name: format!("#{i}"), ty: *ty, edges: Vec::new(), next_seq: 0 })
             .collect();
-        Self::new(ports, Arc::default(), None)
+        Self { captured: Some(Vec::new()), ..Self::new(ports, Arc::default(), None) }
     }
 
-    pub(crate) fn set_current(&mut self, header: &Header) {
+    /// What a [`Outputs::detached`] handle was sent: (port, message).
+    pub fn captured(&self) -> &[(usize, Message)] {
+        self.captured.as_deref().unwrap_or_default()
+    }
+
+    /// Makes `header` the message being processed, whose stamp and origin
+    /// [`Outputs::send`] inherits. The engine calls it before each
+    /// [`Transform::process`]; operator tests call it themselves.
+    pub fn set_current(&mut self, header: &Header) {
         self.current = Some((header.stamp, header.origin_ns));
     }
 
@@ -188,6 +198,9 @@ impl Outputs {
         let header = Header { stamp, seq: out.next_seq, origin_ns };
         out.next_seq += 1;
         self.sent += 1;
+        if let Some(captured) = &mut self.captured {
+            captured.push((port, Message { header, payload: payload.clone() }));
+        }
         if let Some(((_, last), rest)) = out.edges.split_last_mut() {
             for (_, edge) in rest {
                 edge.push(Message { header, payload: payload.clone() });
@@ -216,6 +229,8 @@ mod tests {
     #[test]
     fn wrong_payload_type_is_an_error_not_a_panic() {
         let mut out = Outputs::detached(&[PortType::Image]);
+        out.send(0, Payload::Image(crate::payload::Image::packed(1, 1, crate::payload::PixelFormat::Gray8, vec![7]).unwrap())).unwrap();
+        assert_eq!(out.captured().len(), 1);
         let err = out.send(0, Payload::Scalar(1.0)).unwrap_err();
         assert_eq!(err.to_string(), "sent a scalar payload on output `#0`, which carries image");
         assert!(matches!(out.send(3, Payload::Scalar(1.0)), Err(SendError::NoSuchPort { port: 3, count: 1 })));

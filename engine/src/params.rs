@@ -217,7 +217,7 @@ mod tests {
 
     /// A test config.
     #[allow(dead_code)]
-    #[derive(JsonSchema, serde::Deserialize, Default)]
+    #[derive(JsonSchema, serde::Deserialize, serde::Serialize, Default)]
     #[serde(default, deny_unknown_fields)]
     struct Example {
         /// How many.
@@ -230,7 +230,7 @@ mod tests {
     }
 
     #[allow(dead_code)]
-    #[derive(JsonSchema, serde::Deserialize, Default)]
+    #[derive(JsonSchema, serde::Deserialize, serde::Serialize, Default)]
     #[serde(rename_all = "kebab-case")]
     enum Mode {
         /// Fast.

@@ -84,14 +84,11 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
     let edges = resolve_edges(&spec, &ops, &index, &mut errors);
     check_required_inputs(&spec, &ops, &edges, &mut errors);
     let order = topological_order(&spec, &edges, &mut errors);
-    if !errors.is_empty() {
-        return Err(Diagnostics { file: spec.file.clone(), items: sorted(errors) });
-    }
-    let ops: Vec<_> = ops.into_iter().flatten().collect();
     let output_types = resolve_types(&spec, &ops, &edges, &order, &mut errors);
     if !errors.is_empty() {
         return Err(Diagnostics { file: spec.file.clone(), items: sorted(errors) });
     }
+    let ops: Vec<_> = ops.into_iter().flatten().collect();
     let live = liveness(&ops, &edges, &order);
     let nodes = spec
         .nodes
@@ -207,13 +204,17 @@ fn resolve_edges(
 fn check_required_inputs(spec: &GraphSpec, ops: &[Option<Arc<OperatorDescriptor>>], edges: &[RawEdge], errors: &mut Vec<Diagnostic>) {
     for (i, (node, op)) in spec.nodes.iter().zip(ops).enumerate() {
         let Some(op) = op else { continue };
+        // An input written under an unknown name is already reported as a
+        // likely typo of this one; saying it is unfed as well would be noise.
+        let has_unknown_input = node.declared_inputs.iter().any(|name| op.inputs.iter().all(|p| p.name != name.as_str()));
         for (port, input) in op.inputs.iter().enumerate() {
-            let fed = edges.iter().any(|e| e.to == (i, port)) || node.inputs.iter().any(|inp| inp.port.get_ref() == input.name.as_ref());
-            if input.required && !fed {
+            let fed = edges.iter().any(|e| e.to == (i, port)) || node.declared_inputs.iter().any(|name| name == input.name.as_ref());
+            if input.required && !fed && !has_unknown_input {
+                let what = if input.ty == PortType::Any { "any output".to_string() } else { format!("an output of type {}", input.ty) };
                 errors.push(
                     Diagnostic::at(node.name.span(), format!("input `{}` of node `{}` ({}) is not fed", input.name, node.name.get_ref(), op.name))
                         .label("this node needs it")
-                        .help(format!("add `inputs.{} = \"NODE.PORT\"` with a {} output", input.name, input.ty)),
+                        .help(format!("add `inputs.{} = \"NODE.PORT\"` naming {what}", input.name)),
                 );
             }
         }
@@ -248,16 +249,19 @@ fn topological_order(spec: &GraphSpec, edges: &[RawEdge], errors: &mut Vec<Diagn
     order
 }
 
+/// Each node's output types, following `same_as` outputs through the graph;
+/// reports edges whose types do not fit. Nodes with unknown operators are skipped.
 fn resolve_types(
     spec: &GraphSpec,
-    ops: &[Arc<OperatorDescriptor>],
+    ops: &[Option<Arc<OperatorDescriptor>>],
     edges: &[RawEdge],
     order: &[usize],
     errors: &mut Vec<Diagnostic>,
 ) -> Vec<Vec<PortType>> {
-    let mut types: Vec<Vec<PortType>> = ops.iter().map(|op| op.outputs.iter().map(|p| p.ty).collect()).collect();
+    let mut types: Vec<Vec<PortType>> =
+        ops.iter().map(|op| op.iter().flat_map(|op| op.outputs.iter().map(|p| p.ty)).collect()).collect();
     for &node in order {
-        let op = &ops[node];
+        let Some(op) = &ops[node] else { continue };
         let mut input_types = vec![PortType::Any; op.inputs.len()];
         for e in edges.iter().filter(|e| e.to.0 == node) {
             let carried = types[e.from.0][e.from.1];
@@ -267,7 +271,7 @@ fn resolve_types(
                 let producer = &spec.nodes[e.from.0];
                 errors.push(
                     Diagnostic::at(e.span.clone(), format!("type mismatch: `{}.{}` carries {carried}, but input `{}` of `{}` ({}) takes {wanted}",
-                        producer.name.get_ref(), ops[e.from.0].outputs[e.from.1].name, op.inputs[e.to.1].name, spec.nodes[node].name.get_ref(), op.name))
+                        producer.name.get_ref(), producer_port(ops, e), op.inputs[e.to.1].name, spec.nodes[node].name.get_ref(), op.name))
                         .label(format!("this is {carried}"))
                         .help(format!("connect an output that carries {wanted}, or put a converting operator in between")),
                 );
@@ -281,6 +285,10 @@ fn resolve_types(
         }
     }
     types
+}
+
+fn producer_port<'a>(ops: &'a [Option<Arc<OperatorDescriptor>>], e: &RawEdge) -> &'a str {
+    ops[e.from.0].as_ref().map_or("?", |op| op.outputs[e.from.1].name.as_ref())
 }
 
 fn liveness(ops: &[Arc<OperatorDescriptor>], edges: &[RawEdge], order: &[usize]) -> Vec<bool> {

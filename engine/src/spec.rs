@@ -21,7 +21,7 @@ use std::time::Duration;
 use toml::Spanned;
 use toml::de::{DeTable, DeValue};
 
-use crate::diagnostic::{Diagnostic, Diagnostics, SourceFile, suggestion};
+use crate::diagnostic::{Diagnostic, Diagnostics, SourceFile, nearest, suggestion};
 use crate::queue::Policy;
 
 /// Default queue capacity of an edge when neither the edge nor `[graph]` sets one.
@@ -87,6 +87,8 @@ pub struct NodeSpec {
     pub params: Vec<(Spanned<String>, Spanned<toml::Value>)>,
     /// The node's inputs.
     pub inputs: Vec<InputSpec>,
+    /// Every key under `inputs`, also those whose edge could not be read.
+    pub declared_inputs: Vec<String>,
 }
 
 impl NodeSpec {
@@ -124,12 +126,12 @@ pub struct GraphSpec {
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
     /// The file could not be read.
-    #[error("cannot read graph file `{path}`: {source}\n  help: check the path; graphs that ship with flow are in graphs/")]
+    #[error("cannot read graph file `{path}`: {error}\n  help: check the path; the graphs that ship with flow are in graphs/")]
     Read {
         /// The path given.
         path: String,
         /// The OS error.
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// The file has problems, each with its position.
     #[error("{0}")]
@@ -140,7 +142,7 @@ impl GraphSpec {
     /// Reads and parses a graph file.
     pub fn load(path: &Path) -> Result<Self, LoadError> {
         let text = std::fs::read_to_string(path)
-            .map_err(|source| LoadError::Read { path: path.display().to_string(), source })?;
+            .map_err(|error| LoadError::Read { path: path.display().to_string(), error })?;
         Self::parse(SourceFile { path: path.to_owned(), text }).map_err(LoadError::Invalid)
     }
 
@@ -267,6 +269,7 @@ fn parse_node(
     let mut on_error = OnError::Stop;
     let mut params = Vec::new();
     let mut inputs = Vec::new();
+    let mut declared_inputs = Vec::new();
     for (key, value) in table {
         match key.get_ref().as_ref() {
             "op" => match value.get_ref().as_str() {
@@ -282,7 +285,10 @@ fn parse_node(
                 ),
             },
             "inputs" => match value.get_ref().as_table() {
-                Some(table) => inputs = table.iter().filter_map(|(port, edge)| parse_input(port, edge, errors)).collect(),
+                Some(table) => {
+                    declared_inputs = table.keys().map(|k| k.get_ref().to_string()).collect();
+                    inputs = table.iter().filter_map(|(port, edge)| parse_input(port, edge, errors)).collect();
+                }
                 None => errors.push(expected(value, "a table: inputs.PORT = \"node.port\"")),
             },
             other => params.push((Spanned::new(key.span(), other.to_string()), Spanned::new(value.span(), to_toml_value(value.get_ref())))),
@@ -295,7 +301,7 @@ fn parse_node(
         );
         return None;
     };
-    Some(NodeSpec { name: node_name, op, on_error, params, inputs })
+    Some(NodeSpec { name: node_name, op, on_error, params, inputs, declared_inputs })
 }
 
 fn parse_input(
@@ -371,7 +377,10 @@ fn parse_policy(value: &Spanned<DeValue<'_>>, errors: &mut Vec<Diagnostic>) -> O
         None => {
             errors.push(
                 Diagnostic::at(value.span(), format!("unknown queue policy `{text}`"))
-                    .help(format!("{} (policies: block, drop-oldest, drop-newest, latest)", suggestion(text, Policy::NAMES))),
+                    .help(match nearest(text, Policy::NAMES) {
+                        Some(near) => format!("did you mean `{near}`? Policies: block, drop-oldest, drop-newest, latest"),
+                        None => "policies: block, drop-oldest, drop-newest, latest".into(),
+                    }),
             );
             None
         }

@@ -18,6 +18,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sources::pattern::Pattern>();
     registry.register::<transforms::passthrough::Passthrough>();
     registry.register::<transforms::fail::Fail>();
+    registry.register::<transforms::scale::Scale>();
     registry.register::<sinks::null::Null>();
     registry.register::<sinks::slow::Slow>();
     registry.register::<sinks::json::Json>();

@@ -8,14 +8,14 @@ use std::path::PathBuf;
 use flow_engine::payload::Image;
 use flow_engine::{BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType, Sink};
 use schemars::JsonSchema;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 /// Writes one JSON record per message (input, sequence, stamp, type and a
 /// summary of the payload, with a digest of pixel data) into a JSON array.
 /// The array is closed when the stream ends or the run is stopped, so the
 /// file is valid JSON after any orderly stop: handy for golden tests.
-#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Json {
     /// Output file; relative paths resolve from the graph file's folder.

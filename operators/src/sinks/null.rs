@@ -2,10 +2,10 @@
 
 use flow_engine::{BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, PortSpec, PortType, Sink};
 use schemars::JsonSchema;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// Discards every message (the engine still counts them and their latency).
-#[derive(Debug, Clone, Default, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, Default, Deserialize, Serialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Null {}
 

@@ -4,11 +4,11 @@ use std::time::Duration;
 
 use flow_engine::{BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, PortSpec, PortType, Sink};
 use schemars::JsonSchema;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// Sleeps `delay_ms` per message, then discards it: a slow consumer for
 /// testing backpressure and drop policies.
-#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Slow {
     /// Time spent per message, ms.

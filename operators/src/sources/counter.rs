@@ -2,11 +2,11 @@
 
 use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType, Source, SourceStatus, Timestamp};
 use schemars::JsonSchema;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// Emits `count` scalars 0, 1, 2, … stamped `start_ns + i * period_ns` on the
 /// dataset clock: a replay-like source for tests and benchmarks.
-#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Counter {
     /// How many messages to send.

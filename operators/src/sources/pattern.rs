@@ -4,12 +4,12 @@ use bytes::Bytes;
 use flow_engine::payload::{Image, PixelFormat, StereoPair};
 use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType, Source, SourceStatus, Timestamp};
 use schemars::JsonSchema;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
 /// Emits gray stereo pairs of a moving test pattern at `fps` on the dataset
 /// clock; the right image is the left one shifted by `disparity` pixels.
-#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Pattern {
     /// Image width, pixels.

@@ -5,11 +5,11 @@ use std::time::{Duration, Instant};
 use flow_engine::message::engine_now_ns;
 use flow_engine::{BuildContext, BuildError, BuiltinOperator, Clock, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType, Source, SourceStatus, Timestamp};
 use schemars::JsonSchema;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// Emits scalars at `rate_hz` in real time, stamped on the host clock, like a
 /// device would: a live source for testing drop policies and lateness.
-#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Ticker {
     /// Ticks per second.

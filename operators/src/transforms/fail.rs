@@ -2,10 +2,10 @@
 
 use flow_engine::{BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, PortSpec, PortType, Transform};
 use schemars::JsonSchema;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// How `test.fail` fails.
-#[derive(Debug, Clone, Copy, Default, Deserialize, JsonSchema, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, Deserialize, Serialize, JsonSchema, PartialEq)]
 #[serde(rename_all = "lowercase")]
 pub enum FailMode {
     /// Return an error.
@@ -17,7 +17,7 @@ pub enum FailMode {
 
 /// Forwards messages and fails on every `every`-th one, starting with message
 /// number `every`: for testing `on_error` and failure reporting.
-#[derive(Debug, Clone, Deserialize, JsonSchema)]
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct Fail {
     /// Fail on messages number every, 2 × every, …

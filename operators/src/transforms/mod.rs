@@ -2,3 +2,4 @@
 
 pub mod fail;
 pub mod passthrough;
+pub mod scale;

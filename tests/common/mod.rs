@@ -1,0 +1,40 @@
+//! Helpers shared by the integration tests: running the `flow` binary.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The repository root (tests run the binary from here, so paths in messages are relative).
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// `flow ARGS` run in `dir`.
+pub fn flow_in(dir: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_flow")).args(args).current_dir(dir).env("NO_COLOR", "1").output().expect("run flow")
+}
+
+/// `flow ARGS` run at the repository root.
+pub fn flow(args: &[&str]) -> Output {
+    flow_in(&root(), args)
+}
+
+/// A temporary folder holding a copy of `tests/graphs/good/NAME`, so runs
+/// that write `out.json` beside the graph do not collide.
+pub fn graph_copy(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let path = dir.path().join(name);
+    std::fs::copy(root().join("tests/graphs/good").join(name), &path).expect("copy graph");
+    (dir, path)
+}
+
+/// Standard error as text.
+pub fn stderr(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+/// Standard output as text.
+pub fn stdout(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}

@@ -1,0 +1,64 @@
+//! Generated docs stay in sync with the code, and the crates keep their layers.
+
+mod common;
+
+use std::collections::{BTreeSet, HashMap};
+
+use common::{flow, root, stdout};
+
+#[test]
+fn operator_reference_is_up_to_date() {
+    let generated = stdout(&flow(&["list", "--markdown"]));
+    let path = root().join("docs/operators.md");
+    if std::env::var_os("FLOW_BLESS").is_some() {
+        std::fs::write(&path, &generated).unwrap();
+    }
+    let committed = std::fs::read_to_string(&path).unwrap_or_default();
+    assert!(committed == generated, "docs/operators.md is stale: run `cargo run -- list --markdown > docs/operators.md`");
+}
+
+#[test]
+fn every_operator_is_in_the_readme() {
+    let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
+    let list = stdout(&flow(&["list"]));
+    for line in list.lines().filter(|l| !l.starts_with(' ') && !l.is_empty()) {
+        let name = line.split_whitespace().next().unwrap();
+        assert!(readme.contains(&format!("`{name}`")), "README.md does not mention operator `{name}`");
+    }
+}
+
+/// The layer rule of ARCHITECTURE.md: the engine depends on neither the
+/// operators nor OpenCV, not even indirectly.
+#[test]
+fn engine_depends_on_neither_operators_nor_opencv() {
+    let output = std::process::Command::new(env!("CARGO"))
+        .args(["metadata", "--format-version", "1", "--offline"])
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let meta: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let names: HashMap<&str, &str> =
+        meta["packages"].as_array().unwrap().iter().map(|p| (p["id"].as_str().unwrap(), p["name"].as_str().unwrap())).collect();
+    let nodes = meta["resolve"]["nodes"].as_array().unwrap();
+    let deps: HashMap<&str, Vec<&str>> = nodes
+        .iter()
+        .map(|n| {
+            let normal = n["deps"].as_array().unwrap().iter().filter(|d| {
+                d["dep_kinds"].as_array().unwrap().iter().any(|k| k["kind"].is_null())
+            });
+            (n["id"].as_str().unwrap(), normal.map(|d| d["pkg"].as_str().unwrap()).collect())
+        })
+        .collect();
+    let engine = names.iter().find(|(_, name)| **name == "flow-engine").map(|(id, _)| *id).unwrap();
+    let mut seen = BTreeSet::new();
+    let mut stack = vec![engine];
+    while let Some(id) = stack.pop() {
+        if seen.insert(names[id]) {
+            stack.extend(&deps[id]);
+        }
+    }
+    for forbidden in ["flow-operators", "flow", "opencv", "opencv-sys"] {
+        assert!(!seen.contains(forbidden), "flow-engine depends on {forbidden}: {seen:?}");
+    }
+}

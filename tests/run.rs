@@ -1,0 +1,128 @@
+//! `flow run`: deterministic output, clean stops on Ctrl-C, failures that
+//! name the node, and metrics.
+
+mod common;
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{flow_in, graph_copy, root, stderr};
+
+fn records(path: &std::path::Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(path).expect("output written");
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not valid JSON ({e}):\n{text}", path.display()))
+}
+
+#[test]
+fn merged_output_is_bit_identical_over_20_runs() {
+    let (dir, graph) = graph_copy("merge.toml");
+    let mut first: Option<Vec<u8>> = None;
+    for _ in 0..20 {
+        let output = flow_in(dir.path(), &["run", "--quiet", graph.to_str().unwrap()]);
+        assert!(output.status.success(), "{}", stderr(&output));
+        let bytes = std::fs::read(dir.path().join("out.json")).unwrap();
+        match &first {
+            None => first = Some(bytes),
+            Some(expected) => assert!(expected == &bytes, "a run's output differs from the first run's"),
+        }
+    }
+    let records = records(&dir.path().join("out.json"));
+    assert_eq!(records.len(), 1300);
+    let stamps: Vec<i64> = records.iter().map(|r| r["stamp_ns"].as_i64().unwrap()).collect();
+    assert!(stamps.windows(2).all(|w| w[0] <= w[1]), "the log is in timestamp order");
+}
+
+#[test]
+fn merged_output_matches_the_golden_file() {
+    // Regenerate with FLOW_BLESS=1 when a change to the output is intended.
+    let (dir, graph) = graph_copy("merge.toml");
+    let output = flow_in(dir.path(), &["run", "--quiet", graph.to_str().unwrap()]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let actual = std::fs::read_to_string(dir.path().join("out.json")).unwrap();
+    let golden = root().join("tests/graphs/good/merge.expected.json");
+    if std::env::var_os("FLOW_BLESS").is_some() {
+        std::fs::write(&golden, &actual).unwrap();
+    }
+    let expected = std::fs::read_to_string(&golden).expect("golden file (run with FLOW_BLESS=1 to create it)");
+    assert!(actual == expected, "output differs from {}; rerun with FLOW_BLESS=1 if intended", golden.display());
+}
+
+#[test]
+fn ctrl_c_drains_and_leaves_sinks_closed_and_valid() {
+    let (dir, graph) = graph_copy("endless.toml");
+    let metrics = dir.path().join("metrics.json");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_flow"))
+        .args(["run", "--quiet", "--metrics", metrics.to_str().unwrap(), graph.to_str().unwrap()])
+        .current_dir(dir.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = dir.path().join("out.json");
+    let started = Instant::now();
+    // Wait until records are being written (the sink buffers, so a few KiB).
+    while std::fs::metadata(&out).map_or(0, |m| m.len()) < 1 && started.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(status.success());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let exit = loop {
+        if let Some(exit) = child.try_wait().unwrap() {
+            break exit;
+        }
+        assert!(Instant::now() < deadline, "flow did not stop after Ctrl-C");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_eq!(exit.code(), Some(130), "an interrupted run exits 130");
+    let records = records(&out);
+    assert!(records.len() > 10, "only {} records", records.len());
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&metrics).unwrap()).unwrap();
+    assert_eq!(report["stopped_early"], true);
+    let ticker_sent = report["nodes"][0]["messages_out"].as_u64().unwrap();
+    let dropped = report["edges"][0]["dropped"].as_u64().unwrap();
+    assert_eq!(records.len() as u64 + dropped, ticker_sent, "every tick is in the file or counted as dropped");
+}
+
+#[test]
+fn an_operator_error_names_the_node_and_keeps_the_output_valid() {
+    let (dir, graph) = graph_copy("failing.toml");
+    let output = flow_in(dir.path(), &["run", "--quiet", graph.to_str().unwrap()]);
+    assert_eq!(output.status.code(), Some(1));
+    let text = stderr(&output);
+    assert!(text.contains("node `boom` (test.fail) failed: planned failure at message 10"), "{text}");
+    assert_eq!(records(&dir.path().join("out.json")).len(), 9, "what came before the error is kept");
+}
+
+#[test]
+fn metrics_cover_every_node_and_edge() {
+    let (dir, graph) = graph_copy("merge.toml");
+    let metrics = dir.path().join("m.json");
+    let output = flow_in(dir.path(), &["run", "--metrics", metrics.to_str().unwrap(), graph.to_str().unwrap()]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let table = String::from_utf8_lossy(&output.stdout);
+    assert!(table.contains("high water") && table.contains("scaled"), "summary table printed:\n{table}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&metrics).unwrap()).unwrap();
+    let nodes = report["nodes"].as_array().unwrap();
+    assert_eq!(nodes.len(), 4);
+    for node in nodes {
+        for key in ["messages_in", "messages_out", "busy_ms", "blocked_ms", "processing"] {
+            assert!(!node[key].is_null(), "{} lacks {key}", node["name"]);
+        }
+    }
+    let log = nodes.iter().find(|n| n["name"] == "log").unwrap();
+    assert_eq!(log["messages_in"], 1300);
+    assert!(log["latency"]["p50_us"].as_f64().unwrap() > 0.0);
+    assert_eq!(report["edges"].as_array().unwrap().len(), 3);
+}
+
+#[test]
+fn realtime_paces_replay_by_timestamps() {
+    // 300 video frames span 10 s of stamps; at 50x they take at least 0.2 s.
+    let (dir, graph) = graph_copy("merge.toml");
+    let started = Instant::now();
+    let output = flow_in(dir.path(), &["run", "--quiet", "--speed", "50", graph.to_str().unwrap()]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    assert!(started.elapsed() >= Duration::from_millis(190));
+}
