@@ -25,6 +25,9 @@ pub struct RunArgs {
     /// Pace replayed sources at this multiple of real time.
     #[arg(long, value_name = "X")]
     speed: Option<f64>,
+    /// Worker threads for transforms and sinks (default: one per core).
+    #[arg(long, value_name = "N")]
+    workers: Option<usize>,
     /// Write the run's metrics as JSON to this file.
     #[arg(long, value_name = "FILE")]
     metrics: Option<PathBuf>,
@@ -40,13 +43,14 @@ pub fn run(registry: &Registry, args: &RunArgs) -> anyhow::Result<ExitCode> {
         bail!("--speed must be a positive number, got {speed}");
     }
     let plan = super::load_plan(&args.graph, registry)?;
-    let running = flow_engine::start(&plan, &RunOptions { speed })?;
+    let running = flow_engine::start(&plan, &RunOptions { speed, workers: args.workers })?;
 
     static INTERRUPTS: AtomicBool = AtomicBool::new(false);
     let stop = running.stop_token();
     ctrlc::set_handler(move || {
         if INTERRUPTS.swap(true, Ordering::SeqCst) {
             eprintln!("\ninterrupted twice: exiting without draining");
+            #[allow(clippy::disallowed_methods)] // the user asked twice not to wait
             std::process::exit(INTERRUPTED.into());
         }
         eprintln!("\nstopping: draining queues and closing sinks (Ctrl-C again to exit at once)");
@@ -88,7 +92,8 @@ fn progress_bar(quiet: bool, expected: Option<u64>) -> ProgressBar {
             ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} messages, ETA {eta}")
                 .expect("valid template"),
         ),
-        None => ProgressBar::new_spinner()
-            .with_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {pos} messages").expect("valid template")),
+        None => ProgressBar::new_spinner().with_style(
+            ProgressStyle::with_template("{spinner} [{elapsed_precise}] {pos} messages").expect("valid template"),
+        ),
     }
 }

@@ -35,7 +35,7 @@ bad_graph!(
     cycle,
     unknown_policy,
     not_toml,
-    missing_folder,
+    output_is_folder,
     many_problems,
 );
 
@@ -54,7 +54,7 @@ fn missing_graph_file_names_the_path() {
 
 #[test]
 fn good_graphs_pass() {
-    for graph in ["graphs/demo.toml", "tests/graphs/good/merge.toml", "tests/graphs/good/endless.toml"] {
+    for graph in ["graphs/offline.toml", "tests/graphs/good/merge.toml", "tests/graphs/good/endless.toml"] {
         let output = flow(&["check", graph]);
         assert!(output.status.success(), "{graph}: {}", stderr(&output));
         assert!(stdout(&output).contains(": ok ("), "{}", stdout(&output));

@@ -14,7 +14,10 @@ fn operator_reference_is_up_to_date() {
         std::fs::write(&path, &generated).unwrap();
     }
     let committed = std::fs::read_to_string(&path).unwrap_or_default();
-    assert!(committed == generated, "docs/operators.md is stale: run `cargo run -- list --markdown > docs/operators.md`");
+    assert!(
+        committed == generated,
+        "docs/operators.md is stale: run `cargo run -- list --markdown > docs/operators.md`"
+    );
 }
 
 #[test]
@@ -31,22 +34,32 @@ fn every_operator_is_in_the_readme() {
 /// operators nor OpenCV, not even indirectly.
 #[test]
 fn engine_depends_on_neither_operators_nor_opencv() {
+    // Only the host's dependencies: other platforms' crates need not be fetched.
+    let rustc = std::process::Command::new("rustc").arg("-vV").output().unwrap();
+    let version = String::from_utf8_lossy(&rustc.stdout).into_owned();
+    let host = version.lines().find_map(|l| l.strip_prefix("host: ")).expect("rustc -vV names the host").to_string();
     let output = std::process::Command::new(env!("CARGO"))
-        .args(["metadata", "--format-version", "1", "--offline"])
+        .args(["metadata", "--format-version", "1", "--filter-platform", &host])
         .current_dir(root())
         .output()
         .unwrap();
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
     let meta: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
-    let names: HashMap<&str, &str> =
-        meta["packages"].as_array().unwrap().iter().map(|p| (p["id"].as_str().unwrap(), p["name"].as_str().unwrap())).collect();
+    let names: HashMap<&str, &str> = meta["packages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| (p["id"].as_str().unwrap(), p["name"].as_str().unwrap()))
+        .collect();
     let nodes = meta["resolve"]["nodes"].as_array().unwrap();
     let deps: HashMap<&str, Vec<&str>> = nodes
         .iter()
         .map(|n| {
-            let normal = n["deps"].as_array().unwrap().iter().filter(|d| {
-                d["dep_kinds"].as_array().unwrap().iter().any(|k| k["kind"].is_null())
-            });
+            let normal = n["deps"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|d| d["dep_kinds"].as_array().unwrap().iter().any(|k| k["kind"].is_null()));
             (n["id"].as_str().unwrap(), normal.map(|d| d["pkg"].as_str().unwrap()).collect())
         })
         .collect();

@@ -122,7 +122,11 @@ pub fn suggestion<'a>(name: &str, candidates: impl IntoIterator<Item = &'a str> 
         Some(near) => format!("did you mean `{near}`?"),
         None => {
             let all: Vec<String> = candidates.into_iter().map(|c| format!("`{c}`")).collect();
-            if all.is_empty() { "there is nothing to choose from here".into() } else { format!("valid names: {}", all.join(", ")) }
+            if all.is_empty() {
+                "there is nothing to choose from here".into()
+            } else {
+                format!("valid names: {}", all.join(", "))
+            }
         }
     }
 }

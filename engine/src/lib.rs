@@ -9,6 +9,8 @@
 //! operators live in `flow-operators`, custom ones in plugins; both register
 //! an [`operator::OperatorDescriptor`] in a [`operator::Registry`].
 
+#![warn(missing_docs)]
+
 pub mod diagnostic;
 pub mod dot;
 mod merge;
@@ -23,6 +25,7 @@ pub mod plan;
 pub mod queue;
 pub mod scheduler;
 pub mod spec;
+mod task;
 
 pub use diagnostic::{Diagnostic, Diagnostics, SourceFile};
 pub use message::{Clock, Header, Message, Timestamp};

@@ -12,37 +12,38 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicI64, Ordering};
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{Receiver, Select, TryRecvError};
-
 use crate::message::Message;
+use std::collections::VecDeque;
 
-/// How often a blocked merge re-reads its producers' watermarks. A producer
-/// stuck on a full queue of ours sends nothing, but its watermark tells us
-/// nothing older can come from it.
-const WATERMARK_POLL: Duration = Duration::from_millis(1);
+use crate::queue::{Edge, Taken};
 
-/// One input of a merging node.
+/// One input of a node.
 pub(crate) struct MergeInput {
-    rx: Receiver<Message>,
+    edge: Arc<Edge>,
     /// The producing node's largest sent stamp.
     watermark: Arc<AtomicI64>,
     lateness: Option<Duration>,
+    /// Messages taken from the edge in one go, not yet looked at.
+    buffer: VecDeque<Message>,
     head: Option<Message>,
     done: bool,
 }
 
 impl MergeInput {
-    pub(crate) fn new(rx: Receiver<Message>, watermark: Arc<AtomicI64>, lateness: Option<Duration>) -> Self {
-        Self { rx, watermark, lateness, head: None, done: false }
+    pub(crate) fn new(edge: Arc<Edge>, watermark: Arc<AtomicI64>, lateness: Option<Duration>) -> Self {
+        Self { edge, watermark, lateness, buffer: VecDeque::new(), head: None, done: false }
     }
 
     fn refill(&mut self) {
-        if self.head.is_none() && !self.done {
-            match self.rx.try_recv() {
-                Ok(msg) => self.head = Some(msg),
-                Err(TryRecvError::Disconnected) => self.done = true,
-                Err(TryRecvError::Empty) => {}
-            }
+        if self.head.is_some() || self.done {
+            return;
+        }
+        if self.buffer.is_empty() && self.edge.take(&mut self.buffer) == Taken::Ended {
+            self.done = true;
+        }
+        if let Some(msg) = self.buffer.pop_front() {
+            self.edge.consumed();
+            self.head = Some(msg);
         }
     }
 
@@ -52,10 +53,11 @@ impl MergeInput {
         if self.head.is_some() || self.done {
             return false;
         }
-        // Read the watermark before looking at the queue again: the producer
-        // raises it before queueing, so a message sent before the value we
-        // read is already visible here.
-        let watermark = self.watermark.load(Ordering::Acquire);
+        // Ask to be woken by the producer's next watermark, then read it, then
+        // look at the queue again: the producer raises its watermark before
+        // queueing and checks the request after, so nothing slips between.
+        self.edge.wants_watermark.store(true, Ordering::SeqCst);
+        let watermark = self.watermark.load(Ordering::SeqCst);
         self.refill();
         match &self.head {
             Some(head) => (head.header.stamp.nanos, my_index) < (stamp, index),
@@ -73,6 +75,17 @@ pub(crate) struct MergeCounters {
     pub late: u64,
 }
 
+/// The outcome of [`Merge::poll`].
+pub(crate) enum Poll {
+    /// The next message in order, and the input it came from.
+    Ready(usize, Message),
+    /// Nothing can be delivered yet; a push, a watermark or (if given) this
+    /// deadline will change that.
+    Pending(Option<Instant>),
+    /// Every input has ended.
+    Ended,
+}
+
 /// All inputs of one node.
 pub(crate) struct Merge {
     inputs: Vec<MergeInput>,
@@ -86,12 +99,8 @@ impl Merge {
         Self { inputs, last_stamp: i64::MIN, waiting_since: None, counters: MergeCounters::default() }
     }
 
-    /// The next message in timestamp order and the input it came from;
-    /// `None` once every input has ended.
-    pub(crate) fn next(&mut self) -> Option<(usize, Message)> {
-        if let [only] = self.inputs.as_slice() {
-            return only.rx.recv().ok().map(|msg| (0, msg));
-        }
+    /// The next message in timestamp order, if it can be known now.
+    pub(crate) fn poll(&mut self) -> Poll {
         loop {
             self.inputs.iter_mut().for_each(MergeInput::refill);
             let candidate = self
@@ -101,11 +110,7 @@ impl Merge {
                 .filter_map(|(i, input)| input.head.as_ref().map(|m| (m.header.stamp.nanos, i)))
                 .min();
             let Some((stamp, index)) = candidate else {
-                if self.inputs.iter().all(|i| i.done) {
-                    return None;
-                }
-                self.wait(&self.open_inputs(), None);
-                continue;
+                return if self.inputs.iter().all(|i| i.done) { Poll::Ended } else { Poll::Pending(None) };
             };
             let blockers: Vec<usize> =
                 (0..self.inputs.len()).filter(|&j| self.inputs[j].may_precede(j, stamp, index)).collect();
@@ -113,52 +118,34 @@ impl Merge {
             if blockers.iter().any(|&j| self.inputs[j].head.is_some()) {
                 continue;
             }
-            if blockers.is_empty() || self.lateness_expired(&blockers) {
-                return Some(self.deliver(index));
+            if blockers.is_empty() {
+                return self.deliver(index);
             }
-            self.wait(&blockers, Some(WATERMARK_POLL));
+            let bounds: Option<Vec<Duration>> = blockers.iter().map(|&j| self.inputs[j].lateness).collect();
+            let Some(bound) = bounds.and_then(|b| b.into_iter().max()) else { return Poll::Pending(None) };
+            let deadline = *self.waiting_since.get_or_insert_with(Instant::now) + bound;
+            if Instant::now() < deadline {
+                return Poll::Pending(Some(deadline));
+            }
+            self.counters.lateness_skips += blockers.len() as u64;
+            return self.deliver(index);
         }
     }
 
-    fn deliver(&mut self, index: usize) -> (usize, Message) {
+    fn deliver(&mut self, index: usize) -> Poll {
         let msg = self.inputs[index].head.take().expect("candidate has a head");
         if msg.header.stamp.nanos < self.last_stamp {
             self.counters.late += 1;
         }
         self.last_stamp = self.last_stamp.max(msg.header.stamp.nanos);
         self.waiting_since = None;
-        (index, msg)
+        Poll::Ready(index, msg)
     }
 
-    /// Whether every blocker has a lateness bound and it has passed; counts the skip.
-    fn lateness_expired(&mut self, blockers: &[usize]) -> bool {
-        let bounds: Option<Vec<Duration>> = blockers.iter().map(|&j| self.inputs[j].lateness).collect();
-        let Some(bound) = bounds.and_then(|b| b.into_iter().max()) else { return false };
-        let since = *self.waiting_since.get_or_insert_with(Instant::now);
-        let expired = since.elapsed() >= bound;
-        if expired {
-            self.counters.lateness_skips += blockers.len() as u64;
-        }
-        expired
-    }
-
-    fn open_inputs(&self) -> Vec<usize> {
-        (0..self.inputs.len()).filter(|&i| !self.inputs[i].done).collect()
-    }
-
-    /// Waits until one of `which` has a message or has ended, or `timeout` passes.
-    fn wait(&self, which: &[usize], timeout: Option<Duration>) {
-        let mut select = Select::new();
-        for &i in which {
-            select.recv(&self.inputs[i].rx);
-        }
-        match timeout {
-            Some(t) => {
-                let _ = select.ready_timeout(t);
-            }
-            None => {
-                select.ready();
-            }
+    /// Tells every producer that nothing more will be read.
+    pub(crate) fn abandon(&self) {
+        for input in &self.inputs {
+            input.edge.abandon();
         }
     }
 }
@@ -168,58 +155,83 @@ mod tests {
     use super::*;
     use crate::message::{Header, Timestamp};
     use crate::payload::Payload;
+    use crate::queue::{Policy, Wake};
+
+    struct NoWake;
+    impl Wake for NoWake {
+        fn wake(&self) {}
+    }
 
     fn msg(stamp: i64) -> Message {
-        Message { header: Header { stamp: Timestamp::dataset(stamp), seq: 0, origin_ns: 0 }, payload: Payload::Scalar(stamp as f64) }
+        Message {
+            header: Header { stamp: Timestamp::dataset(stamp), seq: 0, origin_ns: 0 },
+            payload: Payload::Scalar(stamp as f64),
+        }
+    }
+
+    fn edge() -> Arc<Edge> {
+        Arc::new(Edge::new(8, Policy::Block, Arc::new(NoWake), Some(Arc::new(NoWake))))
+    }
+
+    fn watermark(value: i64) -> Arc<AtomicI64> {
+        Arc::new(AtomicI64::new(value))
     }
 
     #[test]
     fn delivers_in_stamp_order_with_ties_to_the_lower_input() {
-        let (tx_a, rx_a) = crossbeam_channel::bounded(8);
-        let (tx_b, rx_b) = crossbeam_channel::bounded(8);
+        let (a, b) = (edge(), edge());
         for s in [1, 3, 5] {
-            tx_a.send(msg(s)).unwrap();
+            a.push(msg(s));
         }
         for s in [2, 3, 4] {
-            tx_b.send(msg(s)).unwrap();
+            b.push(msg(s));
         }
-        drop((tx_a, tx_b));
+        a.close();
+        b.close();
         let mut merge = Merge::new(vec![
-            MergeInput::new(rx_a, Arc::default(), None),
-            MergeInput::new(rx_b, Arc::default(), None),
+            MergeInput::new(a, watermark(i64::MIN), None),
+            MergeInput::new(b, watermark(i64::MIN), None),
         ]);
-        let order: Vec<(usize, i64)> = std::iter::from_fn(|| merge.next()).map(|(i, m)| (i, m.header.stamp.nanos)).collect();
+        let order: Vec<(usize, i64)> = std::iter::from_fn(|| match merge.poll() {
+            Poll::Ready(i, m) => Some((i, m.header.stamp.nanos)),
+            _ => None,
+        })
+        .collect();
         assert_eq!(order, [(0, 1), (1, 2), (0, 3), (1, 3), (1, 4), (0, 5)]);
+        assert!(matches!(merge.poll(), Poll::Ended));
     }
 
     #[test]
-    fn a_passed_watermark_releases_the_merge_without_a_message() {
-        let (tx_a, rx_a) = crossbeam_channel::bounded(8);
-        let (_tx_b, rx_b) = crossbeam_channel::bounded::<Message>(8);
-        tx_a.send(msg(10)).unwrap();
-        let watermark_b = Arc::new(AtomicI64::new(11));
+    fn waits_for_a_silent_input_until_its_watermark_passes() {
+        let (a, b) = (edge(), edge());
+        a.push(msg(10));
+        let b_watermark = watermark(9);
         let mut merge = Merge::new(vec![
-            MergeInput::new(rx_a, Arc::default(), None),
-            MergeInput::new(rx_b, watermark_b, None),
+            MergeInput::new(a, watermark(i64::MIN), None),
+            MergeInput::new(b, b_watermark.clone(), None),
         ]);
-        assert_eq!(merge.next().map(|(i, m)| (i, m.header.stamp.nanos)), Some((0, 10)));
+        assert!(matches!(merge.poll(), Poll::Pending(None)), "b may still send something older");
+        b_watermark.store(11, Ordering::SeqCst);
+        assert!(matches!(merge.poll(), Poll::Ready(0, _)));
     }
 
     #[test]
     fn lateness_bound_moves_on_from_a_silent_input_and_counts_it() {
-        let (tx_a, rx_a) = crossbeam_channel::bounded(8);
-        let (tx_b, rx_b) = crossbeam_channel::bounded::<Message>(8);
-        tx_a.send(msg(10)).unwrap();
+        let (a, b) = (edge(), edge());
+        a.push(msg(10));
         let mut merge = Merge::new(vec![
-            MergeInput::new(rx_a, Arc::default(), None),
-            MergeInput::new(rx_b, Arc::new(AtomicI64::new(i64::MIN)), Some(Duration::from_millis(5))),
+            MergeInput::new(a.clone(), watermark(i64::MIN), None),
+            MergeInput::new(b.clone(), watermark(i64::MIN), Some(Duration::from_millis(5))),
         ]);
-        assert_eq!(merge.next().map(|(i, _)| i), Some(0));
+        let Poll::Pending(Some(deadline)) = merge.poll() else { panic!("must wait with a deadline") };
+        std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
+        assert!(matches!(merge.poll(), Poll::Ready(0, _)));
         assert_eq!(merge.counters.lateness_skips, 1);
-        tx_b.send(msg(5)).unwrap();
-        drop((tx_a, tx_b));
-        assert_eq!(merge.next().map(|(i, _)| i), Some(1));
+        b.push(msg(5));
+        a.close();
+        b.close();
+        assert!(matches!(merge.poll(), Poll::Ready(1, _)));
         assert_eq!(merge.counters.late, 1);
-        assert!(merge.next().is_none());
+        assert!(matches!(merge.poll(), Poll::Ended));
     }
 }

@@ -1,7 +1,8 @@
 //! The message envelope: capture timestamp, sequence number and payload.
 
 use std::sync::OnceLock;
-use std::time::Instant;
+
+use quanta::Instant;
 
 use serde::{Deserialize, Serialize};
 
@@ -60,7 +61,9 @@ pub struct Message {
 }
 
 /// Nanoseconds since the engine's first use of its clock: the time base of
-/// [`Header::origin_ns`] and of latency measurements.
+/// [`Header::origin_ns`] and of latency measurements. Read from the CPU's
+/// time-stamp counter where it is reliable (`quanta`): it is read several
+/// times per message, and the OS clock costs several times more.
 pub fn engine_now_ns() -> u64 {
     static EPOCH: OnceLock<Instant> = OnceLock::new();
     EPOCH.get_or_init(Instant::now).elapsed().as_nanos() as u64

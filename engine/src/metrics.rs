@@ -197,7 +197,17 @@ impl RunReport {
     pub fn summary_table(&self) -> String {
         let mut nodes = Table::new();
         nodes.load_preset(UTF8_BORDERS_ONLY).set_header([
-            "node", "op", "in", "out", "mean ms", "p50 ms", "p99 ms", "busy ms", "blocked ms", "latency p50 ms", "notes",
+            "node",
+            "op",
+            "in",
+            "out",
+            "mean ms",
+            "p50 ms",
+            "p99 ms",
+            "busy ms",
+            "blocked ms",
+            "latency p50 ms",
+            "notes",
         ]);
         for n in &self.nodes {
             let mut notes = Vec::new();
@@ -225,7 +235,14 @@ impl RunReport {
             ]);
         }
         let mut edges = Table::new();
-        edges.load_preset(UTF8_BORDERS_ONLY).set_header(["edge", "policy", "capacity", "sent", "dropped", "high water"]);
+        edges.load_preset(UTF8_BORDERS_ONLY).set_header([
+            "edge",
+            "policy",
+            "capacity",
+            "sent",
+            "dropped",
+            "high water",
+        ]);
         for e in &self.edges {
             edges.add_row([
                 format!("{} → {}", e.from, e.to),

@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use crate::message::{Header, Message, Timestamp, engine_now_ns};
 use crate::pacing::Pacer;
 use crate::payload::{Payload, PortType};
-use crate::queue::{EdgeCounters, EdgeSender};
+use crate::queue::{Edge, EdgeCounters};
 
 /// An operator's error while running; the engine names the node it came from.
 pub type NodeError = Box<dyn std::error::Error + Send + Sync>;
@@ -121,7 +121,8 @@ pub enum SendError {
 pub(crate) struct OutputPort {
     pub(crate) name: String,
     pub(crate) ty: PortType,
-    pub(crate) edges: Vec<(usize, EdgeSender)>,
+    /// The port's edges, with their index in the plan.
+    pub(crate) edges: Vec<(usize, Arc<Edge>)>,
     pub(crate) next_seq: u64,
 }
 
@@ -138,11 +139,13 @@ pub struct Outputs {
     captured: Option<Vec<(usize, Message)>>,
     pub(crate) sent: u64,
     pub(crate) out_of_order: u64,
+    /// Time a source thread waited for room on `block` edges, ns.
+    pub(crate) blocked_ns: u64,
 }
 
 impl Outputs {
     pub(crate) fn new(ports: Vec<OutputPort>, watermark: Arc<AtomicI64>, pacer: Option<Pacer>) -> Self {
-        Self { ports, current: None, watermark, pacer, captured: None, sent: 0, out_of_order: 0 }
+        Self { ports, current: None, watermark, pacer, captured: None, sent: 0, out_of_order: 0, blocked_ns: 0 }
     }
 
     /// A handle with no edges, for testing operators on their own: what is
@@ -170,7 +173,7 @@ impl Outputs {
 
     /// Sends `payload` on output `port`, stamped like the message being processed.
     pub fn send(&mut self, port: usize, payload: Payload) -> Result<(), SendError> {
-        let (stamp, origin) = self.current.unwrap_or((Timestamp::dataset(0), engine_now_ns()));
+        let (stamp, origin) = self.current.unwrap_or_else(|| (Timestamp::dataset(0), engine_now_ns()));
         self.emit(port, stamp, origin, payload)
     }
 
@@ -201,24 +204,36 @@ impl Outputs {
         if let Some(captured) = &mut self.captured {
             captured.push((port, Message { header, payload: payload.clone() }));
         }
-        if let Some(((_, last), rest)) = out.edges.split_last_mut() {
+        if let Some(((_, last), rest)) = out.edges.split_last() {
+            let mut waited = 0;
             for (_, edge) in rest {
-                edge.push(Message { header, payload: payload.clone() });
+                waited += edge.push(Message { header, payload: payload.clone() });
             }
-            last.push(Message { header, payload });
+            waited += last.push(Message { header, payload });
+            self.blocked_ns += waited;
+        }
+        // Consumers of this node's other ports may be waiting on the watermark.
+        for (_, edge) in self.ports.iter().flat_map(|p| &p.edges) {
+            edge.watermark_raised();
         }
         Ok(())
     }
 
-    /// Time spent blocked on full queues so far, ns.
-    pub(crate) fn blocked_ns(&self) -> u64 {
-        self.ports.iter().flat_map(|p| &p.edges).map(|(_, e)| e.counters().blocked_ns).sum()
+    /// For a task: whether every `block` edge has room for one more message.
+    pub(crate) fn has_room(&self) -> bool {
+        self.ports.iter().flat_map(|p| &p.edges).all(|(_, edge)| edge.has_room())
     }
 
-    /// Every edge's counters, by edge index; drops the senders, which ends the
-    /// streams downstream.
-    pub(crate) fn close(self) -> Vec<(usize, EdgeCounters)> {
-        self.ports.into_iter().flat_map(|p| p.edges).map(|(id, e)| (id, e.counters())).collect()
+    /// Ends every stream downstream; returns every edge's counters, by edge index.
+    pub(crate) fn close(&mut self) -> Vec<(usize, EdgeCounters)> {
+        let edges: Vec<_> = self.ports.iter_mut().flat_map(|p| p.edges.drain(..)).collect();
+        edges
+            .into_iter()
+            .map(|(id, edge)| {
+                edge.close();
+                (id, edge.counters())
+            })
+            .collect()
     }
 }
 
@@ -229,7 +244,11 @@ mod tests {
     #[test]
     fn wrong_payload_type_is_an_error_not_a_panic() {
         let mut out = Outputs::detached(&[PortType::Image]);
-        out.send(0, Payload::Image(crate::payload::Image::packed(1, 1, crate::payload::PixelFormat::Gray8, vec![7]).unwrap())).unwrap();
+        out.send(
+            0,
+            Payload::Image(crate::payload::Image::packed(1, 1, crate::payload::PixelFormat::Gray8, vec![7]).unwrap()),
+        )
+        .unwrap();
         assert_eq!(out.captured().len(), 1);
         let err = out.send(0, Payload::Scalar(1.0)).unwrap_err();
         assert_eq!(err.to_string(), "sent a scalar payload on output `#0`, which carries image");

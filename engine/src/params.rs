@@ -175,9 +175,12 @@ fn check_value(spec: &ParamSpec, value: &Spanned<toml::Value>) -> Option<Diagnos
     };
     if !type_ok {
         return Some(
-            Diagnostic::at(value.span(), format!("`{}` must be {}, found {}", spec.name, article(&spec.ty), v.type_str()))
-                .label(format!("expected {}", spec.ty))
-                .help(format!("{}: {}", spec.name, spec.doc)),
+            Diagnostic::at(
+                value.span(),
+                format!("`{}` must be {}, found {}", spec.name, article(&spec.ty), v.type_str()),
+            )
+            .label(format!("expected {}", spec.ty))
+            .help(format!("{}: {}", spec.name, spec.doc)),
         );
     }
     let n = number?;
@@ -267,13 +270,23 @@ mod tests {
         let table = toml::de::DeTable::parse(text).unwrap().into_inner();
         let given: Vec<_> = table
             .into_iter()
-            .map(|(k, v)| (Spanned::new(k.span(), k.get_ref().to_string()), Spanned::new(v.span(), crate::spec::to_toml_value(v.get_ref()))))
+            .map(|(k, v)| {
+                (
+                    Spanned::new(k.span(), k.get_ref().to_string()),
+                    Spanned::new(v.span(), crate::spec::to_toml_value(v.get_ref())),
+                )
+            })
             .collect();
         let errors = check_params(&specs(), &given, "ex", 0..1);
         let messages: Vec<_> = errors.iter().map(|d| d.message.as_str()).collect();
         assert_eq!(
             messages,
-            ["unknown parameter `cuont` for operator `ex`", "`count` is out of range", "`mode` cannot be \"slwo\"", "`path` must be a string, found integer"]
+            [
+                "unknown parameter `cuont` for operator `ex`",
+                "`count` is out of range",
+                "`mode` cannot be \"slwo\"",
+                "`path` must be a string, found integer"
+            ]
         );
         assert!(errors[0].help.as_deref().unwrap().contains("did you mean `count`?"));
     }

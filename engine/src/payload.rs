@@ -76,6 +76,26 @@ impl PortType {
         }
     }
 
+    /// Queue capacity of an edge of this type when the graph sets none:
+    /// frames are large and stale quickly (8 is about a quarter second at
+    /// 30 fps); samples are small and come at 100 Hz or more (256 is 2.5 s).
+    pub fn default_capacity(self) -> usize {
+        match self {
+            PortType::Stereo
+            | PortType::Image
+            | PortType::Disparity
+            | PortType::PointCloud
+            | PortType::Bytes
+            | PortType::Any => 8,
+            PortType::Pose
+            | PortType::Orientation
+            | PortType::Acceleration
+            | PortType::Gps
+            | PortType::Verdict
+            | PortType::Scalar => 256,
+        }
+    }
+
     /// Whether an output of type `self` may feed an input of type `input`.
     pub fn feeds(self, input: PortType) -> bool {
         input == PortType::Any || self == input
@@ -153,7 +173,12 @@ impl Image {
     }
 
     /// Wraps a tightly packed buffer (stride = width × bytes per pixel).
-    pub fn packed(width: u32, height: u32, format: PixelFormat, data: impl Into<Bytes>) -> Result<Self, ImageSizeError> {
+    pub fn packed(
+        width: u32,
+        height: u32,
+        format: PixelFormat,
+        data: impl Into<Bytes>,
+    ) -> Result<Self, ImageSizeError> {
         Self::new(width, height, width as usize * format.bytes_per_pixel(), format, data.into())
     }
 

@@ -80,7 +80,8 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
     let mut errors = spec.problems.clone();
     let ops: Vec<Option<Arc<OperatorDescriptor>>> =
         spec.nodes.iter().map(|node| resolve_operator(node, registry, &mut errors)).collect();
-    let index: HashMap<&str, usize> = spec.nodes.iter().enumerate().map(|(i, n)| (n.name.get_ref().as_str(), i)).collect();
+    let index: HashMap<&str, usize> =
+        spec.nodes.iter().enumerate().map(|(i, n)| (n.name.get_ref().as_str(), i)).collect();
     let edges = resolve_edges(&spec, &ops, &index, &mut errors);
     check_required_inputs(&spec, &ops, &edges, &mut errors);
     let order = topological_order(&spec, &edges, &mut errors);
@@ -110,12 +111,22 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
         .map(|e| {
             let input = &spec.nodes[e.to.0].inputs[e.declared];
             let producer_live = nodes[e.from.0].live;
+            let ty = nodes[e.from.0].output_types[e.from.1];
             PlannedEdge {
                 from: e.from,
                 to: e.to,
-                ty: nodes[e.from.0].output_types[e.from.1],
-                capacity: input.capacity.as_ref().map_or(spec.settings.capacity, |c| *c.get_ref()),
-                policy: input.policy.as_ref().map(|p| *p.get_ref()).unwrap_or(if producer_live { Policy::DropOldest } else { Policy::Block }),
+                ty,
+                capacity: input
+                    .capacity
+                    .as_ref()
+                    .map(|c| *c.get_ref())
+                    .or(spec.settings.capacity)
+                    .unwrap_or(ty.default_capacity()),
+                policy: input.policy.as_ref().map(|p| *p.get_ref()).unwrap_or(if producer_live {
+                    Policy::DropOldest
+                } else {
+                    Policy::Block
+                }),
                 lateness: input.lateness.or(spec.settings.lateness).or(producer_live.then_some(DEFAULT_LIVE_LATENESS)),
             }
         })
@@ -128,14 +139,22 @@ fn sorted(mut errors: Vec<Diagnostic>) -> Vec<Diagnostic> {
     errors
 }
 
-fn resolve_operator(node: &NodeSpec, registry: &Registry, errors: &mut Vec<Diagnostic>) -> Option<Arc<OperatorDescriptor>> {
+fn resolve_operator(
+    node: &NodeSpec,
+    registry: &Registry,
+    errors: &mut Vec<Diagnostic>,
+) -> Option<Arc<OperatorDescriptor>> {
     let name = node.op.get_ref();
     let Some(op) = registry.get(name) else {
         let help = match registry.nearest(name) {
             Some(near) => format!("did you mean `{near}`? `flow list` shows every operator"),
             None => "`flow list` shows every operator; plugin operators need their library in [plugins]".into(),
         };
-        errors.push(Diagnostic::at(node.op.span(), format!("unknown operator `{name}`")).label("no operator has this name").help(help));
+        errors.push(
+            Diagnostic::at(node.op.span(), format!("unknown operator `{name}`"))
+                .label("no operator has this name")
+                .help(help),
+        );
         return None;
     };
     errors.extend(check_params(&op.params, &node.params, name, node.op.span()));
@@ -163,12 +182,19 @@ fn resolve_edges(
                     let help = if names.is_empty() {
                         format!("`{}` is a source and takes no inputs", op.name)
                     } else {
-                        format!("{} (`flow inspect {}` lists its ports)", suggestion(input.port.get_ref(), names), op.name)
+                        format!(
+                            "{} (`flow inspect {}` lists its ports)",
+                            suggestion(input.port.get_ref(), names),
+                            op.name
+                        )
                     };
                     errors.push(
-                        Diagnostic::at(input.port.span(), format!("operator `{}` has no input `{}`", op.name, input.port.get_ref()))
-                            .label("unknown input port")
-                            .help(help),
+                        Diagnostic::at(
+                            input.port.span(),
+                            format!("operator `{}` has no input `{}`", op.name, input.port.get_ref()),
+                        )
+                        .label("unknown input port")
+                        .help(help),
                     );
                     None
                 }
@@ -186,35 +212,61 @@ fn resolve_edges(
                 None => {
                     let names: Vec<&str> = op.outputs.iter().map(|p| p.name.as_ref()).collect();
                     errors.push(
-                        Diagnostic::at(input.from.span(), format!("node `{}` ({}) has no output `{}`", from.node, op.name, from.port))
-                            .label("unknown output port")
-                            .help(if names.is_empty() { format!("`{}` is a sink and has no outputs", op.name) } else { suggestion(&from.port, names) }),
+                        Diagnostic::at(
+                            input.from.span(),
+                            format!("node `{}` ({}) has no output `{}`", from.node, op.name, from.port),
+                        )
+                        .label("unknown output port")
+                        .help(if names.is_empty() {
+                            format!("`{}` is a sink and has no outputs", op.name)
+                        } else {
+                            suggestion(&from.port, names)
+                        }),
                     );
                     None
                 }
             });
             if let (Some(to_port), Some(from_port)) = (to_port, from_port) {
-                edges.push(RawEdge { from: (from_node, from_port), to: (to_node, to_port), span: input.from.span(), declared });
+                edges.push(RawEdge {
+                    from: (from_node, from_port),
+                    to: (to_node, to_port),
+                    span: input.from.span(),
+                    declared,
+                });
             }
         }
     }
     edges
 }
 
-fn check_required_inputs(spec: &GraphSpec, ops: &[Option<Arc<OperatorDescriptor>>], edges: &[RawEdge], errors: &mut Vec<Diagnostic>) {
+fn check_required_inputs(
+    spec: &GraphSpec,
+    ops: &[Option<Arc<OperatorDescriptor>>],
+    edges: &[RawEdge],
+    errors: &mut Vec<Diagnostic>,
+) {
     for (i, (node, op)) in spec.nodes.iter().zip(ops).enumerate() {
         let Some(op) = op else { continue };
         // An input written under an unknown name is already reported as a
         // likely typo of this one; saying it is unfed as well would be noise.
-        let has_unknown_input = node.declared_inputs.iter().any(|name| op.inputs.iter().all(|p| p.name != name.as_str()));
+        let has_unknown_input =
+            node.declared_inputs.iter().any(|name| op.inputs.iter().all(|p| p.name != name.as_str()));
         for (port, input) in op.inputs.iter().enumerate() {
-            let fed = edges.iter().any(|e| e.to == (i, port)) || node.declared_inputs.iter().any(|name| name == input.name.as_ref());
+            let fed = edges.iter().any(|e| e.to == (i, port))
+                || node.declared_inputs.iter().any(|name| name == input.name.as_ref());
             if input.required && !fed && !has_unknown_input {
-                let what = if input.ty == PortType::Any { "any output".to_string() } else { format!("an output of type {}", input.ty) };
+                let what = if input.ty == PortType::Any {
+                    "any output".to_string()
+                } else {
+                    format!("an output of type {}", input.ty)
+                };
                 errors.push(
-                    Diagnostic::at(node.name.span(), format!("input `{}` of node `{}` ({}) is not fed", input.name, node.name.get_ref(), op.name))
-                        .label("this node needs it")
-                        .help(format!("add `inputs.{} = \"NODE.PORT\"` naming {what}", input.name)),
+                    Diagnostic::at(
+                        node.name.span(),
+                        format!("input `{}` of node `{}` ({}) is not fed", input.name, node.name.get_ref(), op.name),
+                    )
+                    .label("this node needs it")
+                    .help(format!("add `inputs.{} = \"NODE.PORT\"` naming {what}", input.name)),
                 );
             }
         }
@@ -235,7 +287,10 @@ fn topological_order(spec: &GraphSpec, edges: &[RawEdge], errors: &mut Vec<Diagn
         if is_cycle {
             let mut members: Vec<usize> = scc.iter().map(|n| graph[*n]).collect();
             members.sort();
-            let edge = edges.iter().find(|e| members.contains(&e.from.0) && members.contains(&e.to.0)).expect("a cycle has an edge");
+            let edge = edges
+                .iter()
+                .find(|e| members.contains(&e.from.0) && members.contains(&e.to.0))
+                .expect("a cycle has an edge");
             let mut path: Vec<&str> = members.iter().map(|&m| spec.nodes[m].name.get_ref().as_str()).collect();
             path.push(path[0]);
             errors.push(
@@ -270,10 +325,19 @@ fn resolve_types(
             if !carried.feeds(wanted) {
                 let producer = &spec.nodes[e.from.0];
                 errors.push(
-                    Diagnostic::at(e.span.clone(), format!("type mismatch: `{}.{}` carries {carried}, but input `{}` of `{}` ({}) takes {wanted}",
-                        producer.name.get_ref(), producer_port(ops, e), op.inputs[e.to.1].name, spec.nodes[node].name.get_ref(), op.name))
-                        .label(format!("this is {carried}"))
-                        .help(format!("connect an output that carries {wanted}, or put a converting operator in between")),
+                    Diagnostic::at(
+                        e.span.clone(),
+                        format!(
+                            "type mismatch: `{}.{}` carries {carried}, but input `{}` of `{}` ({}) takes {wanted}",
+                            producer.name.get_ref(),
+                            producer_port(ops, e),
+                            op.inputs[e.to.1].name,
+                            spec.nodes[node].name.get_ref(),
+                            op.name
+                        ),
+                    )
+                    .label(format!("this is {carried}"))
+                    .help(format!("connect an output that carries {wanted}, or put a converting operator in between")),
                 );
             }
         }
@@ -313,7 +377,10 @@ impl Plan {
         self.each_node(|node, ctx| node.op.factory.build(&node.params, ctx))
     }
 
-    fn each_node<T>(&self, mut f: impl FnMut(&PlannedNode, &BuildContext) -> Result<T, BuildError>) -> Result<Vec<T>, Diagnostics> {
+    fn each_node<T>(
+        &self,
+        mut f: impl FnMut(&PlannedNode, &BuildContext) -> Result<T, BuildError>,
+    ) -> Result<Vec<T>, Diagnostics> {
         let mut errors = Vec::new();
         let mut built = Vec::new();
         for (node, spec) in self.nodes.iter().zip(&self.spec.nodes) {

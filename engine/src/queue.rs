@@ -1,11 +1,17 @@
 //! Bounded edge queues and what they do when full.
 //!
-//! Every edge is a bounded crossbeam channel; nothing here is unbounded, so
-//! memory stays within the capacities the graph declares.
+//! An edge is a mutex-guarded queue between one producer and one consumer.
+//! Nothing here grows without bound: `block` makes a source thread wait for
+//! room, and a producing task is only run while its `block` edges have room
+//! (it may exceed the capacity by what one call emits); the drop policies
+//! evict. Every push wakes the consumer; every pop wakes a producer that
+//! waits for room.
 
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::Instant;
 
-use crossbeam_channel::{Receiver, Sender, TrySendError};
 use serde::Serialize;
 
 use crate::message::Message;
@@ -45,8 +51,7 @@ impl Policy {
     }
 }
 
-/// What one edge saw during a run. Kept by the producing thread (no atomics
-/// on the hot path) and handed back when the producer ends.
+/// What one edge saw during a run.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
 pub struct EdgeCounters {
     /// Messages offered to the queue.
@@ -55,91 +60,223 @@ pub struct EdgeCounters {
     pub dropped: u64,
     /// The most messages ever queued at once.
     pub high_water: usize,
-    /// Nanoseconds the producer spent waiting for room (policy `block`).
+    /// Nanoseconds a source thread spent waiting for room (policy `block`).
     pub blocked_ns: u64,
 }
 
-/// The producing end of an edge.
-#[derive(Debug)]
-pub struct EdgeSender {
-    tx: Sender<Message>,
-    /// The same queue's receiving end, used to evict under `drop-oldest` and
-    /// `latest`. Held only for those: a held receiver hides a consumer's exit,
-    /// which `block` must see so it never waits on a queue nobody drains.
-    evict: Option<Receiver<Message>>,
-    policy: Policy,
+/// Something to wake when an edge changes: a scheduled task.
+pub(crate) trait Wake: Send + Sync {
+    /// Makes the waker run (again) soon.
+    fn wake(&self);
+}
+
+/// What the consumer found.
+#[derive(Debug, PartialEq, Eq)]
+pub(crate) enum Taken {
+    /// Messages were moved into the consumer's buffer.
+    Some,
+    /// Nothing yet.
+    Empty,
+    /// Nothing, and the producer has finished.
+    Ended,
+}
+
+struct State {
+    queue: VecDeque<Message>,
     counters: EdgeCounters,
-    connected: bool,
+    /// The producer has finished: once empty, the stream has ended.
+    closed: bool,
+    /// The consumer failed: pushes are discarded so producers never wait on it.
+    consumer_gone: bool,
 }
 
-/// Makes one edge: its producer end and its consumer end.
-pub fn edge(capacity: usize, policy: Policy) -> (EdgeSender, Receiver<Message>) {
-    let (tx, rx) = crossbeam_channel::bounded(capacity.max(1));
-    let evict = matches!(policy, Policy::DropOldest | Policy::Latest).then(|| rx.clone());
-    let sender = EdgeSender { tx, evict, policy, counters: EdgeCounters::default(), connected: true };
-    (sender, rx)
+/// One edge.
+///
+/// The consumer takes messages in batches (the whole queue at once under
+/// `block`, one at a time under the drop policies, which must be able to
+/// evict) into a buffer of its own; `len` counts both, so the capacity bounds
+/// everything between producer and consumer.
+pub(crate) struct Edge {
+    state: Mutex<State>,
+    /// Where a producing source thread waits for room.
+    room: Condvar,
+    capacity: usize,
+    policy: Policy,
+    consumer: Arc<dyn Wake>,
+    /// The producing task, or `None` for a source thread (which waits on `room`).
+    producer: Option<Arc<dyn Wake>>,
+    /// Messages queued or in the consumer's buffer.
+    len: AtomicUsize,
+    /// The producer waits for room and must be woken when `len` drops.
+    producer_waiting: AtomicBool,
+    /// The consumer's merge waits on this edge's producer watermark.
+    pub(crate) wants_watermark: AtomicBool,
 }
 
-impl EdgeSender {
-    /// Offers a message under the edge's policy. A consumer that has gone
-    /// (it failed or finished early) silently discards it.
-    pub fn push(&mut self, msg: Message) {
-        if !self.connected {
-            return;
+impl Edge {
+    pub(crate) fn new(
+        capacity: usize,
+        policy: Policy,
+        consumer: Arc<dyn Wake>,
+        producer: Option<Arc<dyn Wake>>,
+    ) -> Self {
+        let state =
+            State { queue: VecDeque::new(), counters: EdgeCounters::default(), closed: false, consumer_gone: false };
+        Self {
+            state: Mutex::new(state),
+            room: Condvar::new(),
+            capacity: capacity.max(1),
+            policy,
+            consumer,
+            producer,
+            len: AtomicUsize::new(0),
+            producer_waiting: AtomicBool::new(false),
+            wants_watermark: AtomicBool::new(false),
         }
-        self.counters.offered += 1;
-        let result = match self.policy {
-            Policy::Block => self.push_blocking(msg),
-            Policy::DropNewest => match self.tx.try_send(msg) {
-                Err(TrySendError::Full(_)) => {
-                    self.counters.dropped += 1;
-                    Ok(())
-                }
-                other => other.map_err(|_| ()),
-            },
-            Policy::DropOldest => self.push_evicting(msg),
-            Policy::Latest => {
-                self.counters.dropped += self.evict.iter().flat_map(|rx| rx.try_iter()).count() as u64;
-                self.push_evicting(msg)
-            }
-        };
-        if result.is_err() {
-            self.connected = false;
-        }
-        self.counters.high_water = self.counters.high_water.max(self.tx.len());
     }
 
-    fn push_blocking(&mut self, msg: Message) -> Result<(), ()> {
-        match self.tx.try_send(msg) {
-            Ok(()) => Ok(()),
-            Err(TrySendError::Full(msg)) => {
+    fn lock(&self) -> MutexGuard<'_, State> {
+        // Every update under this lock is a single push, pop or swap, so a
+        // lock poisoned by a panic elsewhere still guards a consistent queue.
+        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    fn full(&self) -> bool {
+        self.len.load(Ordering::SeqCst) >= self.capacity
+    }
+
+    /// Offers a message under the edge's policy. A source thread waits here
+    /// for room under `block`; a task never does (it checked
+    /// [`Edge::has_room`] before its call). Returns the nanoseconds waited.
+    pub(crate) fn push(&self, msg: Message) -> u64 {
+        let mut state = self.lock();
+        if state.consumer_gone {
+            return 0;
+        }
+        let mut waited_ns = 0;
+        state.counters.offered += 1;
+        match self.policy {
+            Policy::Block if self.producer.is_none() && self.full() => {
                 let waited = Instant::now();
-                let sent = self.tx.send(msg).map_err(|_| ());
-                self.counters.blocked_ns += waited.elapsed().as_nanos() as u64;
-                sent
+                while !state.consumer_gone {
+                    // Announce the wait, then look again: a consumer that
+                    // made room before seeing the flag is seen here.
+                    self.producer_waiting.store(true, Ordering::SeqCst);
+                    if !self.full() {
+                        break;
+                    }
+                    state = self.room.wait(state).unwrap_or_else(|poisoned| poisoned.into_inner());
+                }
+                waited_ns = waited.elapsed().as_nanos() as u64;
+                state.counters.blocked_ns += waited_ns;
+                if state.consumer_gone {
+                    return waited_ns;
+                }
             }
-            Err(TrySendError::Disconnected(_)) => Err(()),
+            Policy::Block => {}
+            Policy::DropOldest => {
+                if self.full() && state.queue.pop_front().is_some() {
+                    self.len.fetch_sub(1, Ordering::SeqCst);
+                    state.counters.dropped += 1;
+                }
+            }
+            Policy::DropNewest => {
+                if self.full() {
+                    state.counters.dropped += 1;
+                    return 0;
+                }
+            }
+            Policy::Latest => {
+                let cleared = state.queue.len();
+                state.queue.clear();
+                self.len.fetch_sub(cleared, Ordering::SeqCst);
+                state.counters.dropped += cleared as u64;
+            }
+        }
+        state.queue.push_back(msg);
+        let len = self.len.fetch_add(1, Ordering::SeqCst) + 1;
+        state.counters.high_water = state.counters.high_water.max(len);
+        drop(state);
+        self.consumer.wake();
+        waited_ns
+    }
+
+    /// For a producing task: whether a `block` edge has room for one more
+    /// message. If not, the consumer wakes the producer when it makes room.
+    pub(crate) fn has_room(&self) -> bool {
+        if self.policy != Policy::Block || !self.full() {
+            return true;
+        }
+        self.producer_waiting.store(true, Ordering::SeqCst);
+        !self.full() || self.lock().consumer_gone
+    }
+
+    /// Moves what is queued into the consumer's `buffer`.
+    pub(crate) fn take(&self, buffer: &mut VecDeque<Message>) -> Taken {
+        let mut state = self.lock();
+        if state.queue.is_empty() {
+            return if state.closed { Taken::Ended } else { Taken::Empty };
+        }
+        match self.policy {
+            Policy::Block if buffer.is_empty() => std::mem::swap(&mut state.queue, buffer),
+            Policy::Block => buffer.append(&mut state.queue),
+            _ => buffer.extend(state.queue.pop_front()),
+        }
+        Taken::Some
+    }
+
+    /// The consumer has taken one message out of its buffer: room for another.
+    /// A waiting producer is woken once half the queue is free, not at the
+    /// first free slot, so producer and consumer do not wake each other per
+    /// message.
+    pub(crate) fn consumed(&self) {
+        let len = self.len.fetch_sub(1, Ordering::SeqCst) - 1;
+        if len <= self.capacity / 2
+            && self.producer_waiting.load(Ordering::SeqCst)
+            && self.producer_waiting.swap(false, Ordering::SeqCst)
+        {
+            self.wake_producer();
         }
     }
 
-    fn push_evicting(&mut self, mut msg: Message) -> Result<(), ()> {
-        loop {
-            match self.tx.try_send(msg) {
-                Ok(()) => return Ok(()),
-                Err(TrySendError::Full(back)) => {
-                    if self.evict.as_ref().is_some_and(|rx| rx.try_recv().is_ok()) {
-                        self.counters.dropped += 1;
-                    }
-                    msg = back;
-                }
-                Err(TrySendError::Disconnected(_)) => return Err(()),
+    fn wake_producer(&self) {
+        match &self.producer {
+            Some(task) => task.wake(),
+            None => {
+                // Taking the lock orders this after the producer's wait began.
+                drop(self.lock());
+                self.room.notify_all();
             }
+        }
+    }
+
+    /// The producer has finished: the consumer sees the end once the queue is empty.
+    pub(crate) fn close(&self) {
+        self.lock().closed = true;
+        self.consumer.wake();
+    }
+
+    /// The consumer has failed: drop what is queued and never make the producer wait again.
+    pub(crate) fn abandon(&self) {
+        let mut state = self.lock();
+        state.consumer_gone = true;
+        let dropped = state.queue.len();
+        state.queue.clear();
+        self.len.fetch_sub(dropped, Ordering::SeqCst);
+        drop(state);
+        self.wake_producer();
+    }
+
+    /// Wakes the consumer if its merge waits on this edge's watermark.
+    pub(crate) fn watermark_raised(&self) {
+        if self.wants_watermark.load(Ordering::SeqCst) && self.wants_watermark.swap(false, Ordering::SeqCst) {
+            self.consumer.wake();
         }
     }
 
     /// What the edge has seen so far.
-    pub fn counters(&self) -> EdgeCounters {
-        self.counters
+    pub(crate) fn counters(&self) -> EdgeCounters {
+        self.lock().counters
     }
 }
 
@@ -148,17 +285,36 @@ mod tests {
     use super::*;
     use crate::message::{Header, Timestamp};
     use crate::payload::Payload;
+    use std::sync::atomic::AtomicUsize;
+
+    #[derive(Default)]
+    struct CountWakes(AtomicUsize);
+
+    impl Wake for CountWakes {
+        fn wake(&self) {
+            self.0.fetch_add(1, Ordering::SeqCst);
+        }
+    }
 
     fn msg(seq: u64) -> Message {
-        Message { header: Header { stamp: Timestamp::dataset(seq as i64), seq, origin_ns: 0 }, payload: Payload::Scalar(seq as f64) }
+        Message {
+            header: Header { stamp: Timestamp::dataset(seq as i64), seq, origin_ns: 0 },
+            payload: Payload::Scalar(seq as f64),
+        }
+    }
+
+    fn drain(edge: &Edge) -> Vec<u64> {
+        let mut buffer = VecDeque::new();
+        while edge.take(&mut buffer) == Taken::Some {}
+        buffer.iter().map(|m| m.header.seq).collect()
     }
 
     fn fill(policy: Policy, n: u64) -> (EdgeCounters, Vec<u64>) {
-        let (mut tx, rx) = edge(3, policy);
+        let edge = Edge::new(3, policy, Arc::new(CountWakes::default()), Some(Arc::new(CountWakes::default())));
         for i in 0..n {
-            tx.push(msg(i));
+            edge.push(msg(i));
         }
-        (tx.counters(), rx.try_iter().map(|m| m.header.seq).collect())
+        (edge.counters(), drain(&edge))
     }
 
     #[test]
@@ -183,26 +339,62 @@ mod tests {
     }
 
     #[test]
-    fn block_waits_for_room_and_loses_nothing() {
-        let (mut tx, rx) = edge(2, Policy::Block);
-        let consumer = std::thread::spawn(move || rx.iter().map(|m| m.header.seq).collect::<Vec<_>>());
-        for i in 0..1000 {
-            tx.push(msg(i));
+    fn a_source_thread_waits_for_room_and_loses_nothing() {
+        let edge = Arc::new(Edge::new(2, Policy::Block, Arc::new(CountWakes::default()), None));
+        let producer = {
+            let edge = edge.clone();
+            std::thread::spawn(move || {
+                for i in 0..1000 {
+                    edge.push(msg(i));
+                }
+                edge.close();
+            })
+        };
+        let mut received = Vec::new();
+        let mut buffer = VecDeque::new();
+        loop {
+            match edge.take(&mut buffer) {
+                Taken::Some => {
+                    for m in buffer.drain(..) {
+                        received.push(m.header.seq);
+                        edge.consumed();
+                    }
+                }
+                Taken::Empty => std::thread::yield_now(),
+                Taken::Ended => break,
+            }
         }
-        let counters = tx.counters();
-        drop(tx);
-        assert_eq!(consumer.join().unwrap(), (0..1000).collect::<Vec<_>>());
+        producer.join().unwrap();
+        assert_eq!(received, (0..1000).collect::<Vec<_>>());
+        let counters = edge.counters();
         assert_eq!(counters.dropped, 0);
         assert!(counters.high_water <= 2);
     }
 
     #[test]
-    fn a_gone_consumer_is_not_an_error() {
-        let (mut tx, rx) = edge(1, Policy::Block);
-        drop(rx);
-        tx.push(msg(0));
-        tx.push(msg(1));
-        assert_eq!(tx.counters().dropped, 0);
+    fn a_waiting_task_is_woken_by_the_next_pop() {
+        let producer = Arc::new(CountWakes::default());
+        let edge = Edge::new(1, Policy::Block, Arc::new(CountWakes::default()), Some(producer.clone()));
+        assert!(edge.has_room());
+        edge.push(msg(0));
+        assert!(!edge.has_room());
+        let mut buffer = VecDeque::new();
+        assert_eq!(edge.take(&mut buffer), Taken::Some);
+        assert!(!edge.has_room(), "a message in the consumer's buffer still counts");
+        buffer.pop_front();
+        edge.consumed();
+        assert_eq!(producer.0.load(Ordering::SeqCst), 1);
+        assert!(edge.has_room());
+    }
+
+    #[test]
+    fn an_abandoned_edge_never_makes_the_producer_wait() {
+        let edge = Edge::new(1, Policy::Block, Arc::new(CountWakes::default()), None);
+        edge.push(msg(0));
+        edge.abandon();
+        edge.push(msg(1)); // would wait for ever if the consumer's exit were not seen
+        edge.push(msg(2));
+        assert_eq!(edge.take(&mut VecDeque::new()), Taken::Empty);
     }
 
     #[test]

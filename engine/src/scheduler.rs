@@ -1,32 +1,36 @@
-//! Runs a [`Plan`]: one thread per node, a bounded queue per edge, end of
-//! stream by disconnection, and a stop that drains rather than aborts.
+//! Runs a [`Plan`]: sources on threads of their own, transforms and sinks as
+//! tasks on a worker pool ([`crate::task`]), a bounded queue per edge, end of
+//! stream by closing edges, and a stop that drains rather than aborts.
 //!
 //! Stopping (Ctrl-C, or a node failing under `on_error = "stop"`) only stops
 //! the sources; everything already queued flows on to the sinks, which then
 //! finish and close their files.
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use crate::diagnostic::Diagnostics;
-use crate::merge::{Merge, MergeInput};
-use crate::message::engine_now_ns;
+use crate::merge::{Merge, MergeInput, Poll};
+use crate::message::{Message, engine_now_ns};
 use crate::metrics::{EdgeReport, NodeFailure, NodeMetrics, NodeReport, RunReport};
-use crate::node::{NodeError, NodeImpl, OutputPort, Outputs, Sink, Source, SourceStatus, StopToken, Transform};
+use crate::node::{NodeError, NodeImpl, OutputPort, Outputs, Source, SourceStatus, StopToken};
 use crate::pacing::Pacer;
 use crate::plan::Plan;
-use crate::queue::{EdgeCounters, edge};
+use crate::queue::{Edge, EdgeCounters};
 use crate::spec::OnError;
+use crate::task::{BUDGET, Pool, RunResult, TaskBody, Timers};
 
-/// How a run is paced.
+/// How a run is paced and how many threads run its tasks.
 #[derive(Debug, Clone, Default)]
 pub struct RunOptions {
     /// Replay at this multiple of real time; `None` runs as fast as possible.
     /// Live sources are paced by their devices and ignore it.
     pub speed: Option<f64>,
+    /// Worker threads for transforms and sinks; `None`: one per core.
+    pub workers: Option<usize>,
 }
 
 /// How far the sources have got.
@@ -38,16 +42,19 @@ pub struct Progress {
     pub expected: Option<u64>,
 }
 
-/// What one node thread hands back.
+/// What one node hands back when it ends.
 struct NodeOutcome {
     metrics: NodeMetrics,
     edges: Vec<(usize, EdgeCounters)>,
     failure: Option<String>,
 }
 
+type OutcomeSlot = Arc<Mutex<Option<NodeOutcome>>>;
+
 /// A graph that is running.
 pub struct Running {
-    threads: Vec<JoinHandle<NodeOutcome>>,
+    threads: Vec<JoinHandle<()>>,
+    outcomes: Vec<OutcomeSlot>,
     stop: StopToken,
     sent: Vec<Arc<AtomicU64>>,
     expected: Option<u64>,
@@ -63,6 +70,18 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
     let stop = StopToken::default();
     let watermarks: Vec<Arc<AtomicI64>> = plan.nodes.iter().map(|_| Arc::new(AtomicI64::new(i64::MIN))).collect();
 
+    // Every node but the sources is a task.
+    let mut task_of = Vec::new();
+    let mut tasks = 0;
+    for node in &built {
+        task_of.push((!matches!(node, NodeImpl::Source(_))).then(|| {
+            tasks += 1;
+            tasks - 1
+        }));
+    }
+    let workers = options.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get())).max(1);
+    let pool = Pool::new(tasks, workers);
+
     let mut outputs: Vec<Vec<OutputPort>> = plan
         .nodes
         .iter()
@@ -76,9 +95,11 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
         .collect();
     let mut inputs: Vec<Vec<(usize, MergeInput)>> = plan.nodes.iter().map(|_| Vec::new()).collect();
     for (id, e) in plan.edges.iter().enumerate() {
-        let (tx, rx) = edge(e.capacity, e.policy);
-        outputs[e.from.0][e.from.1].edges.push((id, tx));
-        inputs[e.to.0].push((e.to.1, MergeInput::new(rx, watermarks[e.from.0].clone(), e.lateness)));
+        let consumer = pool.waker(task_of[e.to.0].expect("sources have no inputs"));
+        let producer = task_of[e.from.0].map(|task| pool.waker(task));
+        let edge = Arc::new(Edge::new(e.capacity, e.policy, consumer, producer));
+        outputs[e.from.0][e.from.1].edges.push((id, edge.clone()));
+        inputs[e.to.0].push((e.to.1, MergeInput::new(edge, watermarks[e.from.0].clone(), e.lateness)));
     }
 
     let expected = built
@@ -90,27 +111,40 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
         .sum::<Option<u64>>();
     let mut sent = Vec::new();
     let mut threads = Vec::new();
-    for (id, (((node, planned), ports), node_inputs)) in built.into_iter().zip(&plan.nodes).zip(outputs).zip(inputs).enumerate() {
-        let pacer = match (&node, options.speed) {
-            (NodeImpl::Source(_), Some(speed)) if !planned.live => Some(Pacer::new(speed)),
-            _ => None,
+    let mut outcomes = Vec::new();
+    let nodes = built.into_iter().zip(&plan.nodes).zip(outputs).zip(inputs).enumerate();
+    for (id, (((node, planned), ports), mut node_inputs)) in nodes {
+        let runner = NodeRunner {
+            on_error: planned.on_error,
+            stop: stop.clone(),
+            metrics: NodeMetrics::default(),
+            failure: None,
         };
-        let outputs = Outputs::new(ports, watermarks[id].clone(), pacer);
-        // Inputs are ordered by port index: the merge reports that index.
-        let mut node_inputs = node_inputs;
+        let slot = OutcomeSlot::default();
+        outcomes.push(slot.clone());
+        // The merge reports inputs by port index.
         node_inputs.sort_by_key(|(port, _)| *port);
         let merge = Merge::new(node_inputs.into_iter().map(|(_, input)| input).collect());
-        let counter = Arc::new(AtomicU64::new(0));
-        if matches!(node, NodeImpl::Source(_)) {
-            sent.push(counter.clone());
+        match node {
+            NodeImpl::Source(source) => {
+                let pacer = options.speed.filter(|_| !planned.live).map(Pacer::new);
+                let outputs = Outputs::new(ports, watermarks[id].clone(), pacer);
+                let counter = Arc::new(AtomicU64::new(0));
+                sent.push(counter.clone());
+                let thread = std::thread::Builder::new()
+                    .name(format!("flow:{}", planned.name))
+                    .spawn(move || runner.run_source(source, outputs, &counter, &slot))
+                    .expect("spawn a source thread");
+                threads.push(thread);
+            }
+            node => {
+                let outputs = Outputs::new(ports, watermarks[id].clone(), None);
+                let body = NodeTask { runner, node, merge, outputs, slot, waiting_for_room: None };
+                pool.set_body(task_of[id].expect("a task"), Box::new(body));
+            }
         }
-        let runner = NodeRunner { on_error: planned.on_error, stop: stop.clone(), metrics: NodeMetrics::default(), failure: None };
-        let thread = std::thread::Builder::new()
-            .name(format!("flow:{}", planned.name))
-            .spawn(move || runner.run(node, merge, outputs, &counter))
-            .expect("spawn a node thread");
-        threads.push(thread);
     }
+    threads.extend(pool.spawn_workers(workers));
 
     let names = |(node, port): (usize, usize), outputs: bool| {
         let n = &plan.nodes[node];
@@ -130,6 +164,7 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
         .collect();
     Ok(Running {
         threads,
+        outcomes,
         stop,
         sent,
         expected,
@@ -163,14 +198,19 @@ impl Running {
 
     /// Waits for every node to finish and reports what they did.
     pub fn wait(self) -> RunReport {
+        for thread in self.threads {
+            // Operator panics are caught inside; a panicking thread leaves its
+            // slot empty and is reported below.
+            let _ = thread.join();
+        }
         let mut edges = self.edge_reports;
         let mut nodes = Vec::new();
         let mut failures = Vec::new();
-        for (thread, (name, op)) in self.threads.into_iter().zip(&self.node_names) {
-            let outcome = thread.join().unwrap_or_else(|panic| NodeOutcome {
+        for (slot, (name, op)) in self.outcomes.iter().zip(&self.node_names) {
+            let outcome = slot.lock().unwrap_or_else(|p| p.into_inner()).take().unwrap_or_else(|| NodeOutcome {
                 metrics: NodeMetrics::default(),
                 edges: Vec::new(),
-                failure: Some(format!("the node's thread panicked: {}", panic_message(&*panic))),
+                failure: Some("the node ended without reporting (an engine bug)".into()),
             });
             for (id, counters) in outcome.edges {
                 edges[id].counters = counters;
@@ -191,6 +231,7 @@ impl Running {
     }
 }
 
+/// Calls into one operator and keeps its metrics and failure.
 struct NodeRunner {
     on_error: OnError,
     stop: StopToken,
@@ -199,27 +240,19 @@ struct NodeRunner {
 }
 
 impl NodeRunner {
-    fn run(mut self, node: NodeImpl, merge: Merge, mut outputs: Outputs, sent: &AtomicU64) -> NodeOutcome {
-        match node {
-            NodeImpl::Source(source) => self.run_source(source, &mut outputs, sent),
-            NodeImpl::Transform(transform) => self.run_transform(transform, merge, &mut outputs),
-            NodeImpl::Sink(sink) => self.run_sink(sink, merge, &mut outputs),
-        }
-        self.metrics.messages_out = outputs.sent;
-        self.metrics.out_of_order_sends = outputs.out_of_order;
-        self.metrics.blocked_ns = outputs.blocked_ns();
-        NodeOutcome { metrics: self.metrics, edges: outputs.close(), failure: self.failure }
-    }
-
-    /// Runs one operator call, timing it (less time blocked on full queues)
+    /// Runs one operator call, timing it (less time a source waited for room)
     /// and turning errors and panics into the node's policy. Returns the
     /// call's value, `Some(None)` for a skipped error, or `None` when the
     /// node must stop.
-    fn call<T>(&mut self, outputs: &mut Outputs, f: impl FnOnce(&mut Outputs) -> Result<T, NodeError>) -> Option<Option<T>> {
-        let blocked_before = outputs.blocked_ns();
-        let started = Instant::now();
+    fn call<T>(
+        &mut self,
+        outputs: &mut Outputs,
+        f: impl FnOnce(&mut Outputs) -> Result<T, NodeError>,
+    ) -> Option<Option<T>> {
+        let blocked_before = outputs.blocked_ns;
+        let started = quanta::Instant::now();
         let result = catch_unwind(AssertUnwindSafe(|| f(outputs)));
-        let blocked = outputs.blocked_ns() - blocked_before;
+        let blocked = outputs.blocked_ns - blocked_before;
         self.metrics.processing.record((started.elapsed().as_nanos() as u64).saturating_sub(blocked));
         match result {
             Ok(Ok(value)) => Some(Some(value)),
@@ -243,52 +276,125 @@ impl NodeRunner {
         None
     }
 
-    fn run_source(&mut self, mut source: Box<dyn Source>, outputs: &mut Outputs, sent: &AtomicU64) {
+    fn run_source(mut self, mut source: Box<dyn Source>, mut outputs: Outputs, sent: &AtomicU64, slot: &OutcomeSlot) {
         let stop = self.stop.clone();
-        if self.call(outputs, |_| source.start(&stop)).is_none() {
-            return;
-        }
-        while !self.stop.is_stopped() {
-            let status = self.call(outputs, |out| source.produce(out));
-            sent.store(outputs.sent, Ordering::Relaxed);
-            match status {
-                None | Some(Some(SourceStatus::End)) => break,
-                Some(Some(SourceStatus::Idle)) => std::thread::sleep(Duration::from_millis(1)),
-                Some(_) => {}
+        if self.call(&mut outputs, |_| source.start(&stop)).is_some() {
+            while !self.stop.is_stopped() {
+                let status = self.call(&mut outputs, |out| source.produce(out));
+                sent.store(outputs.sent, Ordering::Relaxed);
+                match status {
+                    None | Some(Some(SourceStatus::End)) => break,
+                    Some(Some(SourceStatus::Idle)) => std::thread::sleep(Duration::from_millis(1)),
+                    Some(_) => {}
+                }
             }
+            // Stop even after a failure: the source may hold a device or a file.
+            self.call(&mut outputs, |_| source.stop());
         }
-        // Stop even after a failure: the source may hold a device or a file.
-        self.call(outputs, |_| source.stop());
+        self.metrics.blocked_ns = outputs.blocked_ns;
+        self.store(outputs, slot);
     }
 
-    fn run_transform(&mut self, mut transform: Box<dyn Transform>, mut merge: Merge, outputs: &mut Outputs) {
-        while let Some((port, msg)) = merge.next() {
-            self.metrics.messages_in += 1;
-            outputs.set_current(&msg.header);
-            if self.call(outputs, |out| transform.process(port, &msg, out)).is_none() {
-                return self.count_merge(&merge);
+    fn store(mut self, mut outputs: Outputs, slot: &OutcomeSlot) {
+        self.metrics.messages_out = outputs.sent;
+        self.metrics.out_of_order_sends = outputs.out_of_order;
+        let edges = outputs.close();
+        *slot.lock().unwrap_or_else(|p| p.into_inner()) =
+            Some(NodeOutcome { metrics: self.metrics, edges, failure: self.failure });
+    }
+}
+
+/// A transform or a sink, run as a task.
+struct NodeTask {
+    runner: NodeRunner,
+    node: NodeImpl,
+    merge: Merge,
+    outputs: Outputs,
+    slot: OutcomeSlot,
+    /// Since when the task has waited for room downstream.
+    waiting_for_room: Option<Instant>,
+}
+
+impl TaskBody for NodeTask {
+    fn run(&mut self, timers: &Timers, task: usize) -> RunResult {
+        for _ in 0..BUDGET {
+            if !self.outputs.has_room() {
+                self.waiting_for_room.get_or_insert_with(Instant::now);
+                return RunResult::Waiting;
+            }
+            if let Some(since) = self.waiting_for_room.take() {
+                self.runner.metrics.blocked_ns += since.elapsed().as_nanos() as u64;
+            }
+            match self.merge.poll() {
+                Poll::Ready(port, msg) => {
+                    if !self.handle(port, &msg) {
+                        self.finish(false);
+                        return RunResult::Finished;
+                    }
+                }
+                Poll::Pending(deadline) => {
+                    if let Some(deadline) = deadline {
+                        timers.add(deadline, task);
+                    }
+                    return RunResult::Waiting;
+                }
+                Poll::Ended => {
+                    self.finish(true);
+                    return RunResult::Finished;
+                }
             }
         }
-        self.count_merge(&merge);
-        self.call(outputs, |out| transform.finish(out));
+        RunResult::Busy
     }
+}
 
-    fn run_sink(&mut self, mut sink: Box<dyn Sink>, mut merge: Merge, outputs: &mut Outputs) {
-        while let Some((port, msg)) = merge.next() {
-            self.metrics.messages_in += 1;
-            self.metrics.latency.record(engine_now_ns().saturating_sub(msg.header.origin_ns));
-            if self.call(outputs, |_| sink.consume(port, &msg)).is_none() {
-                break;
+impl NodeTask {
+    /// Hands one message to the operator; `false` when the node must stop.
+    fn handle(&mut self, port: usize, msg: &Message) -> bool {
+        self.runner.metrics.messages_in += 1;
+        let (runner, outputs) = (&mut self.runner, &mut self.outputs);
+        match &mut self.node {
+            NodeImpl::Transform(transform) => {
+                outputs.set_current(&msg.header);
+                runner.call(outputs, |out| transform.process(port, msg, out)).is_some()
             }
+            NodeImpl::Sink(sink) => {
+                runner.metrics.latency.record(engine_now_ns().saturating_sub(msg.header.origin_ns));
+                runner.call(outputs, |_| sink.consume(port, msg)).is_some()
+            }
+            NodeImpl::Source(_) => unreachable!("sources run on threads"),
         }
-        self.count_merge(&merge);
-        // Close files even after a failure: what was written must stay valid.
-        self.call(outputs, |_| sink.finish());
     }
 
-    fn count_merge(&mut self, merge: &Merge) {
-        self.metrics.lateness_skips = merge.counters.lateness_skips;
-        self.metrics.late_messages = merge.counters.late;
+    /// Ends the node: flushes a transform (if its inputs ended normally),
+    /// always finishes a sink (so files close), and closes its edges.
+    fn finish(&mut self, inputs_ended: bool) {
+        let (runner, outputs) = (&mut self.runner, &mut self.outputs);
+        match &mut self.node {
+            NodeImpl::Transform(transform) if inputs_ended => {
+                runner.call(outputs, |out| transform.finish(out));
+            }
+            NodeImpl::Sink(sink) => {
+                runner.call(outputs, |_| sink.finish());
+            }
+            _ => {}
+        }
+        if !inputs_ended {
+            self.merge.abandon();
+        }
+        self.runner.metrics.lateness_skips = self.merge.counters.lateness_skips;
+        self.runner.metrics.late_messages = self.merge.counters.late;
+        let runner = std::mem::replace(
+            &mut self.runner,
+            NodeRunner {
+                on_error: OnError::Stop,
+                stop: StopToken::default(),
+                metrics: NodeMetrics::default(),
+                failure: None,
+            },
+        );
+        let outputs = std::mem::replace(&mut self.outputs, Outputs::detached(&[]));
+        runner.store(outputs, &self.slot);
     }
 }
 

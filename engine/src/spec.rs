@@ -2,7 +2,7 @@
 //!
 //! ```toml
 //! [graph]
-//! capacity = 16            # default queue capacity of every edge
+//! capacity = 16            # queue capacity of edges that set none
 //!
 //! [nodes.bm]
 //! op = "stereo.bm"
@@ -24,9 +24,6 @@ use toml::de::{DeTable, DeValue};
 use crate::diagnostic::{Diagnostic, Diagnostics, SourceFile, nearest, suggestion};
 use crate::queue::Policy;
 
-/// Default queue capacity of an edge when neither the edge nor `[graph]` sets one.
-pub const DEFAULT_CAPACITY: usize = 16;
-
 /// What a node does when its operator returns an error.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -43,8 +40,9 @@ pub enum OnError {
 pub struct GraphSettings {
     /// A display name; defaults to the file's stem.
     pub name: String,
-    /// Queue capacity of edges that do not set one.
-    pub capacity: usize,
+    /// Queue capacity of edges that do not set one; `None`: by type
+    /// ([`crate::PortType::default_capacity`]).
+    pub capacity: Option<usize>,
     /// How long a merging node waits for a silent input before moving on,
     /// for edges that do not set one. `None`: wait for ever (deterministic).
     pub lateness: Option<Duration>,
@@ -94,10 +92,7 @@ pub struct NodeSpec {
 impl NodeSpec {
     /// The parameters as a plain TOML table, for an operator's config.
     pub fn params_table(&self) -> toml::Table {
-        self.params
-            .iter()
-            .map(|(key, value)| (key.get_ref().clone(), value.get_ref().clone()))
-            .collect()
+        self.params.iter().map(|(key, value)| (key.get_ref().clone(), value.get_ref().clone())).collect()
     }
 
     /// The span of parameter `name`'s value, if given.
@@ -126,7 +121,9 @@ pub struct GraphSpec {
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
     /// The file could not be read.
-    #[error("cannot read graph file `{path}`: {error}\n  help: check the path; the graphs that ship with flow are in graphs/")]
+    #[error(
+        "cannot read graph file `{path}`: {error}\n  help: check the path; the graphs that ship with flow are in graphs/"
+    )]
     Read {
         /// The path given.
         path: String,
@@ -175,7 +172,7 @@ fn parse_root(file: &Arc<SourceFile>, root: DeTable<'_>) -> GraphSpec {
     let mut problems = Vec::new();
     let errors = &mut problems;
     let stem = file.path.file_stem().map_or("graph".into(), |s| s.to_string_lossy().into_owned());
-    let mut settings = GraphSettings { name: stem, capacity: DEFAULT_CAPACITY, lateness: None };
+    let mut settings = GraphSettings { name: stem, capacity: None, lateness: None };
     let mut plugins = Vec::new();
     let mut nodes = Vec::new();
     let mut saw_nodes = false;
@@ -203,8 +200,9 @@ fn parse_root(file: &Arc<SourceFile>, root: DeTable<'_>) -> GraphSpec {
     }
     if !saw_nodes {
         errors.push(
-            Diagnostic::whole_file("the graph has no nodes")
-                .help("add at least one `[nodes.NAME]` table with an `op = \"...\"` key; `flow list` shows the operators"),
+            Diagnostic::whole_file("the graph has no nodes").help(
+                "add at least one `[nodes.NAME]` table with an `op = \"...\"` key; `flow list` shows the operators",
+            ),
         );
     }
     GraphSpec { file: file.clone(), settings, plugins, nodes, problems }
@@ -221,7 +219,7 @@ fn parse_settings(value: &Spanned<DeValue<'_>>, settings: &mut GraphSettings, er
                 Some(name) => settings.name = name.to_string(),
                 None => errors.push(expected(value, "a string")),
             },
-            "capacity" => settings.capacity = positive_integer(value, errors).unwrap_or(settings.capacity),
+            "capacity" => settings.capacity = positive_integer(value, errors),
             "lateness_ms" => settings.lateness = positive_integer(value, errors).map(duration_ms),
             other => errors.push(
                 Diagnostic::at(key.span(), format!("unknown graph setting `{other}`"))
@@ -279,10 +277,10 @@ fn parse_node(
             "on_error" => match value.get_ref().as_str() {
                 Some("stop") => on_error = OnError::Stop,
                 Some("skip") => on_error = OnError::Skip,
-                _ => errors.push(
-                    Diagnostic::at(value.span(), "`on_error` must be \"stop\" or \"skip\"")
-                        .help("\"stop\" ends the run on the first error; \"skip\" counts errors and drops the message"),
-                ),
+                _ => errors
+                    .push(Diagnostic::at(value.span(), "`on_error` must be \"stop\" or \"skip\"").help(
+                        "\"stop\" ends the run on the first error; \"skip\" counts errors and drops the message",
+                    )),
             },
             "inputs" => match value.get_ref().as_table() {
                 Some(table) => {
@@ -291,7 +289,10 @@ fn parse_node(
                 }
                 None => errors.push(expected(value, "a table: inputs.PORT = \"node.port\"")),
             },
-            other => params.push((Spanned::new(key.span(), other.to_string()), Spanned::new(value.span(), to_toml_value(value.get_ref())))),
+            other => params.push((
+                Spanned::new(key.span(), other.to_string()),
+                Spanned::new(value.span(), to_toml_value(value.get_ref())),
+            )),
         }
     }
     let Some(op) = op else {
@@ -375,13 +376,12 @@ fn parse_policy(value: &Spanned<DeValue<'_>>, errors: &mut Vec<Diagnostic>) -> O
     match Policy::from_name(text) {
         Some(policy) => Some(Spanned::new(value.span(), policy)),
         None => {
-            errors.push(
-                Diagnostic::at(value.span(), format!("unknown queue policy `{text}`"))
-                    .help(match nearest(text, Policy::NAMES) {
-                        Some(near) => format!("did you mean `{near}`? Policies: block, drop-oldest, drop-newest, latest"),
-                        None => "policies: block, drop-oldest, drop-newest, latest".into(),
-                    }),
-            );
+            errors.push(Diagnostic::at(value.span(), format!("unknown queue policy `{text}`")).help(
+                match nearest(text, Policy::NAMES) {
+                    Some(near) => format!("did you mean `{near}`? Policies: block, drop-oldest, drop-newest, latest"),
+                    None => "policies: block, drop-oldest, drop-newest, latest".into(),
+                },
+            ));
             None
         }
     }
@@ -415,9 +415,9 @@ pub fn to_toml_value(value: &DeValue<'_>) -> toml::Value {
         DeValue::Boolean(b) => toml::Value::Boolean(*b),
         DeValue::Datetime(d) => toml::Value::Datetime(*d),
         DeValue::Array(items) => toml::Value::Array(items.iter().map(|v| to_toml_value(v.get_ref())).collect()),
-        DeValue::Table(table) => {
-            toml::Value::Table(table.iter().map(|(k, v)| (k.get_ref().to_string(), to_toml_value(v.get_ref()))).collect())
-        }
+        DeValue::Table(table) => toml::Value::Table(
+            table.iter().map(|(k, v)| (k.get_ref().to_string(), to_toml_value(v.get_ref()))).collect(),
+        ),
     }
 }
 
@@ -444,7 +444,7 @@ mod tests {
             "#,
         );
         assert!(spec.problems.is_empty());
-        assert_eq!(spec.settings.capacity, 8);
+        assert_eq!(spec.settings.capacity, Some(8));
         assert_eq!(spec.nodes.len(), 2);
         assert_eq!(spec.nodes[0].params_table()["count"].as_integer(), Some(5));
         let input = &spec.nodes[1].inputs[0];
@@ -466,6 +466,9 @@ mod tests {
             "#,
         );
         let messages: Vec<_> = spec.problems.iter().map(|d| d.message.as_str()).collect();
-        assert_eq!(messages, ["node `a` has no `op`", "`a` is not a `node.port` reference", "unknown queue policy `dropoldest`"]);
+        assert_eq!(
+            messages,
+            ["node `a` has no `op`", "`a` is not a `node.port` reference", "unknown queue policy `dropoldest`"]
+        );
     }
 }

@@ -11,8 +11,8 @@ use flow_engine::metrics::RunReport;
 use flow_engine::operator::{Factory, OperatorDescriptor};
 use flow_engine::payload::{Image, PixelFormat};
 use flow_engine::{
-    BuildContext, BuildError, Clock, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType, Registry, RunOptions,
-    Sink, Source, SourceStatus, SourceFile, Timestamp, Transform, compile,
+    BuildContext, BuildError, Clock, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType,
+    Registry, RunOptions, Sink, Source, SourceFile, SourceStatus, Timestamp, Transform, compile,
 };
 
 type Build = Box<dyn Fn(&toml::Table) -> NodeImpl + Send + Sync>;
@@ -28,7 +28,13 @@ impl Factory for ClosureFactory {
     }
 }
 
-fn descriptor(name: &str, kind: NodeKind, inputs: Vec<PortSpec>, outputs: Vec<PortSpec>, build: Build) -> OperatorDescriptor {
+fn descriptor(
+    name: &str,
+    kind: NodeKind,
+    inputs: Vec<PortSpec>,
+    outputs: Vec<PortSpec>,
+    build: Build,
+) -> OperatorDescriptor {
     OperatorDescriptor {
         name: name.into(),
         doc: String::new(),
@@ -64,7 +70,11 @@ impl Source for Numbers {
             std::thread::sleep(Duration::from_millis(1));
         }
         let clock = if self.live { Clock::Host } else { Clock::Dataset };
-        out.send_at(0, Timestamp { nanos: self.offset + self.next as i64 * self.period, clock }, Payload::Scalar(self.next as f64))?;
+        out.send_at(
+            0,
+            Timestamp { nanos: self.offset + self.next as i64 * self.period, clock },
+            Payload::Scalar(self.next as f64),
+        )?;
         self.next += 1;
         self.sent.fetch_add(1, Ordering::SeqCst);
         Ok(SourceStatus::Continue)
@@ -126,60 +136,96 @@ fn fixture() -> Fixture {
     let any_in = || vec![PortSpec::new("in", PortType::Any, "")];
     let numbers = |count, period, offset, live: bool, sent: &Arc<AtomicU64>| -> Build {
         let sent = sent.clone();
-        Box::new(move |_| NodeImpl::Source(Box::new(Numbers { count, period, offset, next: 0, live, sent: sent.clone() })))
+        Box::new(move |_| {
+            NodeImpl::Source(Box::new(Numbers { count, period, offset, next: 0, live, sent: sent.clone() }))
+        })
     };
     let unshared = Arc::new(AtomicU64::new(0));
-    registry.add(descriptor("src", NodeKind::Source { live: false }, vec![], out(), numbers(10_000, 10, 0, false, &sent))).unwrap();
-    registry.add(descriptor("odd", NodeKind::Source { live: false }, vec![], out(), numbers(5_000, 20, 5, false, &unshared))).unwrap();
-    registry.add(descriptor("live", NodeKind::Source { live: true }, vec![], out(), numbers(0, 1, 0, true, &unshared))).unwrap();
     registry
-        .add(descriptor("silent", NodeKind::Source { live: true }, vec![], out(), Box::new(|_| {
-            struct Silent;
-            impl Source for Silent {
-                fn produce(&mut self, _: &mut Outputs) -> Result<SourceStatus, NodeError> {
-                    Ok(SourceStatus::Idle)
+        .add(descriptor("src", NodeKind::Source { live: false }, vec![], out(), numbers(10_000, 10, 0, false, &sent)))
+        .unwrap();
+    registry
+        .add(descriptor(
+            "odd",
+            NodeKind::Source { live: false },
+            vec![],
+            out(),
+            numbers(5_000, 20, 5, false, &unshared),
+        ))
+        .unwrap();
+    registry
+        .add(descriptor("live", NodeKind::Source { live: true }, vec![], out(), numbers(0, 1, 0, true, &unshared)))
+        .unwrap();
+    registry
+        .add(descriptor(
+            "silent",
+            NodeKind::Source { live: true },
+            vec![],
+            out(),
+            Box::new(|_| {
+                struct Silent;
+                impl Source for Silent {
+                    fn produce(&mut self, _: &mut Outputs) -> Result<SourceStatus, NodeError> {
+                        Ok(SourceStatus::Idle)
+                    }
                 }
-            }
-            NodeImpl::Source(Box::new(Silent))
-        })))
+                NodeImpl::Source(Box::new(Silent))
+            }),
+        ))
         .unwrap();
     let through = |name: &str, make: fn() -> Box<dyn Transform>| {
-        descriptor(name, NodeKind::Transform, any_in(), vec![PortSpec::like_input("out", "in", "")], Box::new(move |_| NodeImpl::Transform(make())))
+        descriptor(
+            name,
+            NodeKind::Transform,
+            any_in(),
+            vec![PortSpec::like_input("out", "in", "")],
+            Box::new(move |_| NodeImpl::Transform(make())),
+        )
     };
     registry.add(through("jitter", || Box::new(Jitter(7)))).unwrap();
-    registry.add(through("fail", || {
-        struct FailEvery7(u64);
-        impl Transform for FailEvery7 {
-            fn process(&mut self, _: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
-                self.0 += 1;
-                if self.0 % 7 == 0 {
-                    return Err(format!("message {} is unlucky", self.0).into());
+    registry
+        .add(through("fail", || {
+            struct FailEvery7(u64);
+            impl Transform for FailEvery7 {
+                fn process(&mut self, _: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
+                    self.0 += 1;
+                    if self.0.is_multiple_of(7) {
+                        return Err(format!("message {} is unlucky", self.0).into());
+                    }
+                    Ok(out.send(0, msg.payload.clone())?)
                 }
-                Ok(out.send(0, msg.payload.clone())?)
             }
-        }
-        Box::new(FailEvery7(0))
-    }))
-    .unwrap();
-    registry.add(through("boom", || {
-        struct Boom;
-        impl Transform for Boom {
-            fn process(&mut self, _: usize, _: &Message, _: &mut Outputs) -> Result<(), NodeError> {
-                panic!("kaboom")
+            Box::new(FailEvery7(0))
+        }))
+        .unwrap();
+    registry
+        .add(through("boom", || {
+            struct Boom;
+            impl Transform for Boom {
+                fn process(&mut self, _: usize, _: &Message, _: &mut Outputs) -> Result<(), NodeError> {
+                    panic!("kaboom")
+                }
             }
-        }
-        Box::new(Boom)
-    }))
-    .unwrap();
+            Box::new(Boom)
+        }))
+        .unwrap();
     let record = |name: &str, delay: Duration, seen: &Seen, in_flight: Option<(Arc<AtomicU64>, Arc<AtomicU64>)>| {
         let seen = seen.clone();
         let inputs = vec![PortSpec::new("a", PortType::Any, ""), PortSpec::new("b", PortType::Any, "").optional()];
-        descriptor(name, NodeKind::Sink, inputs, vec![], Box::new(move |_| {
-            NodeImpl::Sink(Box::new(Record { seen: seen.clone(), delay, in_flight: in_flight.clone() }))
-        }))
+        descriptor(
+            name,
+            NodeKind::Sink,
+            inputs,
+            vec![],
+            Box::new(move |_| {
+                NodeImpl::Sink(Box::new(Record { seen: seen.clone(), delay, in_flight: in_flight.clone() }))
+            }),
+        )
     };
     registry.add(record("record", Duration::ZERO, &seen, None)).unwrap();
-    registry.add(record("slow", Duration::from_micros(200), &seen, Some((sent.clone(), max_in_flight.clone())))).unwrap();
+    registry
+        .add(record("slow", Duration::from_micros(200), &seen, Some((sent.clone(), max_in_flight.clone()))))
+        .unwrap();
     Fixture { registry, seen, sent, max_in_flight }
 }
 
@@ -190,16 +236,22 @@ fn run(fixture: &Fixture, graph: &str) -> RunReport {
 }
 
 fn scalars(seen: &Seen) -> Vec<u64> {
-    seen.lock().unwrap().iter().map(|(_, _, _, p)| match p {
-        Payload::Scalar(v) => *v as u64,
-        other => panic!("unexpected {other:?}"),
-    }).collect()
+    seen.lock()
+        .unwrap()
+        .iter()
+        .map(|(_, _, _, p)| match p {
+            Payload::Scalar(v) => *v as u64,
+            other => panic!("unexpected {other:?}"),
+        })
+        .collect()
 }
 
 #[test]
 fn block_loses_nothing_and_bounds_what_is_in_flight() {
     let f = fixture();
-    let report = run(&f, r#"
+    let report = run(
+        &f,
+        r#"
         [nodes.src]
         op = "src"
         [nodes.mid]
@@ -208,7 +260,8 @@ fn block_loses_nothing_and_bounds_what_is_in_flight() {
         [nodes.sink]
         op = "slow"
         inputs.a = { from = "mid.out", capacity = 4, policy = "block" }
-    "#);
+    "#,
+    );
     assert_eq!(scalars(&f.seen), (0..10_000).collect::<Vec<_>>());
     assert_eq!(report.total_drops(), 0);
     assert!(report.edges.iter().all(|e| e.counters.high_water <= 4), "{:?}", report.edges);
@@ -221,13 +274,18 @@ fn block_loses_nothing_and_bounds_what_is_in_flight() {
 
 fn run_policy(policy: &str) -> (Vec<u64>, u64, u64) {
     let f = fixture();
-    let report = run(&f, &format!(r#"
+    let report = run(
+        &f,
+        &format!(
+            r#"
         [nodes.src]
         op = "src"
         [nodes.sink]
         op = "slow"
         inputs.a = {{ from = "src.out", capacity = 2, policy = "{policy}" }}
-    "#));
+    "#
+        ),
+    );
     let edge = &report.edges[0];
     (scalars(&f.seen), edge.counters.offered, edge.counters.dropped)
 }
@@ -286,14 +344,17 @@ fn one_producer_feeding_two_inputs_cannot_deadlock_the_merge() {
     // The sink waits on `a` for ordering while `b`'s queue is full: the
     // producer's watermark must release it.
     let f = fixture();
-    let report = run(&f, r#"
+    let report = run(
+        &f,
+        r#"
         [nodes.src]
         op = "src"
         [nodes.sink]
         op = "record"
         inputs.a = { from = "src.out", capacity = 1 }
         inputs.b = { from = "src.out", capacity = 1 }
-    "#);
+    "#,
+    );
     assert_eq!(report.node("sink").unwrap().messages_in, 20_000);
 }
 
@@ -302,27 +363,38 @@ fn payloads_are_shared_not_copied() {
     let pointers: Arc<Mutex<Vec<usize>>> = Arc::default();
     let mut registry = Registry::default();
     let sent = pointers.clone();
-    registry.add(descriptor("frames", NodeKind::Source { live: false }, vec![], vec![PortSpec::new("out", PortType::Image, "")], Box::new(move |_| {
-        struct Frames(u32, Arc<Mutex<Vec<usize>>>);
-        impl Source for Frames {
-            fn produce(&mut self, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
-                if self.0 == 10 {
-                    return Ok(SourceStatus::End);
+    registry
+        .add(descriptor(
+            "frames",
+            NodeKind::Source { live: false },
+            vec![],
+            vec![PortSpec::new("out", PortType::Image, "")],
+            Box::new(move |_| {
+                struct Frames(u32, Arc<Mutex<Vec<usize>>>);
+                impl Source for Frames {
+                    fn produce(&mut self, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
+                        if self.0 == 10 {
+                            return Ok(SourceStatus::End);
+                        }
+                        let image =
+                            Image::packed(1280, 720, PixelFormat::Gray8, Bytes::from(vec![self.0 as u8; 1280 * 720]))?;
+                        self.1.lock().unwrap().push(image.data().as_ptr() as usize);
+                        out.send_at(0, Timestamp::dataset(self.0 as i64), Payload::Image(image))?;
+                        self.0 += 1;
+                        Ok(SourceStatus::Continue)
+                    }
                 }
-                let image = Image::packed(1280, 720, PixelFormat::Gray8, Bytes::from(vec![self.0 as u8; 1280 * 720]))?;
-                self.1.lock().unwrap().push(image.data().as_ptr() as usize);
-                out.send_at(0, Timestamp::dataset(self.0 as i64), Payload::Image(image))?;
-                self.0 += 1;
-                Ok(SourceStatus::Continue)
-            }
-        }
-        NodeImpl::Source(Box::new(Frames(0, sent.clone())))
-    }))).unwrap();
+                NodeImpl::Source(Box::new(Frames(0, sent.clone())))
+            }),
+        ))
+        .unwrap();
     let f = fixture();
     for op in f.registry.iter().filter(|op| op.name == "jitter" || op.name == "record") {
         registry.add((**op).clone()).unwrap();
     }
-    let spec = flow_engine::GraphSpec::parse(SourceFile { path: "t.toml".into(), text: r#"
+    let spec = flow_engine::GraphSpec::parse(SourceFile {
+        path: "t.toml".into(),
+        text: r#"
         [nodes.cam]
         op = "frames"
         [nodes.p1]
@@ -335,7 +407,10 @@ fn payloads_are_shared_not_copied() {
         op = "record"
         inputs.a = "p2.out"
         inputs.b = "cam.out"
-    "#.into() }).unwrap();
+    "#
+        .into(),
+    })
+    .unwrap();
     flow_engine::run(&compile(spec, &registry).unwrap(), &RunOptions::default()).unwrap();
     let at_source = pointers.lock().unwrap().clone();
     let seen = f.seen.lock().unwrap();
@@ -349,7 +424,9 @@ fn payloads_are_shared_not_copied() {
 #[test]
 fn an_operator_error_stops_the_graph_and_names_the_node() {
     let f = fixture();
-    let report = run(&f, r#"
+    let report = run(
+        &f,
+        r#"
         [nodes.src]
         op = "src"
         [nodes.picky]
@@ -358,9 +435,13 @@ fn an_operator_error_stops_the_graph_and_names_the_node() {
         [nodes.sink]
         op = "record"
         inputs.a = "picky.out"
-    "#);
+    "#,
+    );
     assert_eq!(report.failures.len(), 1);
-    assert_eq!((report.failures[0].node.as_str(), report.failures[0].error.as_str()), ("picky", "message 7 is unlucky"));
+    assert_eq!(
+        (report.failures[0].node.as_str(), report.failures[0].error.as_str()),
+        ("picky", "message 7 is unlucky")
+    );
     assert!(report.stopped_early);
     assert_eq!(scalars(&f.seen), (0..6).collect::<Vec<_>>(), "what came before the error reached the sink");
 }
@@ -368,7 +449,9 @@ fn an_operator_error_stops_the_graph_and_names_the_node() {
 #[test]
 fn on_error_skip_counts_errors_and_goes_on() {
     let f = fixture();
-    let report = run(&f, r#"
+    let report = run(
+        &f,
+        r#"
         [nodes.src]
         op = "src"
         [nodes.picky]
@@ -378,7 +461,8 @@ fn on_error_skip_counts_errors_and_goes_on() {
         [nodes.sink]
         op = "record"
         inputs.a = "picky.out"
-    "#);
+    "#,
+    );
     assert!(report.failures.is_empty());
     assert_eq!(report.node("picky").unwrap().errors_skipped, 10_000 / 7);
     assert_eq!(f.seen.lock().unwrap().len(), 10_000 - 10_000 / 7);
@@ -387,7 +471,9 @@ fn on_error_skip_counts_errors_and_goes_on() {
 #[test]
 fn a_panic_becomes_the_nodes_error() {
     let f = fixture();
-    let report = run(&f, r#"
+    let report = run(
+        &f,
+        r#"
         [nodes.src]
         op = "src"
         [nodes.bad]
@@ -396,7 +482,8 @@ fn a_panic_becomes_the_nodes_error() {
         [nodes.sink]
         op = "record"
         inputs.a = "bad.out"
-    "#);
+    "#,
+    );
     assert_eq!(report.failures[0].node, "bad");
     assert_eq!(report.failures[0].error, "the operator panicked: kaboom");
 }
@@ -404,7 +491,9 @@ fn a_panic_becomes_the_nodes_error() {
 #[test]
 fn a_silent_live_input_does_not_stall_the_merge() {
     let f = fixture();
-    let spec = flow_engine::GraphSpec::parse(SourceFile { path: "t.toml".into(), text: r#"
+    let spec = flow_engine::GraphSpec::parse(SourceFile {
+        path: "t.toml".into(),
+        text: r#"
         [nodes.cam]
         op = "live"
         [nodes.phone]
@@ -413,7 +502,10 @@ fn a_silent_live_input_does_not_stall_the_merge() {
         op = "record"
         inputs.a = "cam.out"
         inputs.b = { from = "phone.out", lateness_ms = 5 }
-    "#.into() }).unwrap();
+    "#
+        .into(),
+    })
+    .unwrap();
     let plan = compile(spec, &f.registry).unwrap();
     assert_eq!(plan.edges[0].policy, flow_engine::queue::Policy::DropOldest, "live edges default to drop-oldest");
     let running = flow_engine::start(&plan, &RunOptions::default()).unwrap();
@@ -428,7 +520,9 @@ fn a_silent_live_input_does_not_stall_the_merge() {
 #[test]
 fn stop_drains_and_finishes_every_node() {
     let f = fixture();
-    let spec = flow_engine::GraphSpec::parse(SourceFile { path: "t.toml".into(), text: r#"
+    let spec = flow_engine::GraphSpec::parse(SourceFile {
+        path: "t.toml".into(),
+        text: r#"
         [nodes.cam]
         op = "live"
         [nodes.mid]
@@ -437,7 +531,10 @@ fn stop_drains_and_finishes_every_node() {
         [nodes.sink]
         op = "record"
         inputs.a = "mid.out"
-    "#.into() }).unwrap();
+    "#
+        .into(),
+    })
+    .unwrap();
     let running = flow_engine::start(&compile(spec, &f.registry).unwrap(), &RunOptions::default()).unwrap();
     std::thread::sleep(Duration::from_millis(100));
     running.stop_token().stop();

@@ -5,6 +5,8 @@
 //! build step, its runtime struct and its tests. [`register_builtin`] is the
 //! one list of them all.
 
+#![warn(missing_docs)]
+
 pub mod sinks;
 pub mod sources;
 pub mod transforms;

@@ -12,7 +12,12 @@ pub fn root() -> PathBuf {
 
 /// `flow ARGS` run in `dir`.
 pub fn flow_in(dir: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_flow")).args(args).current_dir(dir).env("NO_COLOR", "1").output().expect("run flow")
+    Command::new(env!("CARGO_BIN_EXE_flow"))
+        .args(args)
+        .current_dir(dir)
+        .env("NO_COLOR", "1")
+        .output()
+        .expect("run flow")
 }
 
 /// `flow ARGS` run at the repository root.

@@ -6,7 +6,10 @@ use std::io::{BufWriter, Write};
 use std::path::PathBuf;
 
 use flow_engine::payload::Image;
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType, Sink};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType,
+    Sink,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
@@ -15,6 +18,8 @@ use serde_json::{Value, json};
 /// summary of the payload, with a digest of pixel data) into a JSON array.
 /// The array is closed when the stream ends or the run is stopped, so the
 /// file is valid JSON after any orderly stop: handy for golden tests.
+/// Missing parent folders are created.
+/// Missing parent folders are created.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Json {
@@ -30,21 +35,35 @@ impl BuiltinOperator for Json {
 
     fn inputs() -> Vec<PortSpec> {
         let first = PortSpec::new(INPUTS[0], PortType::Any, "Messages of any type");
-        let more = INPUTS[1..].iter().map(|name| PortSpec::new(name, PortType::Any, "More messages, merged by timestamp").optional());
+        let more = INPUTS[1..]
+            .iter()
+            .map(|name| PortSpec::new(name, PortType::Any, "More messages, merged by timestamp").optional());
         std::iter::once(first).chain(more).collect()
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
         let path = ctx.resolve(&self.path);
-        match path.parent().filter(|p| !p.as_os_str().is_empty()) {
-            Some(dir) if !dir.is_dir() => Err(BuildError::param("path", format!("folder `{}` does not exist", dir.display()))
-                .help("create it, or write somewhere that exists")),
+        if path.is_dir() {
+            return Err(BuildError::param("path", format!("`{}` is a folder", path.display()))
+                .help("name a file to write, e.g. `out/log.json`"));
+        }
+        // The nearest existing ancestor must be a folder to create things in.
+        match path.ancestors().skip(1).find(|a| a.exists()) {
+            Some(existing) if !existing.is_dir() => Err(BuildError::param(
+                "path",
+                format!("`{}` is a file, so `{}` cannot be created", existing.display(), path.display()),
+            )
+            .help("choose a path whose folders are folders")),
             _ => Ok(()),
         }
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
         let path = ctx.resolve(&self.path);
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| BuildError::param("path", format!("cannot create folder `{}`: {e}", dir.display())))?;
+        }
         let file = File::create(&path)
             .map_err(|e| BuildError::param("path", format!("cannot create `{}`: {e}", path.display())))?;
         let mut out = BufWriter::new(file);
@@ -87,10 +106,14 @@ fn summary(payload: &Payload) -> Value {
     match payload {
         Payload::Scalar(v) => json!(v),
         Payload::Image(image) => image_summary(image),
-        Payload::Stereo(pair) => json!({ "left": image_summary(&pair.left), "right": image_summary(&pair.right), "skew_ns": pair.skew_ns }),
+        Payload::Stereo(pair) => {
+            json!({ "left": image_summary(&pair.left), "right": image_summary(&pair.right), "skew_ns": pair.skew_ns })
+        }
         Payload::Disparity(d) => json!({ "map": image_summary(&d.map), "density": d.density }),
         Payload::Verdict(v) => json!({ "frame_seq": v.frame_seq, "density": v.density, "kept": v.kept }),
-        Payload::Bytes(blob) => json!({ "schema": &*blob.schema, "len": blob.data.len(), "digest": digest(&blob.data) }),
+        Payload::Bytes(blob) => {
+            json!({ "schema": &*blob.schema, "len": blob.data.len(), "digest": digest(&blob.data) })
+        }
         other => json!(format!("{other:?}")),
     }
 }

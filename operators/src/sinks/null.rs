@@ -1,6 +1,8 @@
 //! `null`: discards everything.
 
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, PortSpec, PortType, Sink};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, PortSpec, PortType, Sink,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 

@@ -2,7 +2,9 @@
 
 use std::time::Duration;
 
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, PortSpec, PortType, Sink};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, PortSpec, PortType, Sink,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 

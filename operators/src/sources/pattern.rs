@@ -2,7 +2,10 @@
 
 use bytes::Bytes;
 use flow_engine::payload::{Image, PixelFormat, StereoPair};
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType, Source, SourceStatus, Timestamp};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType,
+    Source, SourceStatus, Timestamp,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;

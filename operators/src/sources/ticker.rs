@@ -3,7 +3,10 @@
 use std::time::{Duration, Instant};
 
 use flow_engine::message::engine_now_ns;
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, Clock, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType, Source, SourceStatus, Timestamp};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Clock, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
+    PortType, Source, SourceStatus, Timestamp,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 

@@ -1,6 +1,9 @@
 //! `test.fail`: forwards messages, then fails on purpose.
 
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, PortSpec, PortType, Transform};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, PortSpec, PortType,
+    Transform,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -63,7 +66,7 @@ struct FailNode {
 impl Transform for FailNode {
     fn process(&mut self, _input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
         self.seen += 1;
-        if self.seen % self.config.every == 0 {
+        if self.seen.is_multiple_of(self.config.every) {
             match self.config.mode {
                 FailMode::Error => return Err(PlannedFailure(self.seen).into()),
                 FailMode::Panic => panic!("planned panic at message {}", self.seen),

@@ -1,6 +1,9 @@
 //! `passthrough`: forwards every message unchanged.
 
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, PortSpec, PortType, Transform};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, PortSpec, PortType,
+    Transform,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 

@@ -1,6 +1,9 @@
 //! `math.scale`: an affine map on scalars.
 
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType, Transform};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
+    PortType, Transform,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -56,12 +59,18 @@ mod tests {
     fn scales_and_offsets() {
         let mut scale = Scale { factor: 2.0, offset: 1.0 };
         let mut out = Outputs::detached(&[PortType::Scalar]);
-        let msg = Message { header: Header { stamp: Timestamp::dataset(42), seq: 0, origin_ns: 0 }, payload: Payload::Scalar(3.0) };
+        let msg = Message {
+            header: Header { stamp: Timestamp::dataset(42), seq: 0, origin_ns: 0 },
+            payload: Payload::Scalar(3.0),
+        };
         out.set_current(&msg.header);
         scale.process(0, &msg, &mut out).unwrap();
         assert_eq!(out.captured()[0].1.payload, Payload::Scalar(7.0));
         assert_eq!(out.captured()[0].1.header.stamp, msg.header.stamp, "the stamp travels with the data");
-        let wrong = Message { payload: Payload::Verdict(flow_engine::payload::FrameVerdict { frame_seq: 0, density: 1.0, kept: true }), ..msg };
+        let wrong = Message {
+            payload: Payload::Verdict(flow_engine::payload::FrameVerdict { frame_seq: 0, density: 1.0, kept: true }),
+            ..msg
+        };
         assert!(scale.process(0, &wrong, &mut out).is_err());
     }
 }
