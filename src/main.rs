@@ -14,6 +14,10 @@ use flow_engine::{Diagnostics, GraphSpec, LoadError, Plan, Registry, compile};
 #[derive(Debug, Parser)]
 #[command(name = "flow", version, about)]
 struct Cli {
+    /// Load operators from this plugin library (repeatable); graphs may also
+    /// name theirs in `[plugins] paths = [...]`.
+    #[arg(long = "plugin", value_name = "PATH", global = true)]
+    plugins: Vec<PathBuf>,
     #[command(subcommand)]
     command: Command,
 }
@@ -67,7 +71,10 @@ fn main() -> ExitCode {
 }
 
 fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
-    let registry = flow_operators::builtin_registry();
+    let mut registry = flow_operators::builtin_registry();
+    for path in &cli.plugins {
+        flow_engine::plugin::load_into(&mut registry, path).map_err(|e| anyhow::anyhow!(e))?;
+    }
     match cli.command {
         Command::Run(args) => run::run(&registry, &args),
         Command::Check { graph } => {
@@ -97,11 +104,15 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
     }
 }
 
-/// Reads, parses and checks a graph file against the registry.
+/// Reads and parses a graph file, loads the plugins it names, and checks it
+/// against the operators.
 fn load_plan(path: &Path, registry: &Registry) -> anyhow::Result<Plan> {
-    let spec = GraphSpec::load(path).map_err(|err| match err {
+    let mut spec = GraphSpec::load(path).map_err(|err| match err {
         LoadError::Invalid(diagnostics) => anyhow::Error::new(diagnostics),
         read => anyhow::Error::new(read),
     })?;
-    compile(spec, registry).map_err(anyhow::Error::new).with_context(|| format!("checking {}", path.display()))
+    let mut registry = registry.clone();
+    let plugin_problems = flow_engine::plugin::load_for_graph(&spec, &mut registry);
+    spec.problems.extend(plugin_problems);
+    compile(spec, &registry).map_err(anyhow::Error::new).with_context(|| format!("checking {}", path.display()))
 }

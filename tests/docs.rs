@@ -31,9 +31,9 @@ fn every_operator_is_in_the_readme() {
 }
 
 /// The layer rule of ARCHITECTURE.md: the engine depends on neither the
-/// operators nor OpenCV, not even indirectly.
+/// operators nor OpenCV, not even indirectly; plugins see only the SDK.
 #[test]
-fn engine_depends_on_neither_operators_nor_opencv() {
+fn crates_keep_their_layers() {
     // Only the host's dependencies: other platforms' crates need not be fetched.
     let rustc = std::process::Command::new("rustc").arg("-vV").output().unwrap();
     let version = String::from_utf8_lossy(&rustc.stdout).into_owned();
@@ -63,15 +63,28 @@ fn engine_depends_on_neither_operators_nor_opencv() {
             (n["id"].as_str().unwrap(), normal.map(|d| d["pkg"].as_str().unwrap()).collect())
         })
         .collect();
-    let engine = names.iter().find(|(_, name)| **name == "flow-engine").map(|(id, _)| *id).unwrap();
-    let mut seen = BTreeSet::new();
-    let mut stack = vec![engine];
-    while let Some(id) = stack.pop() {
-        if seen.insert(names[id]) {
-            stack.extend(&deps[id]);
+    let reachable = |crate_name: &str| {
+        let start = names.iter().find(|(_, name)| **name == crate_name).map(|(id, _)| *id).expect("a workspace crate");
+        let mut seen = BTreeSet::new();
+        let mut stack = vec![start];
+        while let Some(id) = stack.pop() {
+            if seen.insert(names[id]) {
+                stack.extend(&deps[id]);
+            }
         }
-    }
+        seen
+    };
+    let seen = reachable("flow-engine");
     for forbidden in ["flow-operators", "flow", "opencv", "opencv-sys"] {
         assert!(!seen.contains(forbidden), "flow-engine depends on {forbidden}: {seen:?}");
+    }
+    // Plugins see only the SDK, and the SDK only the ABI.
+    for (crate_name, allowed) in [
+        ("flow-plugin-abi", &["flow-plugin-abi"][..]),
+        ("flow-plugin-sdk", &["flow-plugin-sdk", "flow-plugin-abi"][..]),
+        ("flow-plugin-skew-filter", &["flow-plugin-skew-filter", "flow-plugin-sdk", "flow-plugin-abi"][..]),
+    ] {
+        let reached = reachable(crate_name);
+        assert!(reached.iter().all(|c| allowed.contains(c)), "{crate_name} depends on {reached:?}");
     }
 }

@@ -22,6 +22,7 @@ mod pacing;
 pub mod params;
 pub mod payload;
 pub mod plan;
+pub mod plugin;
 pub mod queue;
 pub mod scheduler;
 pub mod spec;

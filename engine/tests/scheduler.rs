@@ -229,10 +229,21 @@ fn fixture() -> Fixture {
     Fixture { registry, seen, sent, max_in_flight }
 }
 
-fn run(fixture: &Fixture, graph: &str) -> RunReport {
+fn plan(registry: &Registry, graph: &str) -> flow_engine::Plan {
     let spec = flow_engine::GraphSpec::parse(SourceFile { path: "test.toml".into(), text: graph.into() }).unwrap();
-    let plan = compile(spec, &fixture.registry).unwrap_or_else(|e| panic!("{e}"));
-    flow_engine::run(&plan, &RunOptions::default()).unwrap()
+    compile(spec, registry).unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn run(fixture: &Fixture, graph: &str) -> RunReport {
+    flow_engine::run(&plan(&fixture.registry, graph), &RunOptions::default()).unwrap()
+}
+
+/// `src` → a node of `op` (with extra `settings` lines) → `record`.
+fn run_through(fixture: &Fixture, op: &str, settings: &str) -> RunReport {
+    let graph = format!(
+        "[nodes.src]\nop = \"src\"\n[nodes.mid]\nop = \"{op}\"\n{settings}\ninputs.in = \"src.out\"\n[nodes.sink]\nop = \"record\"\ninputs.a = \"mid.out\"\n"
+    );
+    run(fixture, &graph)
 }
 
 fn scalars(seen: &Seen) -> Vec<u64> {
@@ -392,9 +403,7 @@ fn payloads_are_shared_not_copied() {
     for op in f.registry.iter().filter(|op| op.name == "jitter" || op.name == "record") {
         registry.add((**op).clone()).unwrap();
     }
-    let spec = flow_engine::GraphSpec::parse(SourceFile {
-        path: "t.toml".into(),
-        text: r#"
+    let graph = r#"
         [nodes.cam]
         op = "frames"
         [nodes.p1]
@@ -407,11 +416,8 @@ fn payloads_are_shared_not_copied() {
         op = "record"
         inputs.a = "p2.out"
         inputs.b = "cam.out"
-    "#
-        .into(),
-    })
-    .unwrap();
-    flow_engine::run(&compile(spec, &registry).unwrap(), &RunOptions::default()).unwrap();
+    "#;
+    flow_engine::run(&plan(&registry, graph), &RunOptions::default()).unwrap();
     let at_source = pointers.lock().unwrap().clone();
     let seen = f.seen.lock().unwrap();
     assert_eq!(seen.len(), 20);
@@ -424,24 +430,10 @@ fn payloads_are_shared_not_copied() {
 #[test]
 fn an_operator_error_stops_the_graph_and_names_the_node() {
     let f = fixture();
-    let report = run(
-        &f,
-        r#"
-        [nodes.src]
-        op = "src"
-        [nodes.picky]
-        op = "fail"
-        inputs.in = "src.out"
-        [nodes.sink]
-        op = "record"
-        inputs.a = "picky.out"
-    "#,
-    );
+    let report = run_through(&f, "fail", "");
     assert_eq!(report.failures.len(), 1);
-    assert_eq!(
-        (report.failures[0].node.as_str(), report.failures[0].error.as_str()),
-        ("picky", "message 7 is unlucky")
-    );
+    let failure = &report.failures[0];
+    assert_eq!((failure.node.as_str(), failure.error.as_str()), ("mid", "message 7 is unlucky"));
     assert!(report.stopped_early);
     assert_eq!(scalars(&f.seen), (0..6).collect::<Vec<_>>(), "what came before the error reached the sink");
 }
@@ -449,51 +441,23 @@ fn an_operator_error_stops_the_graph_and_names_the_node() {
 #[test]
 fn on_error_skip_counts_errors_and_goes_on() {
     let f = fixture();
-    let report = run(
-        &f,
-        r#"
-        [nodes.src]
-        op = "src"
-        [nodes.picky]
-        op = "fail"
-        on_error = "skip"
-        inputs.in = "src.out"
-        [nodes.sink]
-        op = "record"
-        inputs.a = "picky.out"
-    "#,
-    );
+    let report = run_through(&f, "fail", "on_error = \"skip\"");
     assert!(report.failures.is_empty());
-    assert_eq!(report.node("picky").unwrap().errors_skipped, 10_000 / 7);
+    assert_eq!(report.node("mid").unwrap().errors_skipped, 10_000 / 7);
     assert_eq!(f.seen.lock().unwrap().len(), 10_000 - 10_000 / 7);
 }
 
 #[test]
 fn a_panic_becomes_the_nodes_error() {
-    let f = fixture();
-    let report = run(
-        &f,
-        r#"
-        [nodes.src]
-        op = "src"
-        [nodes.bad]
-        op = "boom"
-        inputs.in = "src.out"
-        [nodes.sink]
-        op = "record"
-        inputs.a = "bad.out"
-    "#,
-    );
-    assert_eq!(report.failures[0].node, "bad");
+    let report = run_through(&fixture(), "boom", "");
+    assert_eq!(report.failures[0].node, "mid");
     assert_eq!(report.failures[0].error, "the operator panicked: kaboom");
 }
 
 #[test]
 fn a_silent_live_input_does_not_stall_the_merge() {
     let f = fixture();
-    let spec = flow_engine::GraphSpec::parse(SourceFile {
-        path: "t.toml".into(),
-        text: r#"
+    let graph = r#"
         [nodes.cam]
         op = "live"
         [nodes.phone]
@@ -502,11 +466,8 @@ fn a_silent_live_input_does_not_stall_the_merge() {
         op = "record"
         inputs.a = "cam.out"
         inputs.b = { from = "phone.out", lateness_ms = 5 }
-    "#
-        .into(),
-    })
-    .unwrap();
-    let plan = compile(spec, &f.registry).unwrap();
+    "#;
+    let plan = plan(&f.registry, graph);
     assert_eq!(plan.edges[0].policy, flow_engine::queue::Policy::DropOldest, "live edges default to drop-oldest");
     let running = flow_engine::start(&plan, &RunOptions::default()).unwrap();
     std::thread::sleep(Duration::from_millis(300));
@@ -520,9 +481,7 @@ fn a_silent_live_input_does_not_stall_the_merge() {
 #[test]
 fn stop_drains_and_finishes_every_node() {
     let f = fixture();
-    let spec = flow_engine::GraphSpec::parse(SourceFile {
-        path: "t.toml".into(),
-        text: r#"
+    let graph = r#"
         [nodes.cam]
         op = "live"
         [nodes.mid]
@@ -531,11 +490,8 @@ fn stop_drains_and_finishes_every_node() {
         [nodes.sink]
         op = "record"
         inputs.a = "mid.out"
-    "#
-        .into(),
-    })
-    .unwrap();
-    let running = flow_engine::start(&compile(spec, &f.registry).unwrap(), &RunOptions::default()).unwrap();
+    "#;
+    let running = flow_engine::start(&plan(&f.registry, graph), &RunOptions::default()).unwrap();
     std::thread::sleep(Duration::from_millis(100));
     running.stop_token().stop();
     let report = running.wait();

@@ -1,0 +1,314 @@
+//! The plugin host: loads operator libraries through the versioned C ABI of
+//! `flow-plugin-abi` and registers their operators like built-ins.
+//!
+//! The host checks the ABI version before anything else and refuses a
+//! mismatched or malformed library with a message, never a crash. A library
+//! stays loaded until the process exits: unloading code whose threads may
+//! still run destructors is unsound, and a plugin's declaration lives in it.
+
+mod convert;
+mod node;
+
+use std::ffi::{CStr, CString, c_char};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+
+use flow_plugin_abi as abi;
+use libloading::Library;
+
+use crate::diagnostic::Diagnostic;
+use crate::node::NodeImpl;
+use crate::operator::{BuildContext, BuildError, Factory, NodeKind, OperatorDescriptor, PortSpec, Registry};
+use crate::params::{ParamSpec, ParamType};
+use crate::payload::PortType;
+use crate::spec::GraphSpec;
+
+/// Why a plugin library was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum PluginError {
+    /// The dynamic loader could not open it.
+    #[error("cannot load plugin `{path}`: {reason}")]
+    Open {
+        /// The library.
+        path: PathBuf,
+        /// The loader's message.
+        reason: String,
+    },
+    /// It lacks the version symbol: not a flow plugin.
+    #[error("`{path}` is not a flow plugin: it does not export `flow_plugin_abi_version`")]
+    NotAPlugin {
+        /// The library.
+        path: PathBuf,
+    },
+    /// It was built for another ABI version.
+    #[error(
+        "plugin `{path}` speaks flow plugin ABI version {found}, this flow speaks version {expected}: rebuild the plugin against this flow's flow-plugin-sdk (or flow_plugin.h)"
+    )]
+    Version {
+        /// The library.
+        path: PathBuf,
+        /// Its version.
+        found: u32,
+        /// Ours.
+        expected: u32,
+    },
+    /// Its declaration breaks the ABI's rules.
+    #[error("plugin `{path}` declares something invalid: {reason}")]
+    Invalid {
+        /// The library.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// Plugin node states created and not yet destroyed, and host buffers lent
+/// to plugins and not yet freed: both return to zero after a run, which the
+/// tests check.
+static LIVE_STATES: AtomicUsize = AtomicUsize::new(0);
+static LIVE_BUFFERS: AtomicUsize = AtomicUsize::new(0);
+
+/// (plugin node states alive, plugin output buffers alive).
+pub fn live_counts() -> (usize, usize) {
+    (LIVE_STATES.load(Ordering::SeqCst), LIVE_BUFFERS.load(Ordering::SeqCst))
+}
+
+/// A declaration pointer that outlives nothing: the library it points into is
+/// held next to it.
+#[derive(Clone, Copy)]
+struct DeclPtr(*const abi::FlowOperatorDecl);
+
+// The declaration is immutable and valid while the library is loaded.
+unsafe impl Send for DeclPtr {}
+unsafe impl Sync for DeclPtr {}
+
+/// One plugin operator: its library, its declaration and its parameters' ABI types.
+struct PluginOperator {
+    library: Arc<Library>,
+    decl: DeclPtr,
+    name: String,
+    params: Vec<(ParamSpec, u32, abi::FlowParamValue)>,
+}
+
+// The default values' string pointers point into the library's static data.
+unsafe impl Send for PluginOperator {}
+unsafe impl Sync for PluginOperator {}
+
+/// Every library loaded so far, by canonical path: each is opened once and
+/// never closed.
+static LOADED: Mutex<Vec<(PathBuf, Arc<Library>)>> = Mutex::new(Vec::new());
+
+fn open(path: &Path) -> Result<Arc<Library>, PluginError> {
+    let open_error = |reason: String| PluginError::Open { path: path.to_owned(), reason };
+    let canonical = path
+        .canonicalize()
+        .map_err(|_| open_error("no such file; build the plugin first (see docs/plugins.md)".into()))?;
+    let mut loaded = LOADED.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some((_, library)) = loaded.iter().find(|(p, _)| *p == canonical) {
+        return Ok(library.clone());
+    }
+    // SAFETY: loading a library runs its initialisers; a plugin is code the
+    // user chose to run, like the flow binary itself.
+    let library = Arc::new(unsafe { Library::new(&canonical) }.map_err(|e| open_error(e.to_string()))?);
+    loaded.push((canonical, library.clone()));
+    Ok(library)
+}
+
+/// Loads a plugin library and describes its operators.
+pub fn load(path: &Path) -> Result<Vec<OperatorDescriptor>, PluginError> {
+    let library = open(path)?;
+    // SAFETY: the symbol's signature is fixed by the ABI.
+    let version: libloading::Symbol<'_, abi::VersionFn> =
+        unsafe { library.get(abi::VERSION_SYMBOL) }.map_err(|_| PluginError::NotAPlugin { path: path.to_owned() })?;
+    let found = unsafe { version() };
+    if found != abi::ABI_VERSION {
+        return Err(PluginError::Version { path: path.to_owned(), found, expected: abi::ABI_VERSION });
+    }
+    let invalid = |reason: String| PluginError::Invalid { path: path.to_owned(), reason };
+    let declare: libloading::Symbol<'_, abi::DeclareFn> = unsafe { library.get(abi::DECLARE_SYMBOL) }
+        .map_err(|_| invalid("it does not export `flow_plugin_declare`".into()))?;
+    // SAFETY: version 1 promises a declaration that lives as long as the library.
+    let plugin = unsafe { declare().as_ref() }.ok_or_else(|| invalid("flow_plugin_declare returned null".into()))?;
+    let operators = unsafe { slice(plugin.operators, plugin.operator_count) }.map_err(invalid)?;
+    operators.iter().map(|decl| describe(path, &library, decl).map_err(invalid)).collect()
+}
+
+/// Loads every library of a graph's `[plugins]` table into `registry`;
+/// returns the problems, pointing at the paths.
+pub fn load_for_graph(spec: &GraphSpec, registry: &mut Registry) -> Vec<Diagnostic> {
+    let mut problems = Vec::new();
+    for path in &spec.plugins {
+        let resolved = spec.file.dir().join(path.get_ref());
+        let result = load(&resolved)
+            .map_err(|e| e.to_string())
+            .and_then(|ops| ops.into_iter().try_for_each(|op| registry.add(op)).map_err(|e| e.to_string()));
+        if let Err(message) = result {
+            problems.push(
+                Diagnostic::at(path.span(), message)
+                    .help("plugin paths resolve from the graph file's folder; docs/plugins.md says how to build one"),
+            );
+        }
+    }
+    problems
+}
+
+/// Loads a library named on the command line (`flow --plugin PATH`) into `registry`.
+pub fn load_into(registry: &mut Registry, path: &Path) -> Result<usize, Box<dyn std::error::Error + Send + Sync>> {
+    let operators = load(path)?;
+    let count = operators.len();
+    for op in operators {
+        registry.add(op)?;
+    }
+    Ok(count)
+}
+
+/// # Safety
+/// `ptr` must point to `count` valid items (or be anything when `count` is 0).
+unsafe fn slice<'a, T>(ptr: *const T, count: u32) -> Result<&'a [T], String> {
+    match (count, ptr.is_null()) {
+        (0, _) => Ok(&[]),
+        (_, true) => Err(format!("a list of {count} items is a null pointer")),
+        // SAFETY: the caller promises `count` items.
+        _ => Ok(unsafe { std::slice::from_raw_parts(ptr, count as usize) }),
+    }
+}
+
+/// # Safety
+/// `ptr` must be null or a NUL-terminated string.
+unsafe fn text(ptr: *const c_char, what: &str) -> Result<String, String> {
+    if ptr.is_null() {
+        return Err(format!("{what} is null"));
+    }
+    // SAFETY: the ABI requires NUL-terminated strings.
+    let raw = unsafe { CStr::from_ptr(ptr) };
+    raw.to_str().map(str::to_owned).map_err(|_| format!("{what} is not UTF-8"))
+}
+
+fn port_type(code: u32) -> Result<PortType, String> {
+    PortType::ALL.get(code as usize).copied().ok_or_else(|| format!("unknown port type {code}"))
+}
+
+fn ports(ptr: *const abi::FlowPortDecl, count: u32, op: &str) -> Result<Vec<PortSpec>, String> {
+    // SAFETY: the declaration promises `count` ports.
+    let decls = unsafe { slice(ptr, count) }?;
+    decls
+        .iter()
+        .map(|p| {
+            let name = unsafe { text(p.name, &format!("a port name of `{op}`")) }?;
+            let same_as = (!p.same_as.is_null()).then(|| unsafe { text(p.same_as, "same_as") }).transpose()?;
+            let doc = if p.doc.is_null() { String::new() } else { unsafe { text(p.doc, "a port doc") }? };
+            Ok(PortSpec {
+                name: name.into(),
+                ty: port_type(p.port_type)?,
+                required: p.required != 0,
+                same_as: same_as.map(Into::into),
+                doc: doc.into(),
+            })
+        })
+        .collect()
+}
+
+fn describe(path: &Path, library: &Arc<Library>, decl: &abi::FlowOperatorDecl) -> Result<OperatorDescriptor, String> {
+    let name = unsafe { text(decl.name, "an operator name") }?;
+    let doc = if decl.doc.is_null() { String::new() } else { unsafe { text(decl.doc, "an operator doc") }? };
+    let kind = match decl.kind {
+        abi::kind::TRANSFORM => NodeKind::Transform,
+        abi::kind::SINK => NodeKind::Sink,
+        other => return Err(format!("operator `{name}` has unknown kind {other} (1: transform, 2: sink)")),
+    };
+    let inputs = ports(decl.inputs, decl.input_count, &name)?;
+    let outputs = ports(decl.outputs, decl.output_count, &name)?;
+    for output in &outputs {
+        if let Some(input) = &output.same_as
+            && !inputs.iter().any(|i| &i.name == input)
+        {
+            return Err(format!("output `{}` of `{name}` follows input `{input}`, which does not exist", output.name));
+        }
+    }
+    let params = unsafe { slice(decl.params, decl.param_count) }?
+        .iter()
+        .map(|p| param(p, &name))
+        .collect::<Result<Vec<_>, String>>()?;
+    let factory =
+        PluginOperator { library: library.clone(), decl: DeclPtr(decl), name: name.clone(), params: params.clone() };
+    Ok(OperatorDescriptor {
+        name,
+        doc,
+        kind,
+        inputs,
+        outputs,
+        params: params.into_iter().map(|(spec, _, _)| spec).collect(),
+        origin: path.display().to_string(),
+        factory: Arc::new(factory),
+    })
+}
+
+fn param(p: &abi::FlowParamDecl, op: &str) -> Result<(ParamSpec, u32, abi::FlowParamValue), String> {
+    let name = unsafe { text(p.name, &format!("a parameter name of `{op}`")) }?;
+    let d = &p.default_value;
+    let (ty, default) = match p.param_type {
+        abi::param_type::BOOL => (ParamType::Bool, (d.boolean != 0).to_string()),
+        abi::param_type::INTEGER => (ParamType::Integer, d.integer.to_string()),
+        abi::param_type::NUMBER => (ParamType::Number, format!("{:?}", d.number)),
+        abi::param_type::STRING => {
+            let value = if d.string.is_null() { String::new() } else { unsafe { text(d.string, "a default") }? };
+            (ParamType::String, format!("{value:?}"))
+        }
+        other => return Err(format!("parameter `{name}` of `{op}` has unknown type {other}")),
+    };
+    let doc = if p.doc.is_null() { String::new() } else { unsafe { text(p.doc, "a parameter doc") }? };
+    let spec = ParamSpec {
+        name,
+        ty,
+        required: p.required != 0,
+        default: (p.required == 0).then_some(default),
+        doc,
+        minimum: (p.has_minimum != 0).then_some(p.minimum),
+        maximum: (p.has_maximum != 0).then_some(p.maximum),
+    };
+    Ok((spec, p.param_type, p.default_value))
+}
+
+impl PluginOperator {
+    /// The parameter values for `create`, defaults filled in, with the
+    /// strings they point to.
+    fn values(&self, params: &toml::Table) -> Result<(Vec<abi::FlowParam>, Vec<CString>), BuildError> {
+        let mut strings = Vec::new();
+        let mut values = Vec::new();
+        for (spec, ty, default) in &self.params {
+            let mut value = *default;
+            if let Some(given) = params.get(&spec.name) {
+                let wrong = || BuildError::param(&spec.name, format!("`{}` must be {}", spec.name, spec.ty));
+                match *ty {
+                    abi::param_type::BOOL => value.boolean = given.as_bool().ok_or_else(wrong)? as u32,
+                    abi::param_type::INTEGER => value.integer = given.as_integer().ok_or_else(wrong)?,
+                    abi::param_type::NUMBER => {
+                        value.number = given.as_float().or(given.as_integer().map(|i| i as f64)).ok_or_else(wrong)?
+                    }
+                    _ => {
+                        let text = CString::new(given.as_str().ok_or_else(wrong)?)
+                            .map_err(|_| BuildError::param(&spec.name, "strings may not contain NUL"))?;
+                        value.string = text.as_ptr();
+                        strings.push(text);
+                    }
+                }
+            }
+            let name = CString::new(spec.name.as_str()).expect("names come from C strings");
+            values.push(abi::FlowParam { name: name.as_ptr(), value });
+            strings.push(name);
+        }
+        Ok((values, strings))
+    }
+}
+
+impl Factory for PluginOperator {
+    fn check(&self, params: &toml::Table, _ctx: &BuildContext) -> Result<(), BuildError> {
+        self.values(params).map(|_| ())
+    }
+
+    fn build(&self, params: &toml::Table, _ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        let (values, _strings) = self.values(params)?;
+        node::create(self.library.clone(), self.decl.0, &self.name, &values)
+    }
+}
