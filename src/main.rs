@@ -47,6 +47,11 @@ enum Command {
         /// The operator's name, e.g. `passthrough`.
         op: String,
     },
+    /// Summarise an MCAP file: topics, schemas, message counts, rates, duration, damage.
+    McapInfo {
+        /// The MCAP file.
+        file: PathBuf,
+    },
 }
 
 fn main() -> ExitCode {
@@ -89,6 +94,11 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::List { markdown } => {
             print!("{}", if markdown { describe::markdown(&registry) } else { describe::text(&registry) });
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::McapInfo { file } => {
+            let info = flow_operators::mcap::info::info(&file)?;
+            print!("{}", info.render(&file));
             Ok(ExitCode::SUCCESS)
         }
         Command::Inspect { op } => match registry.get(&op) {

@@ -74,6 +74,9 @@ pub struct BuildContext {
     pub node: String,
     /// The graph file's folder: relative paths resolve from here.
     pub graph_dir: PathBuf,
+    /// Whether live data (cameras, sockets) reaches this node: sinks then
+    /// prefer dropping to making a device wait.
+    pub live: bool,
 }
 
 impl BuildContext {

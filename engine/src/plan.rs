@@ -384,7 +384,8 @@ impl Plan {
         let mut errors = Vec::new();
         let mut built = Vec::new();
         for (node, spec) in self.nodes.iter().zip(&self.spec.nodes) {
-            let ctx = BuildContext { node: node.name.clone(), graph_dir: self.spec.file.dir().to_owned() };
+            let ctx =
+                BuildContext { node: node.name.clone(), graph_dir: self.spec.file.dir().to_owned(), live: node.live };
             match f(node, &ctx) {
                 Ok(value) => built.push(value),
                 Err(err) => errors.push(self.build_diagnostic(spec, &node.op.name, err)),

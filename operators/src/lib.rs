@@ -7,6 +7,7 @@
 
 #![warn(missing_docs)]
 
+pub mod mcap;
 pub mod sinks;
 pub mod sources;
 pub mod transforms;
@@ -24,6 +25,8 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sinks::null::Null>();
     registry.register::<sinks::slow::Slow>();
     registry.register::<sinks::json::Json>();
+    registry.register::<mcap::record::McapRecord>();
+    registry.register::<mcap::replay::McapReplay>();
 }
 
 /// A registry holding every built-in operator.

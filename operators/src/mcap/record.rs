@@ -1,0 +1,469 @@
+//! `mcap.record`: writes its inputs into an MCAP file.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::PathBuf;
+use std::thread::JoinHandle;
+
+use bytes::Bytes;
+use crossbeam_channel::{Sender, TrySendError};
+use flow_engine::payload::{Image, PixelFormat};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType,
+    Sink,
+};
+use foxglove::Encode;
+use foxglove::messages::{
+    CompressedImage, FrameTransform, LocationFix, Pose, PoseInFrame, Quaternion, RawImage, Vector3,
+};
+use mcap::records::{MessageHeader, Metadata};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use super::foxglove_time;
+
+/// How `mcap.record` stores images.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ImageEncoding {
+    /// Lossless PNG in `foxglove.CompressedImage` (about 3x smaller).
+    #[default]
+    Png,
+    /// Uncompressed pixels in `foxglove.RawImage` (fastest).
+    Raw,
+}
+
+/// What a full write buffer does.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum WhenFull {
+    /// Drop for live graphs (capture never waits), wait for replayed ones (nothing lost).
+    #[default]
+    Auto,
+    /// Wait for the writer.
+    Wait,
+    /// Drop the message and count it.
+    Drop,
+}
+
+/// Records every input into an MCAP file (chunked, zstd-compressed, indexed)
+/// with Foxglove schemas for images, GPS, poses and transforms and `flow.*`
+/// JSON schemas for phone samples, so other MCAP tools open it. A writer
+/// thread behind a bounded buffer does the encoding and I/O, so capture never
+/// waits on the disk; drops are counted and stored in the file's
+/// `flow.recording` metadata. Ctrl-C or the end of the stream finishes the
+/// file properly; a recording killed mid-write replays up to its last chunk.
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct McapRecord {
+    /// Output file; relative paths resolve from the graph file's folder.
+    pub path: PathBuf,
+    /// How images are stored.
+    #[serde(default)]
+    pub images: ImageEncoding,
+    /// Messages the write buffer holds.
+    #[serde(default = "default_buffer")]
+    #[schemars(range(min = 1, max = 100000))]
+    pub buffer: usize,
+    /// What happens when the buffer is full.
+    #[serde(default)]
+    pub when_full: WhenFull,
+    /// Target size of a compressed chunk, KiB: what a crash can lose at most.
+    #[serde(default = "default_chunk_kib")]
+    #[schemars(range(min = 16, max = 1048576))]
+    pub chunk_kib: u64,
+    /// Files to attach (a calibration, a rig description); relative to the graph file.
+    #[serde(default)]
+    pub attach: Vec<PathBuf>,
+    /// Key-value description of the rig, stored as the `flow.rig` metadata record.
+    #[serde(default)]
+    pub rig: BTreeMap<String, String>,
+}
+
+fn default_buffer() -> usize {
+    256
+}
+
+fn default_chunk_kib() -> u64 {
+    1024
+}
+
+const INPUTS: [(&str, PortType, &str); 8] = [
+    ("stereo", PortType::Stereo, "Stereo pairs: /camera/left/image and /camera/right/image"),
+    ("image", PortType::Image, "Images: /camera/image"),
+    ("pose", PortType::Pose, "Estimated poses: /pose and /tf"),
+    ("truth", PortType::Pose, "Ground-truth poses: /ground_truth/pose"),
+    ("orientation", PortType::Orientation, "Rotation vector: /phone/rotation_vector"),
+    ("acceleration", PortType::Acceleration, "Linear acceleration: /phone/linear_acceleration"),
+    ("gps", PortType::Gps, "GPS fixes: /phone/gps"),
+    ("verdict", PortType::Verdict, "Density filter verdicts: /filter/verdict"),
+];
+
+impl BuiltinOperator for McapRecord {
+    const NAME: &'static str = "mcap.record";
+    const KIND: NodeKind = NodeKind::Sink;
+
+    fn inputs() -> Vec<PortSpec> {
+        INPUTS.iter().map(|(name, ty, doc)| PortSpec::new(name, *ty, doc).optional()).collect()
+    }
+
+    fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
+        let path = ctx.resolve(&self.path);
+        if path.is_dir() {
+            return Err(BuildError::param("path", format!("`{}` is a folder", path.display()))
+                .help("name the file to write, e.g. `recordings/run.mcap`"));
+        }
+        for file in &self.attach {
+            if !ctx.resolve(file).is_file() {
+                return Err(BuildError::param(
+                    "attach",
+                    format!("cannot attach `{}`: no such file", ctx.resolve(file).display()),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        let path = ctx.resolve(&self.path);
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| BuildError::param("path", format!("cannot create folder `{}`: {e}", dir.display())))?;
+        }
+        let file = File::create(&path)
+            .map_err(|e| BuildError::param("path", format!("cannot create `{}`: {e}", path.display())))?;
+        let options = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(self.chunk_kib * 1024))
+            .profile("")
+            .library(concat!("flow ", env!("CARGO_PKG_VERSION")));
+        let mut writer = options.create(BufWriter::new(file)).map_err(|e| BuildError::new(e.to_string()))?;
+        for attachment in &self.attach {
+            let source = ctx.resolve(attachment);
+            let data = std::fs::read(&source)
+                .map_err(|e| BuildError::param("attach", format!("{}: {e}", source.display())))?;
+            let name = source.file_name().map_or("attachment".into(), |n| n.to_string_lossy().into_owned());
+            let media_type = if name.ends_with(".yaml") || name.ends_with(".yml") {
+                "application/yaml"
+            } else {
+                "application/octet-stream"
+            };
+            let attachment = mcap::Attachment {
+                log_time: 0,
+                create_time: 0,
+                name,
+                media_type: media_type.into(),
+                data: data.into(),
+            };
+            writer.attach(&attachment).map_err(|e| BuildError::new(e.to_string()))?;
+        }
+        if !self.rig.is_empty() {
+            writer
+                .write_metadata(&Metadata { name: "flow.rig".into(), metadata: self.rig.clone() })
+                .map_err(|e| BuildError::new(e.to_string()))?;
+        }
+        let drop_when_full = match self.when_full {
+            WhenFull::Auto => ctx.live,
+            WhenFull::Wait => false,
+            WhenFull::Drop => true,
+        };
+        let (tx, rx) = crossbeam_channel::bounded::<(usize, Message)>(self.buffer);
+        let mut topics = TopicWriter { writer, channels: HashMap::new(), images: self.images, written: 0 };
+        let thread = std::thread::Builder::new()
+            .name(format!("flow:{}:writer", ctx.node))
+            .spawn(move || {
+                for (input, msg) in rx {
+                    if let Err(e) = topics.write(input, &msg) {
+                        return (topics, Err(format!("writing {}: {e}", path.display())));
+                    }
+                }
+                (topics, Ok(()))
+            })
+            .map_err(|e| BuildError::new(format!("cannot start the writer thread: {e}")))?;
+        Ok(NodeImpl::Sink(Box::new(Recorder { tx: Some(tx), thread: Some(thread), drop_when_full, dropped: 0 })))
+    }
+}
+
+/// The writer thread's result: the file to finish, and the first write error.
+type Written = (TopicWriter, Result<(), String>);
+
+struct Recorder {
+    tx: Option<Sender<(usize, Message)>>,
+    thread: Option<JoinHandle<Written>>,
+    drop_when_full: bool,
+    dropped: u64,
+}
+
+impl Sink for Recorder {
+    fn consume(&mut self, input: usize, msg: &Message) -> Result<(), NodeError> {
+        let tx = self.tx.as_ref().ok_or("the recorder has finished")?;
+        let item = (input, msg.clone());
+        let sent = if self.drop_when_full {
+            match tx.try_send(item) {
+                Err(TrySendError::Full(_)) => {
+                    self.dropped += 1;
+                    Ok(())
+                }
+                other => other.map_err(|_| ()),
+            }
+        } else {
+            tx.send(item).map_err(|_| ())
+        };
+        // The writer only stops early on an error, which `finish` reports.
+        if sent.is_err() {
+            return self.finish();
+        }
+        Ok(())
+    }
+
+    fn finish(&mut self) -> Result<(), NodeError> {
+        drop(self.tx.take());
+        let Some(thread) = self.thread.take() else { return Ok(()) };
+        let (mut topics, written) = thread.join().map_err(|_| "the MCAP writer thread panicked")?;
+        if self.dropped > 0 {
+            tracing::warn!(
+                dropped = self.dropped,
+                written = topics.written,
+                "mcap.record dropped messages: the write buffer was full"
+            );
+        }
+        // Finish the file even after a write error: what was written stays readable.
+        let finished = topics.finish(self.dropped);
+        written?;
+        Ok(finished?)
+    }
+}
+
+/// The writer thread's state: the file and the channels made so far.
+struct TopicWriter {
+    writer: mcap::Writer<BufWriter<File>>,
+    channels: HashMap<&'static str, u16>,
+    images: ImageEncoding,
+    written: u64,
+}
+
+impl TopicWriter {
+    /// Writes the `flow.recording` metadata and the summary section.
+    fn finish(&mut self, dropped: u64) -> Result<(), mcap::McapError> {
+        let stats = BTreeMap::from([
+            ("messages".to_string(), self.written.to_string()),
+            ("dropped".to_string(), dropped.to_string()),
+        ]);
+        self.writer.write_metadata(&Metadata { name: "flow.recording".into(), metadata: stats })?;
+        self.writer.finish()?;
+        Ok(())
+    }
+
+    fn channel(
+        &mut self,
+        topic: &'static str,
+        schema: (String, String, Vec<u8>),
+        encoding: &str,
+    ) -> Result<u16, mcap::McapError> {
+        if let Some(id) = self.channels.get(topic) {
+            return Ok(*id);
+        }
+        let (name, schema_encoding, data) = schema;
+        let schema = self.writer.add_schema(&name, &schema_encoding, &data)?;
+        let id = self.writer.add_channel(schema, topic, encoding, &BTreeMap::new())?;
+        self.channels.insert(topic, id);
+        Ok(id)
+    }
+
+    fn put<T: Encode>(
+        &mut self,
+        topic: &'static str,
+        log_ns: i64,
+        publish_ns: i64,
+        message: &T,
+    ) -> Result<(), Box<dyn std::error::Error>> {
+        let schema = T::get_schema().ok_or("a Foxglove type without a schema")?;
+        let id =
+            self.channel(topic, (schema.name, schema.encoding, schema.data.into_owned()), &T::get_message_encoding())?;
+        let mut data = Vec::new();
+        message.encode(&mut data).map_err(|e| e.to_string())?;
+        self.raw(id, log_ns, publish_ns, &data)
+    }
+
+    fn put_json(
+        &mut self,
+        topic: &'static str,
+        schema: (&str, &str),
+        log_ns: i64,
+        value: serde_json::Value,
+    ) -> Result<(), Box<dyn std::error::Error>> {
+        let id = self.channel(topic, (schema.0.into(), "jsonschema".into(), schema.1.as_bytes().to_vec()), "json")?;
+        self.raw(id, log_ns, log_ns, &serde_json::to_vec(&value)?)
+    }
+
+    fn raw(
+        &mut self,
+        channel: u16,
+        log_ns: i64,
+        publish_ns: i64,
+        data: &[u8],
+    ) -> Result<(), Box<dyn std::error::Error>> {
+        let header = MessageHeader {
+            channel_id: channel,
+            sequence: self.written as u32,
+            log_time: log_ns.max(0) as u64,
+            publish_time: publish_ns.max(0) as u64,
+        };
+        self.writer.write_to_known_channel(&header, data)?;
+        self.written += 1;
+        Ok(())
+    }
+
+    fn image(
+        &mut self,
+        topic: &'static str,
+        log_ns: i64,
+        capture_ns: i64,
+        image: &Image,
+    ) -> Result<(), Box<dyn std::error::Error>> {
+        let frame_id = if topic == super::RIGHT { "camera_right" } else { "camera_left" }.to_string();
+        match self.images {
+            ImageEncoding::Raw => {
+                let encoding = match image.format() {
+                    PixelFormat::Gray8 => "mono8",
+                    PixelFormat::Gray16 => "mono16",
+                    PixelFormat::Rgb8 => "rgb8",
+                    PixelFormat::Bgr8 => "bgr8",
+                };
+                let raw = RawImage {
+                    timestamp: Some(foxglove_time(capture_ns)),
+                    frame_id,
+                    width: image.width(),
+                    height: image.height(),
+                    encoding: encoding.into(),
+                    step: image.stride() as u32,
+                    data: image.data().clone(),
+                };
+                self.put(topic, log_ns, capture_ns, &raw)
+            }
+            ImageEncoding::Png => {
+                let png = encode_png(image)?;
+                let compressed = CompressedImage {
+                    timestamp: Some(foxglove_time(capture_ns)),
+                    frame_id,
+                    data: png,
+                    format: "png".into(),
+                };
+                self.put(topic, log_ns, capture_ns, &compressed)
+            }
+        }
+    }
+
+    fn pose(
+        &mut self,
+        topic: &'static str,
+        stamp: i64,
+        pose: &flow_engine::payload::Pose,
+    ) -> Result<(), Box<dyn std::error::Error>> {
+        let t = pose.transform.translation.vector;
+        let q = pose.transform.rotation;
+        let position = Vector3 { x: t.x, y: t.y, z: t.z };
+        let orientation = Quaternion { x: q.i, y: q.j, z: q.k, w: q.w };
+        let in_frame = PoseInFrame {
+            timestamp: Some(foxglove_time(stamp)),
+            frame_id: pose.frame.to_string(),
+            pose: Some(Pose { position: Some(position), orientation: Some(orientation) }),
+        };
+        self.put(topic, stamp, stamp, &in_frame)?;
+        if topic == super::POSE {
+            let transform = FrameTransform {
+                timestamp: Some(foxglove_time(stamp)),
+                parent_frame_id: pose.frame.to_string(),
+                child_frame_id: "camera_left".into(),
+                translation: Some(position),
+                rotation: Some(orientation),
+            };
+            self.put(super::TF, stamp, stamp, &transform)?;
+        }
+        Ok(())
+    }
+
+    fn write(&mut self, input: usize, msg: &Message) -> Result<(), Box<dyn std::error::Error>> {
+        let stamp = msg.header.stamp.nanos;
+        match (&msg.payload, INPUTS[input].0) {
+            (Payload::Stereo(pair), _) => {
+                self.image(super::LEFT, stamp, stamp, &pair.left)?;
+                self.image(super::RIGHT, stamp, stamp + pair.skew_ns.unwrap_or(0), &pair.right)
+            }
+            (Payload::Image(image), _) => self.image(super::IMAGE, stamp, stamp, image),
+            (Payload::Pose(pose), "truth") => self.pose(super::TRUTH, stamp, pose),
+            (Payload::Pose(pose), _) => self.pose(super::POSE, stamp, pose),
+            (Payload::Orientation(o), _) => {
+                let q = o.rotation;
+                let value = json!({ "timestamp_ns": stamp, "x": q.i, "y": q.j, "z": q.k, "w": q.w, "accuracy_rad": o.accuracy_rad });
+                self.put_json(super::ORIENTATION, ("flow.RotationVector", super::ROTATION_VECTOR_SCHEMA), stamp, value)
+            }
+            (Payload::Acceleration(a), _) => {
+                let value = json!({ "timestamp_ns": stamp, "x": a.linear.x, "y": a.linear.y, "z": a.linear.z });
+                self.put_json(
+                    super::ACCELERATION,
+                    ("flow.LinearAcceleration", super::LINEAR_ACCELERATION_SCHEMA),
+                    stamp,
+                    value,
+                )
+            }
+            (Payload::Gps(fix), _) => {
+                // LocationFix covariance: diagonal, from the reported accuracy (1 sigma).
+                let (covariance, kind) = match fix.accuracy_m {
+                    Some(sigma) => (vec![sigma * sigma, 0.0, 0.0, 0.0, sigma * sigma, 0.0, 0.0, 0.0, sigma * sigma], 2),
+                    None => (vec![0.0; 9], 0),
+                };
+                let location = LocationFix {
+                    timestamp: Some(foxglove_time(stamp)),
+                    frame_id: "gps".into(),
+                    latitude: fix.latitude_deg,
+                    longitude: fix.longitude_deg,
+                    altitude: fix.altitude_m.unwrap_or(0.0),
+                    position_covariance: covariance,
+                    position_covariance_type: kind,
+                    heading: fix.bearing_deg,
+                    velocity: None,
+                    color: None,
+                    metadata: Vec::new(),
+                };
+                self.put(super::GPS, stamp, stamp, &location)
+            }
+            (Payload::Verdict(v), _) => {
+                let value = json!({ "frame_seq": v.frame_seq, "density": v.density, "kept": v.kept });
+                self.put_json(super::VERDICT, ("flow.FrameVerdict", super::VERDICT_SCHEMA), stamp, value)
+            }
+            (other, port) => Err(format!("input `{port}` cannot record a {} message", other.port_type()).into()),
+        }
+    }
+}
+
+/// Lossless PNG of an image, compressed fast (recording must keep up with capture).
+pub(crate) fn encode_png(image: &Image) -> Result<Bytes, image::ImageError> {
+    use image::ImageEncoder;
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+    let color = match image.format() {
+        PixelFormat::Gray8 => image::ExtendedColorType::L8,
+        PixelFormat::Gray16 => image::ExtendedColorType::L16,
+        PixelFormat::Rgb8 | PixelFormat::Bgr8 => image::ExtendedColorType::Rgb8,
+    };
+    let packed: Vec<u8> = (0..image.height()).flat_map(|y| image.row(y).iter().copied()).collect();
+    let pixels = match image.format() {
+        // PNG stores RGB; swap BGR's channels.
+        PixelFormat::Bgr8 => packed.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect(),
+        // PNG stores 16-bit samples big-endian.
+        PixelFormat::Gray16 => {
+            packed.chunks_exact(2).flat_map(|p| u16::from_ne_bytes([p[0], p[1]]).to_be_bytes()).collect()
+        }
+        _ => packed,
+    };
+    let mut out = Vec::new();
+    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Sub).write_image(
+        &pixels,
+        image.width(),
+        image.height(),
+        color,
+    )?;
+    Ok(Bytes::from(out))
+}

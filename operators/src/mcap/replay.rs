@@ -1,0 +1,555 @@
+//! `mcap.replay`: plays an MCAP recording (ours, or a ROS 2 bag) into a graph.
+
+use std::cmp::{Ordering, Reverse};
+use std::collections::BinaryHeap;
+use std::fs::File;
+use std::io::BufReader;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use flow_engine::payload::{Acceleration, GpsFix, Image, Orientation, PixelFormat, Pose, StereoPair};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType,
+    Source, SourceStatus, Timestamp,
+};
+use foxglove::Decode;
+use foxglove::messages::{CompressedImage, LocationFix, PoseInFrame, RawImage};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use super::info::integrity;
+use super::{nanos, ros2};
+
+/// Which time stamps replayed messages.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum StampSource {
+    /// The recording's log time (for flow's recordings, the capture time); always in order.
+    #[default]
+    Log,
+    /// The message's own header timestamp (ROS header stamp, Foxglove `timestamp`).
+    Header,
+}
+
+/// Replays an MCAP recording: flow's own (see docs/recording.md) or a ROS 2
+/// bag stored as MCAP (sensor_msgs/msg/Image, CompressedImage, Imu and
+/// NavSatFix in CDR). Each output reads the topic named by the parameter of
+/// the same name; left and right images are paired into stereo messages,
+/// with the difference of their capture times as the skew. As fast as the
+/// graph takes it, or paced with `flow run --realtime`. A truncated file
+/// replays up to its last intact chunk, with a warning saying how much was lost.
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct McapReplay {
+    /// The recording; relative paths resolve from the graph file's folder.
+    pub path: PathBuf,
+    /// Topic of left images (foxglove.RawImage/CompressedImage or sensor_msgs/msg/Image/CompressedImage).
+    #[serde(default = "topics::left")]
+    pub left: String,
+    /// Topic of right images.
+    #[serde(default = "topics::right")]
+    pub right: String,
+    /// Topic of single images.
+    #[serde(default = "topics::image")]
+    pub image: String,
+    /// Topic of estimated poses (foxglove.PoseInFrame).
+    #[serde(default = "topics::pose")]
+    pub pose: String,
+    /// Topic of ground-truth poses (foxglove.PoseInFrame).
+    #[serde(default = "topics::truth")]
+    pub truth: String,
+    /// Topic of rotation-vector samples (flow.RotationVector).
+    #[serde(default = "topics::orientation")]
+    pub orientation: String,
+    /// Topic of linear-acceleration samples (flow.LinearAcceleration).
+    #[serde(default = "topics::acceleration")]
+    pub acceleration: String,
+    /// Topic of GPS fixes (foxglove.LocationFix or sensor_msgs/msg/NavSatFix).
+    #[serde(default = "topics::gps")]
+    pub gps: String,
+    /// Topic of sensor_msgs/msg/Imu, feeding `orientation` and `acceleration` (ROS 2 bags).
+    #[serde(default)]
+    pub imu: String,
+    /// Largest capture-time difference of a left and a right image paired into one stereo message, ms.
+    #[serde(default = "default_pair_tolerance")]
+    #[schemars(range(min = 0.0, max = 10000.0))]
+    pub pair_tolerance_ms: f64,
+    /// Skip the recording's first seconds.
+    #[serde(default)]
+    #[schemars(range(min = 0.0))]
+    pub start_s: f64,
+    /// Stop this many seconds into the recording; 0 plays to the end.
+    #[serde(default)]
+    #[schemars(range(min = 0.0))]
+    pub end_s: f64,
+    /// How many times to play the recording; stamps keep increasing from one loop to the next.
+    #[serde(default = "one")]
+    #[schemars(range(min = 1))]
+    pub loops: u32,
+    /// Which time stamps the messages.
+    #[serde(default)]
+    pub stamp: StampSource,
+    /// Messages are re-sorted by log time within this window, for files
+    /// written slightly out of order (some ROS 2 recorders do), ms.
+    #[serde(default = "default_reorder")]
+    #[schemars(range(min = 0.0, max = 60000.0))]
+    pub reorder_ms: f64,
+}
+
+/// The topics flow's recorder writes, as defaults.
+mod topics {
+    pub fn left() -> String {
+        super::super::LEFT.into()
+    }
+    pub fn right() -> String {
+        super::super::RIGHT.into()
+    }
+    pub fn image() -> String {
+        super::super::IMAGE.into()
+    }
+    pub fn pose() -> String {
+        super::super::POSE.into()
+    }
+    pub fn truth() -> String {
+        super::super::TRUTH.into()
+    }
+    pub fn orientation() -> String {
+        super::super::ORIENTATION.into()
+    }
+    pub fn acceleration() -> String {
+        super::super::ACCELERATION.into()
+    }
+    pub fn gps() -> String {
+        super::super::GPS.into()
+    }
+}
+
+fn default_pair_tolerance() -> f64 {
+    20.0
+}
+
+fn one() -> u32 {
+    1
+}
+
+fn default_reorder() -> f64 {
+    500.0
+}
+
+/// Output ports, by index.
+const STEREO: usize = 0;
+const IMAGE: usize = 1;
+const POSE: usize = 2;
+const TRUTH: usize = 3;
+const ORIENTATION: usize = 4;
+const ACCELERATION: usize = 5;
+const GPS: usize = 6;
+
+impl BuiltinOperator for McapReplay {
+    const NAME: &'static str = "mcap.replay";
+    const KIND: NodeKind = NodeKind::Source { live: false };
+
+    fn outputs() -> Vec<PortSpec> {
+        vec![
+            PortSpec::new("stereo", PortType::Stereo, "Left and right images paired by capture time"),
+            PortSpec::new("image", PortType::Image, "Single images"),
+            PortSpec::new("pose", PortType::Pose, "Estimated poses"),
+            PortSpec::new("truth", PortType::Pose, "Ground-truth poses"),
+            PortSpec::new("orientation", PortType::Orientation, "Rotation-vector samples"),
+            PortSpec::new("acceleration", PortType::Acceleration, "Linear-acceleration samples"),
+            PortSpec::new("gps", PortType::Gps, "GPS fixes"),
+        ]
+    }
+
+    fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
+        let path = ctx.resolve(&self.path);
+        if !path.is_file() {
+            return Err(BuildError::param("path", format!("no recording at `{}`", path.display()))
+                .help("record one with `flow sim` or a graph with an `mcap.record` node"));
+        }
+        integrity(&path).map_err(|e| BuildError::param("path", e.to_string()))?;
+        if self.end_s > 0.0 && self.end_s <= self.start_s {
+            return Err(BuildError::param("end_s", "`end_s` must come after `start_s` (or be 0 for the end)"));
+        }
+        Ok(())
+    }
+
+    fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        let path = ctx.resolve(&self.path);
+        let expected = expected_messages(&path, &self);
+        Ok(NodeImpl::Source(Box::new(Replay {
+            path,
+            config: self,
+            reader: None,
+            loop_index: 0,
+            loop_offset: 0,
+            first_log: None,
+            last_stamp: 0,
+            pending_left: None,
+            pending_right: None,
+            window: BinaryHeap::new(),
+            read: 0,
+            expected,
+        })))
+    }
+}
+
+/// How many messages a finished recording will give, from its summary.
+fn expected_messages(path: &std::path::Path, config: &McapReplay) -> Option<u64> {
+    let file = File::open(path).ok()?;
+    // SAFETY: the file is only read; a recording changing under a replay
+    // would give wrong counts for the progress bar, nothing worse.
+    let map = unsafe { memmap2::Mmap::map(&file) }.ok()?;
+    let summary = mcap::Summary::read(&map).ok()??;
+    let stats = summary.stats?;
+    let count = |topic: &str| {
+        summary
+            .channels
+            .values()
+            .filter(|c| c.topic == topic)
+            .map(|c| stats.channel_message_counts.get(&c.id).copied().unwrap_or(0))
+            .sum::<u64>()
+    };
+    let topics = [&config.image, &config.pose, &config.truth, &config.orientation, &config.acceleration, &config.gps];
+    let per_loop = count(&config.left) + topics.iter().map(|t| count(t)).sum::<u64>() + 2 * count(&config.imu);
+    Some(per_loop * config.loops as u64)
+}
+
+/// A decoded image and its capture time.
+struct Captured {
+    image: Image,
+    capture_ns: i64,
+    stamp_ns: i64,
+}
+
+struct Replay {
+    path: PathBuf,
+    config: McapReplay,
+    reader: Option<mcap::io::MessageReader<BufReader<File>>>,
+    loop_index: u32,
+    /// Added to stamps so they keep increasing across loops.
+    loop_offset: i64,
+    first_log: Option<u64>,
+    last_stamp: i64,
+    pending_left: Option<Captured>,
+    pending_right: Option<Captured>,
+    /// Messages read but not yet replayed, earliest log time first.
+    window: BinaryHeap<Reverse<Queued>>,
+    /// Messages read so far in this loop (ties keep file order).
+    read: u64,
+    expected: Option<u64>,
+}
+
+/// A message waiting in the reorder window.
+struct Queued(u64, u64, mcap::Message<'static>);
+
+impl PartialEq for Queued {
+    fn eq(&self, other: &Self) -> bool {
+        (self.0, self.1) == (other.0, other.1)
+    }
+}
+
+impl Eq for Queued {}
+
+impl PartialOrd for Queued {
+    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl Ord for Queued {
+    fn cmp(&self, other: &Self) -> Ordering {
+        (self.0, self.1).cmp(&(other.0, other.1))
+    }
+}
+
+impl Source for Replay {
+    fn produce(&mut self, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
+        if self.reader.is_none() && self.window.is_empty() {
+            if self.loop_index == self.config.loops {
+                return Ok(SourceStatus::End);
+            }
+            let file = File::open(&self.path).map_err(|e| format!("cannot open `{}`: {e}", self.path.display()))?;
+            self.reader = Some(mcap::io::MessageReader::new(BufReader::new(file)));
+            self.loop_index += 1;
+        }
+        let window = (self.config.reorder_ms * 1e6) as u64;
+        // Read until the earliest waiting message is a window older than the
+        // latest read one, or the file ends.
+        loop {
+            let earliest = self.window.peek().map(|Reverse(q)| q.0);
+            let latest = self.window.iter().map(|Reverse(q)| q.0).max();
+            if matches!((earliest, latest), (Some(e), Some(l)) if l - e >= window) {
+                break;
+            }
+            match self.reader.as_mut().and_then(Iterator::next) {
+                Some(Ok(message)) => {
+                    self.read += 1;
+                    self.window.push(Reverse(Queued(message.log_time, self.read, message)));
+                }
+                Some(Err(error)) => {
+                    self.warn_truncated(&error.to_string());
+                    self.reader = None;
+                    break;
+                }
+                None => {
+                    self.reader = None;
+                    break;
+                }
+            }
+        }
+        match self.window.pop() {
+            Some(Reverse(Queued(_, _, message))) => self.replay(&message, out),
+            None => {
+                self.end_loop();
+                Ok(SourceStatus::Continue)
+            }
+        }
+    }
+
+    fn expected_messages(&self) -> Option<u64> {
+        self.expected
+    }
+}
+
+impl Replay {
+    fn end_loop(&mut self) {
+        self.reader = None;
+        self.window.clear();
+        self.pending_left = None;
+        self.pending_right = None;
+        // The next loop starts just after this one's last stamp.
+        self.loop_offset = self.last_stamp + 1 - self.first_log.map_or(0, |f| f as i64);
+        self.first_log = None;
+    }
+
+    fn warn_truncated(&self, error: &str) {
+        match integrity(&self.path) {
+            Ok(i) => tracing::warn!(
+                file = %self.path.display(),
+                "the recording is truncated or damaged ({error}): replayed up to its last intact chunk; {} of {} bytes ({:.1}%) could not be read",
+                i.lost_bytes(),
+                i.total_bytes,
+                100.0 * i.lost_bytes() as f64 / i.total_bytes.max(1) as f64
+            ),
+            Err(e) => tracing::warn!(file = %self.path.display(), "the recording is damaged ({error}; {e})"),
+        }
+    }
+
+    fn replay(&mut self, message: &mcap::Message<'_>, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
+        let first = *self.first_log.get_or_insert(message.log_time);
+        let offset_s = (message.log_time - first) as f64 / 1e9;
+        if offset_s < self.config.start_s {
+            return Ok(SourceStatus::Continue);
+        }
+        if self.config.end_s > 0.0 && offset_s > self.config.end_s {
+            self.end_loop();
+            return Ok(SourceStatus::Continue);
+        }
+        let topic = message.channel.topic.as_str();
+        let schema = message.channel.schema.as_ref().map_or("", |s| s.name.as_str());
+        let data: &[u8] = &message.data;
+        let log_stamp = self.loop_offset + message.log_time as i64;
+        let stamp_of = |header_ns: i64| match self.config.stamp {
+            StampSource::Log => log_stamp,
+            StampSource::Header => self.loop_offset + header_ns,
+        };
+        let wrong =
+            |output: &str| format!("topic `{topic}` has schema `{schema}`, which mcap.replay cannot read as {output}");
+        let c = &self.config;
+        if topic == c.left || topic == c.right {
+            let (image, capture_ns) = decode_image(schema, data).ok_or_else(|| wrong("an image"))??;
+            let captured = Captured { image, capture_ns, stamp_ns: stamp_of(capture_ns) };
+            if topic == c.left {
+                self.pending_left = Some(captured);
+            } else {
+                self.pending_right = Some(captured);
+            }
+            return self.pair(out);
+        }
+        let (port, stamp, payload) = if topic == c.image {
+            let (image, capture_ns) = decode_image(schema, data).ok_or_else(|| wrong("an image"))??;
+            (IMAGE, stamp_of(capture_ns), Payload::Image(image))
+        } else if topic == c.pose || topic == c.truth {
+            if schema != "foxglove.PoseInFrame" {
+                return Err(wrong("a pose").into());
+            }
+            let pose = PoseInFrame::decode(data)?;
+            let port = if topic == c.pose { POSE } else { TRUTH };
+            let header = pose.timestamp.as_ref().map_or(message.log_time as i64, nanos);
+            (port, stamp_of(header), Payload::Pose(Arc::new(pose_from(&pose))))
+        } else if topic == c.orientation && schema == "flow.RotationVector" {
+            let v: serde_json::Value = serde_json::from_slice(data)?;
+            let q = |k: &str| v[k].as_f64().ok_or_else(|| format!("{topic}: `{k}` is missing"));
+            let rotation = UnitQuaternion::from_quaternion(Quaternion::new(q("w")?, q("x")?, q("y")?, q("z")?));
+            let orientation = Orientation { rotation, accuracy_rad: v["accuracy_rad"].as_f64() };
+            (ORIENTATION, stamp_of(v["timestamp_ns"].as_i64().unwrap_or(log_stamp)), Payload::Orientation(orientation))
+        } else if topic == c.acceleration && schema == "flow.LinearAcceleration" {
+            let v: serde_json::Value = serde_json::from_slice(data)?;
+            let a = |k: &str| v[k].as_f64().ok_or_else(|| format!("{topic}: `{k}` is missing"));
+            let linear = Vector3::new(a("x")?, a("y")?, a("z")?);
+            (
+                ACCELERATION,
+                stamp_of(v["timestamp_ns"].as_i64().unwrap_or(log_stamp)),
+                Payload::Acceleration(Acceleration { linear }),
+            )
+        } else if topic == c.gps {
+            let (fix, header) = decode_gps(schema, data).ok_or_else(|| wrong("a GPS fix"))??;
+            (GPS, stamp_of(header.unwrap_or(message.log_time as i64)), Payload::Gps(Arc::new(fix)))
+        } else if !c.imu.is_empty() && topic == c.imu {
+            if schema != "sensor_msgs/msg/Imu" {
+                return Err(wrong("an IMU sample").into());
+            }
+            let imu: ros2::Imu = ros2::decode(data)?;
+            let q = &imu.orientation;
+            let a = &imu.linear_acceleration;
+            let stamp = self.stamp(stamp_of(imu.header.stamp.nanos()));
+            let rotation = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z));
+            out.send_at(ORIENTATION, stamp, Payload::Orientation(Orientation { rotation, accuracy_rad: None }))?;
+            out.send_at(
+                ACCELERATION,
+                stamp,
+                Payload::Acceleration(Acceleration { linear: Vector3::new(a.x, a.y, a.z) }),
+            )?;
+            return Ok(SourceStatus::Continue);
+        } else {
+            return Ok(SourceStatus::Continue);
+        };
+        let stamp = self.stamp(stamp);
+        out.send_at(port, stamp, payload)?;
+        Ok(SourceStatus::Continue)
+    }
+
+    /// A dataset-clock stamp, never below the previous one (downstream merges need order).
+    fn stamp(&mut self, nanos: i64) -> Timestamp {
+        self.last_stamp = self.last_stamp.max(nanos);
+        Timestamp::dataset(self.last_stamp)
+    }
+
+    /// Emits a stereo message once a left and a right image close enough in time are both here.
+    fn pair(&mut self, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
+        let tolerance = (self.config.pair_tolerance_ms * 1e6) as i64;
+        let (Some(left), Some(right)) = (&self.pending_left, &self.pending_right) else {
+            return Ok(SourceStatus::Continue);
+        };
+        let skew = right.capture_ns - left.capture_ns;
+        if skew.abs() > tolerance {
+            // Keep the newer of the two: it may still find its partner.
+            if left.capture_ns < right.capture_ns {
+                self.pending_left = None;
+            } else {
+                self.pending_right = None;
+            }
+            return Ok(SourceStatus::Continue);
+        }
+        let (left, right) = (self.pending_left.take().expect("checked"), self.pending_right.take().expect("checked"));
+        // A pair is stamped with its left image's capture, as live capture stamps it.
+        let stamp = self.stamp(left.stamp_ns);
+        let pair = StereoPair { left: left.image, right: right.image, skew_ns: Some(skew) };
+        out.send_at(STEREO, stamp, Payload::Stereo(Arc::new(pair)))?;
+        Ok(SourceStatus::Continue)
+    }
+}
+
+fn pose_from(pose: &PoseInFrame) -> Pose {
+    let p = pose.pose.as_ref();
+    let t = p.and_then(|p| p.position.as_ref()).map_or([0.0; 3], |v| [v.x, v.y, v.z]);
+    let q = p.and_then(|p| p.orientation.as_ref()).map_or([1.0, 0.0, 0.0, 0.0], |q| [q.w, q.x, q.y, q.z]);
+    let rotation = UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]));
+    Pose {
+        transform: Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), rotation),
+        frame: pose.frame_id.as_str().into(),
+    }
+}
+
+/// An image of a supported schema, with its capture time; `None` for other schemas.
+fn decode_image(schema: &str, data: &[u8]) -> Option<Result<(Image, i64), NodeError>> {
+    let result = match schema {
+        "foxglove.RawImage" => RawImage::decode(data).map_err(NodeError::from).and_then(|raw| {
+            let stamp = raw.timestamp.as_ref().map_or(0, nanos);
+            Ok((raw_image(raw.width, raw.height, raw.step, &raw.encoding, false, raw.data)?, stamp))
+        }),
+        "foxglove.CompressedImage" => CompressedImage::decode(data)
+            .map_err(NodeError::from)
+            .and_then(|c| Ok((decode_compressed(&c.data)?, c.timestamp.as_ref().map_or(0, nanos)))),
+        "sensor_msgs/msg/Image" => ros2::decode::<ros2::Image>(data).map_err(NodeError::from).and_then(|m| {
+            let image = raw_image(m.width, m.height, m.step, &m.encoding, m.is_bigendian != 0, m.data.into())?;
+            Ok((image, m.header.stamp.nanos()))
+        }),
+        "sensor_msgs/msg/CompressedImage" => ros2::decode::<ros2::CompressedImage>(data)
+            .map_err(NodeError::from)
+            .and_then(|m| Ok((decode_compressed(&m.data)?, m.header.stamp.nanos()))),
+        _ => return None,
+    };
+    Some(result)
+}
+
+fn raw_image(
+    width: u32,
+    height: u32,
+    step: u32,
+    encoding: &str,
+    big_endian: bool,
+    data: bytes::Bytes,
+) -> Result<Image, NodeError> {
+    let format = match encoding {
+        "mono8" | "8UC1" => PixelFormat::Gray8,
+        "mono16" | "16UC1" => PixelFormat::Gray16,
+        "rgb8" => PixelFormat::Rgb8,
+        "bgr8" => PixelFormat::Bgr8,
+        other => {
+            return Err(format!("images encoded `{other}` are not supported (mono8, mono16, rgb8, bgr8 are)").into());
+        }
+    };
+    let data = if format == PixelFormat::Gray16 && big_endian != cfg!(target_endian = "big") {
+        data.chunks_exact(2).flat_map(|p| [p[1], p[0]]).collect::<Vec<u8>>().into()
+    } else {
+        data
+    };
+    Ok(Image::new(width, height, step as usize, format, data)?)
+}
+
+fn decode_compressed(data: &[u8]) -> Result<Image, NodeError> {
+    let decoded = image::load_from_memory(data)?;
+    let (w, h) = (decoded.width(), decoded.height());
+    Ok(match decoded {
+        image::DynamicImage::ImageLuma8(gray) => Image::packed(w, h, PixelFormat::Gray8, gray.into_raw())?,
+        image::DynamicImage::ImageLuma16(gray) => {
+            let bytes: Vec<u8> = gray.into_raw().iter().flat_map(|v| v.to_ne_bytes()).collect();
+            Image::packed(w, h, PixelFormat::Gray16, bytes)?
+        }
+        other => Image::packed(w, h, PixelFormat::Rgb8, other.into_rgb8().into_raw())?,
+    })
+}
+
+/// A GPS fix of a supported schema, with its header time; `None` for other schemas.
+fn decode_gps(schema: &str, data: &[u8]) -> Option<Result<(GpsFix, Option<i64>), NodeError>> {
+    let accuracy = |covariance: &[f64]| covariance.first().filter(|v| **v > 0.0).map(|v| v.sqrt());
+    let result = match schema {
+        "foxglove.LocationFix" => LocationFix::decode(data).map_err(NodeError::from).map(|f| {
+            let fix = GpsFix {
+                latitude_deg: f.latitude,
+                longitude_deg: f.longitude,
+                altitude_m: Some(f.altitude),
+                accuracy_m: accuracy(&f.position_covariance),
+                speed_mps: None,
+                bearing_deg: f.heading,
+            };
+            (fix, f.timestamp.as_ref().map(nanos))
+        }),
+        "sensor_msgs/msg/NavSatFix" => ros2::decode::<ros2::NavSatFix>(data).map_err(NodeError::from).map(|f| {
+            let fix = GpsFix {
+                latitude_deg: f.latitude,
+                longitude_deg: f.longitude,
+                altitude_m: Some(f.altitude),
+                accuracy_m: accuracy(&f.position_covariance),
+                speed_mps: None,
+                bearing_deg: None,
+            };
+            (fix, Some(f.header.stamp.nanos()))
+        }),
+        _ => return None,
+    };
+    Some(result)
+}

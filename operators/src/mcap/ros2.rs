@@ -1,0 +1,102 @@
+//! The ROS 2 messages `mcap.replay` understands, in CDR (the encoding ROS 2
+//! bags stored as MCAP use). Field order and types follow the `.msg` files.
+
+use serde::Deserialize;
+
+/// builtin_interfaces/msg/Time
+#[derive(Debug, Deserialize)]
+pub(super) struct Time {
+    pub sec: i32,
+    pub nanosec: u32,
+}
+
+impl Time {
+    pub(super) fn nanos(&self) -> i64 {
+        self.sec as i64 * 1_000_000_000 + self.nanosec as i64
+    }
+}
+
+/// std_msgs/msg/Header
+#[derive(Debug, Deserialize)]
+pub(super) struct Header {
+    pub stamp: Time,
+    #[allow(dead_code)] // part of the wire format
+    pub frame_id: String,
+}
+
+/// sensor_msgs/msg/Image
+#[derive(Debug, Deserialize)]
+pub(super) struct Image {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub encoding: String,
+    pub is_bigendian: u8,
+    pub step: u32,
+    pub data: Vec<u8>,
+}
+
+/// sensor_msgs/msg/CompressedImage
+#[derive(Debug, Deserialize)]
+pub(super) struct CompressedImage {
+    pub header: Header,
+    #[allow(dead_code)] // the image's own bytes say what they are
+    pub format: String,
+    pub data: Vec<u8>,
+}
+
+/// geometry_msgs/msg/Quaternion
+#[derive(Debug, Deserialize)]
+pub(super) struct Quaternion {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub w: f64,
+}
+
+/// geometry_msgs/msg/Vector3
+#[derive(Debug, Deserialize)]
+pub(super) struct Vector3 {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+/// sensor_msgs/msg/Imu
+#[derive(Debug, Deserialize)]
+#[allow(dead_code)] // covariances and rates are part of the wire format
+pub(super) struct Imu {
+    pub header: Header,
+    pub orientation: Quaternion,
+    pub orientation_covariance: [f64; 9],
+    pub angular_velocity: Vector3,
+    pub angular_velocity_covariance: [f64; 9],
+    pub linear_acceleration: Vector3,
+    pub linear_acceleration_covariance: [f64; 9],
+}
+
+/// sensor_msgs/msg/NavSatStatus
+#[derive(Debug, Deserialize)]
+#[allow(dead_code)] // part of the wire format
+pub(super) struct NavSatStatus {
+    pub status: i8,
+    pub service: u16,
+}
+
+/// sensor_msgs/msg/NavSatFix
+#[derive(Debug, Deserialize)]
+#[allow(dead_code)] // part of the wire format
+pub(super) struct NavSatFix {
+    pub header: Header,
+    pub status: NavSatStatus,
+    pub latitude: f64,
+    pub longitude: f64,
+    pub altitude: f64,
+    pub position_covariance: [f64; 9],
+    pub position_covariance_type: u8,
+}
+
+/// Decodes a CDR message (with its 4-byte encapsulation header).
+pub(super) fn decode<'de, T: Deserialize<'de>>(data: &'de [u8]) -> Result<T, cdr::Error> {
+    cdr::deserialize(data)
+}
