@@ -19,6 +19,8 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sources::counter::Counter>();
     registry.register::<sources::ticker::Ticker>();
     registry.register::<sources::pattern::Pattern>();
+    registry.register::<sources::kitti::KittiReplay>();
+    registry.register::<sources::euroc::EurocReplay>();
     registry.register::<transforms::passthrough::Passthrough>();
     registry.register::<transforms::fail::Fail>();
     registry.register::<transforms::scale::Scale>();

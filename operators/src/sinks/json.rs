@@ -114,7 +114,20 @@ fn summary(payload: &Payload) -> Value {
         Payload::Bytes(blob) => {
             json!({ "schema": &*blob.schema, "len": blob.data.len(), "digest": digest(&blob.data) })
         }
-        other => json!(format!("{other:?}")),
+        Payload::Pose(p) => {
+            let (t, q) = (p.transform.translation.vector, p.transform.rotation);
+            json!({ "frame": &*p.frame, "translation": [t.x, t.y, t.z], "rotation_wxyz": [q.w, q.i, q.j, q.k] })
+        }
+        Payload::Orientation(o) => {
+            let q = o.rotation;
+            json!({ "rotation_wxyz": [q.w, q.i, q.j, q.k], "accuracy_rad": o.accuracy_rad })
+        }
+        Payload::Acceleration(a) => json!([a.linear.x, a.linear.y, a.linear.z]),
+        Payload::Gps(g) => json!({
+            "latitude_deg": g.latitude_deg, "longitude_deg": g.longitude_deg, "altitude_m": g.altitude_m,
+            "accuracy_m": g.accuracy_m, "speed_mps": g.speed_mps, "bearing_deg": g.bearing_deg,
+        }),
+        Payload::PointCloud(c) => json!({ "points": c.points.len() }),
     }
 }
 

@@ -1,5 +1,8 @@
 //! Built-in sources.
 
 pub mod counter;
+mod dataset;
+pub mod euroc;
+pub mod kitti;
 pub mod pattern;
 pub mod ticker;
