@@ -2,6 +2,7 @@
 
 mod describe;
 mod run;
+mod sim;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -26,6 +27,8 @@ struct Cli {
 enum Command {
     /// Run a graph until its sources end (or Ctrl-C), then print its metrics.
     Run(run::RunArgs),
+    /// Simulate a scenario (stereo rig and phone, with ground truth) into an MCAP recording.
+    Sim(sim::SimArgs),
     /// Validate a graph without running it; reports every problem at once.
     Check {
         /// The graph file.
@@ -82,6 +85,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
     }
     match cli.command {
         Command::Run(args) => run::run(&registry, &args),
+        Command::Sim(args) => sim::sim(&registry, &args),
         Command::Check { graph } => {
             let plan = load_plan(&graph, &registry)?;
             plan.check_context()?;

@@ -43,7 +43,24 @@ pub fn run(registry: &Registry, args: &RunArgs) -> anyhow::Result<ExitCode> {
         bail!("--speed must be a positive number, got {speed}");
     }
     let plan = super::load_plan(&args.graph, registry)?;
-    let running = flow_engine::start(&plan, &RunOptions { speed, workers: args.workers })?;
+    let how =
+        How { options: RunOptions { speed, workers: args.workers }, quiet: args.quiet, metrics: args.metrics.clone() };
+    execute(&plan, &how)
+}
+
+/// How to run a plan and what to show.
+pub struct How {
+    /// Pacing and workers.
+    pub options: RunOptions,
+    /// No progress bar, no table.
+    pub quiet: bool,
+    /// Where to write the metrics JSON.
+    pub metrics: Option<PathBuf>,
+}
+
+/// Runs a checked plan with a progress bar and Ctrl-C handling, and reports.
+pub fn execute(plan: &flow_engine::Plan, how: &How) -> anyhow::Result<ExitCode> {
+    let running = flow_engine::start(plan, &how.options)?;
 
     static INTERRUPTS: AtomicBool = AtomicBool::new(false);
     let stop = running.stop_token();
@@ -58,7 +75,7 @@ pub fn run(registry: &Registry, args: &RunArgs) -> anyhow::Result<ExitCode> {
     })
     .context("installing the Ctrl-C handler")?;
 
-    let bar = progress_bar(args.quiet, running.progress().expected);
+    let bar = progress_bar(how.quiet, running.progress().expected);
     while !running.is_finished() {
         bar.set_position(running.progress().sent);
         std::thread::sleep(Duration::from_millis(50));
@@ -66,11 +83,11 @@ pub fn run(registry: &Registry, args: &RunArgs) -> anyhow::Result<ExitCode> {
     bar.finish_and_clear();
     let report = running.wait();
 
-    if let Some(path) = &args.metrics {
+    if let Some(path) = &how.metrics {
         let json = serde_json::to_string_pretty(&report)?;
         std::fs::write(path, json).with_context(|| format!("writing metrics to {}", path.display()))?;
     }
-    if !args.quiet {
+    if !how.quiet {
         println!("{}", report.summary_table());
     }
     if let Some(failure) = report.failures.first() {

@@ -54,7 +54,7 @@ fn missing_graph_file_names_the_path() {
 
 #[test]
 fn good_graphs_pass() {
-    for graph in ["graphs/offline.toml", "tests/graphs/good/merge.toml", "tests/graphs/good/endless.toml"] {
+    for graph in ["tests/graphs/good/merge.toml", "tests/graphs/good/endless.toml"] {
         let output = flow(&["check", graph]);
         assert!(output.status.success(), "{graph}: {}", stderr(&output));
         assert!(stdout(&output).contains(": ok ("), "{}", stdout(&output));

@@ -19,6 +19,8 @@ use crate::queue::{Edge, Taken};
 
 /// One input of a node.
 pub(crate) struct MergeInput {
+    /// The input port it feeds, reported with each message and used to break ties.
+    port: usize,
     edge: Arc<Edge>,
     /// The producing node's largest sent stamp.
     watermark: Arc<AtomicI64>,
@@ -30,8 +32,8 @@ pub(crate) struct MergeInput {
 }
 
 impl MergeInput {
-    pub(crate) fn new(edge: Arc<Edge>, watermark: Arc<AtomicI64>, lateness: Option<Duration>) -> Self {
-        Self { edge, watermark, lateness, buffer: VecDeque::new(), head: None, done: false }
+    pub(crate) fn new(port: usize, edge: Arc<Edge>, watermark: Arc<AtomicI64>, lateness: Option<Duration>) -> Self {
+        Self { port, edge, watermark, lateness, buffer: VecDeque::new(), head: None, done: false }
     }
 
     fn refill(&mut self) {
@@ -48,8 +50,9 @@ impl MergeInput {
     }
 
     /// Whether this input could still send something that sorts before the
-    /// candidate (`stamp`, from input `index`); it may take a head meanwhile.
-    fn may_precede(&mut self, my_index: usize, stamp: i64, index: usize) -> bool {
+    /// candidate (`stamp`, on port `index`); it may take a head meanwhile.
+    fn may_precede(&mut self, stamp: i64, index: usize) -> bool {
+        let my_index = self.port;
         if self.head.is_some() || self.done {
             return false;
         }
@@ -77,7 +80,7 @@ pub(crate) struct MergeCounters {
 
 /// The outcome of [`Merge::poll`].
 pub(crate) enum Poll {
-    /// The next message in order, and the input it came from.
+    /// The next message in order, and the input port it came to.
     Ready(usize, Message),
     /// Nothing can be delivered yet; a push, a watermark or (if given) this
     /// deadline will change that.
@@ -107,13 +110,13 @@ impl Merge {
                 .inputs
                 .iter()
                 .enumerate()
-                .filter_map(|(i, input)| input.head.as_ref().map(|m| (m.header.stamp.nanos, i)))
+                .filter_map(|(i, input)| input.head.as_ref().map(|m| (m.header.stamp.nanos, input.port, i)))
                 .min();
-            let Some((stamp, index)) = candidate else {
+            let Some((stamp, port, index)) = candidate else {
                 return if self.inputs.iter().all(|i| i.done) { Poll::Ended } else { Poll::Pending(None) };
             };
             let blockers: Vec<usize> =
-                (0..self.inputs.len()).filter(|&j| self.inputs[j].may_precede(j, stamp, index)).collect();
+                (0..self.inputs.len()).filter(|&j| self.inputs[j].may_precede(stamp, port)).collect();
             // A blocker that took a head meanwhile sorts first: pick again.
             if blockers.iter().any(|&j| self.inputs[j].head.is_some()) {
                 continue;
@@ -139,7 +142,7 @@ impl Merge {
         }
         self.last_stamp = self.last_stamp.max(msg.header.stamp.nanos);
         self.waiting_since = None;
-        Poll::Ready(index, msg)
+        Poll::Ready(self.inputs[index].port, msg)
     }
 
     /// Tells every producer that nothing more will be read.
@@ -189,8 +192,8 @@ mod tests {
         a.close();
         b.close();
         let mut merge = Merge::new(vec![
-            MergeInput::new(a, watermark(i64::MIN), None),
-            MergeInput::new(b, watermark(i64::MIN), None),
+            MergeInput::new(0, a, watermark(i64::MIN), None),
+            MergeInput::new(1, b, watermark(i64::MIN), None),
         ]);
         let order: Vec<(usize, i64)> = std::iter::from_fn(|| match merge.poll() {
             Poll::Ready(i, m) => Some((i, m.header.stamp.nanos)),
@@ -207,8 +210,8 @@ mod tests {
         a.push(msg(10));
         let b_watermark = watermark(9);
         let mut merge = Merge::new(vec![
-            MergeInput::new(a, watermark(i64::MIN), None),
-            MergeInput::new(b, b_watermark.clone(), None),
+            MergeInput::new(0, a, watermark(i64::MIN), None),
+            MergeInput::new(1, b, b_watermark.clone(), None),
         ]);
         assert!(matches!(merge.poll(), Poll::Pending(None)), "b may still send something older");
         b_watermark.store(11, Ordering::SeqCst);
@@ -220,8 +223,8 @@ mod tests {
         let (a, b) = (edge(), edge());
         a.push(msg(10));
         let mut merge = Merge::new(vec![
-            MergeInput::new(a.clone(), watermark(i64::MIN), None),
-            MergeInput::new(b.clone(), watermark(i64::MIN), Some(Duration::from_millis(5))),
+            MergeInput::new(0, a.clone(), watermark(i64::MIN), None),
+            MergeInput::new(1, b.clone(), watermark(i64::MIN), Some(Duration::from_millis(5))),
         ]);
         let Poll::Pending(Some(deadline)) = merge.poll() else { panic!("must wait with a deadline") };
         std::thread::sleep(deadline.saturating_duration_since(Instant::now()));

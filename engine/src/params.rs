@@ -92,6 +92,12 @@ pub fn from_schema(schema: &Json) -> (String, Vec<ParamSpec>) {
 }
 
 fn param_type(prop: &Json) -> ParamType {
+    // `Option<T>` of a structured T shows as anyOf [T, null]: the type is T's.
+    if let Some(variants) = prop.get("anyOf").and_then(Json::as_array)
+        && let Some(inner) = variants.iter().find(|v| v.get("type").and_then(Json::as_str) != Some("null"))
+    {
+        return param_type(inner);
+    }
     let choices = |list: &Vec<Json>| list.iter().filter_map(Json::as_str).map(String::from).collect::<Vec<_>>();
     if let Some(list) = prop.get("enum").and_then(Json::as_array) {
         return ParamType::Choice(choices(list));

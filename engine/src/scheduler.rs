@@ -93,13 +93,13 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
                 .collect()
         })
         .collect();
-    let mut inputs: Vec<Vec<(usize, MergeInput)>> = plan.nodes.iter().map(|_| Vec::new()).collect();
+    let mut inputs: Vec<Vec<MergeInput>> = plan.nodes.iter().map(|_| Vec::new()).collect();
     for (id, e) in plan.edges.iter().enumerate() {
         let consumer = pool.waker(task_of[e.to.0].expect("sources have no inputs"));
         let producer = task_of[e.from.0].map(|task| pool.waker(task));
         let edge = Arc::new(Edge::new(e.capacity, e.policy, consumer, producer));
         outputs[e.from.0][e.from.1].edges.push((id, edge.clone()));
-        inputs[e.to.0].push((e.to.1, MergeInput::new(edge, watermarks[e.from.0].clone(), e.lateness)));
+        inputs[e.to.0].push(MergeInput::new(e.to.1, edge, watermarks[e.from.0].clone(), e.lateness));
     }
 
     let expected = built
@@ -113,7 +113,7 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
     let mut threads = Vec::new();
     let mut outcomes = Vec::new();
     let nodes = built.into_iter().zip(&plan.nodes).zip(outputs).zip(inputs).enumerate();
-    for (id, (((node, planned), ports), mut node_inputs)) in nodes {
+    for (id, (((node, planned), ports), node_inputs)) in nodes {
         let runner = NodeRunner {
             on_error: planned.on_error,
             stop: stop.clone(),
@@ -122,9 +122,7 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
         };
         let slot = OutcomeSlot::default();
         outcomes.push(slot.clone());
-        // The merge reports inputs by port index.
-        node_inputs.sort_by_key(|(port, _)| *port);
-        let merge = Merge::new(node_inputs.into_iter().map(|(_, input)| input).collect());
+        let merge = Merge::new(node_inputs);
         match node {
             NodeImpl::Source(source) => {
                 let pacer = options.speed.filter(|_| !planned.live).map(Pacer::new);

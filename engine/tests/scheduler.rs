@@ -500,3 +500,27 @@ fn stop_drains_and_finishes_every_node() {
     assert!(sent > 0);
     assert_eq!(report.node("sink").unwrap().messages_in + dropped, sent, "everything sent was delivered or counted");
 }
+
+#[test]
+fn messages_name_the_port_they_came_to_even_when_earlier_ports_are_unfed() {
+    let f = fixture();
+    let mut registry = f.registry.clone();
+    let seen = f.seen.clone();
+    let inputs = vec![PortSpec::new("first", PortType::Any, "").optional(), PortSpec::new("second", PortType::Any, "")];
+    registry
+        .add(descriptor(
+            "second_only",
+            NodeKind::Sink,
+            inputs,
+            vec![],
+            Box::new(move |_| {
+                NodeImpl::Sink(Box::new(Record { seen: seen.clone(), delay: Duration::ZERO, in_flight: None }))
+            }),
+        ))
+        .unwrap();
+    let graph = "[nodes.src]\nop = \"odd\"\n[nodes.sink]\nop = \"second_only\"\ninputs.second = \"src.out\"\n";
+    flow_engine::run(&plan(&registry, graph), &RunOptions::default()).unwrap();
+    let seen = f.seen.lock().unwrap();
+    assert_eq!(seen.len(), 5_000);
+    assert!(seen.iter().all(|(input, ..)| *input == 1), "port 1, not the first connected input");
+}

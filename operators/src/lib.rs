@@ -7,7 +7,9 @@
 
 #![warn(missing_docs)]
 
+pub mod geo;
 pub mod mcap;
+pub mod sim;
 pub mod sinks;
 pub mod sources;
 pub mod transforms;
@@ -21,6 +23,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sources::pattern::Pattern>();
     registry.register::<sources::kitti::KittiReplay>();
     registry.register::<sources::euroc::EurocReplay>();
+    registry.register::<sim::SimRig>();
     registry.register::<transforms::passthrough::Passthrough>();
     registry.register::<transforms::fail::Fail>();
     registry.register::<transforms::scale::Scale>();

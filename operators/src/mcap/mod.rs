@@ -35,6 +35,12 @@ pub const ACCELERATION: &str = "/phone/linear_acceleration";
 pub const GPS: &str = "/phone/gps";
 /// Density filter verdicts.
 pub const VERDICT: &str = "/filter/verdict";
+/// True rotation (simulations).
+pub const TRUE_ORIENTATION: &str = "/ground_truth/rotation_vector";
+/// True linear acceleration (simulations).
+pub const TRUE_ACCELERATION: &str = "/ground_truth/linear_acceleration";
+/// True position as a fix (simulations).
+pub const TRUE_GPS: &str = "/ground_truth/gps";
 
 /// JSON schema of `flow.RotationVector`.
 pub const ROTATION_VECTOR_SCHEMA: &str = r#"{"title":"flow.RotationVector","description":"Device-to-world rotation (x east, y north, z up) as a unit quaternion","type":"object","properties":{"timestamp_ns":{"type":"integer"},"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"},"accuracy_rad":{"type":["number","null"]}},"required":["timestamp_ns","x","y","z","w"]}"#;

@@ -90,15 +90,29 @@ fn default_chunk_kib() -> u64 {
     1024
 }
 
-const INPUTS: [(&str, PortType, &str); 8] = [
-    ("stereo", PortType::Stereo, "Stereo pairs: /camera/left/image and /camera/right/image"),
-    ("image", PortType::Image, "Images: /camera/image"),
-    ("pose", PortType::Pose, "Estimated poses: /pose and /tf"),
-    ("truth", PortType::Pose, "Ground-truth poses: /ground_truth/pose"),
-    ("orientation", PortType::Orientation, "Rotation vector: /phone/rotation_vector"),
-    ("acceleration", PortType::Acceleration, "Linear acceleration: /phone/linear_acceleration"),
-    ("gps", PortType::Gps, "GPS fixes: /phone/gps"),
-    ("verdict", PortType::Verdict, "Density filter verdicts: /filter/verdict"),
+/// Each input: its name, type, topic and doc.
+const INPUTS: [(&str, PortType, &str, &str); 11] = [
+    ("stereo", PortType::Stereo, super::LEFT, "Stereo pairs: /camera/left/image and /camera/right/image"),
+    ("image", PortType::Image, super::IMAGE, "Images: /camera/image"),
+    ("pose", PortType::Pose, super::POSE, "Estimated poses: /pose and /tf"),
+    ("truth", PortType::Pose, super::TRUTH, "Ground-truth poses: /ground_truth/pose"),
+    ("orientation", PortType::Orientation, super::ORIENTATION, "Rotation vector: /phone/rotation_vector"),
+    ("acceleration", PortType::Acceleration, super::ACCELERATION, "Linear acceleration: /phone/linear_acceleration"),
+    ("gps", PortType::Gps, super::GPS, "GPS fixes: /phone/gps"),
+    ("verdict", PortType::Verdict, super::VERDICT, "Density filter verdicts: /filter/verdict"),
+    (
+        "true_orientation",
+        PortType::Orientation,
+        super::TRUE_ORIENTATION,
+        "True rotation: /ground_truth/rotation_vector",
+    ),
+    (
+        "true_acceleration",
+        PortType::Acceleration,
+        super::TRUE_ACCELERATION,
+        "True acceleration: /ground_truth/linear_acceleration",
+    ),
+    ("true_gps", PortType::Gps, super::TRUE_GPS, "True position: /ground_truth/gps"),
 ];
 
 impl BuiltinOperator for McapRecord {
@@ -106,7 +120,7 @@ impl BuiltinOperator for McapRecord {
     const KIND: NodeKind = NodeKind::Sink;
 
     fn inputs() -> Vec<PortSpec> {
-        INPUTS.iter().map(|(name, ty, doc)| PortSpec::new(name, *ty, doc).optional()).collect()
+        INPUTS.iter().map(|(name, ty, _, doc)| PortSpec::new(name, *ty, doc).optional()).collect()
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
@@ -387,29 +401,24 @@ impl TopicWriter {
 
     fn write(&mut self, input: usize, msg: &Message) -> Result<(), Box<dyn std::error::Error>> {
         let stamp = msg.header.stamp.nanos;
-        match (&msg.payload, INPUTS[input].0) {
-            (Payload::Stereo(pair), _) => {
+        let (port, _, topic, _) = INPUTS[input];
+        match &msg.payload {
+            Payload::Stereo(pair) => {
                 self.image(super::LEFT, stamp, stamp, &pair.left)?;
                 self.image(super::RIGHT, stamp, stamp + pair.skew_ns.unwrap_or(0), &pair.right)
             }
-            (Payload::Image(image), _) => self.image(super::IMAGE, stamp, stamp, image),
-            (Payload::Pose(pose), "truth") => self.pose(super::TRUTH, stamp, pose),
-            (Payload::Pose(pose), _) => self.pose(super::POSE, stamp, pose),
-            (Payload::Orientation(o), _) => {
+            Payload::Image(image) => self.image(topic, stamp, stamp, image),
+            Payload::Pose(pose) => self.pose(topic, stamp, pose),
+            Payload::Orientation(o) => {
                 let q = o.rotation;
                 let value = json!({ "timestamp_ns": stamp, "x": q.i, "y": q.j, "z": q.k, "w": q.w, "accuracy_rad": o.accuracy_rad });
-                self.put_json(super::ORIENTATION, ("flow.RotationVector", super::ROTATION_VECTOR_SCHEMA), stamp, value)
+                self.put_json(topic, ("flow.RotationVector", super::ROTATION_VECTOR_SCHEMA), stamp, value)
             }
-            (Payload::Acceleration(a), _) => {
+            Payload::Acceleration(a) => {
                 let value = json!({ "timestamp_ns": stamp, "x": a.linear.x, "y": a.linear.y, "z": a.linear.z });
-                self.put_json(
-                    super::ACCELERATION,
-                    ("flow.LinearAcceleration", super::LINEAR_ACCELERATION_SCHEMA),
-                    stamp,
-                    value,
-                )
+                self.put_json(topic, ("flow.LinearAcceleration", super::LINEAR_ACCELERATION_SCHEMA), stamp, value)
             }
-            (Payload::Gps(fix), _) => {
+            Payload::Gps(fix) => {
                 // LocationFix covariance: diagonal, from the reported accuracy (1 sigma).
                 let (covariance, kind) = match fix.accuracy_m {
                     Some(sigma) => (vec![sigma * sigma, 0.0, 0.0, 0.0, sigma * sigma, 0.0, 0.0, 0.0, sigma * sigma], 2),
@@ -428,13 +437,13 @@ impl TopicWriter {
                     color: None,
                     metadata: Vec::new(),
                 };
-                self.put(super::GPS, stamp, stamp, &location)
+                self.put(topic, stamp, stamp, &location)
             }
-            (Payload::Verdict(v), _) => {
+            Payload::Verdict(v) => {
                 let value = json!({ "frame_seq": v.frame_seq, "density": v.density, "kept": v.kept });
-                self.put_json(super::VERDICT, ("flow.FrameVerdict", super::VERDICT_SCHEMA), stamp, value)
+                self.put_json(topic, ("flow.FrameVerdict", super::VERDICT_SCHEMA), stamp, value)
             }
-            (other, port) => Err(format!("input `{port}` cannot record a {} message", other.port_type()).into()),
+            other => Err(format!("input `{port}` cannot record a {} message", other.port_type()).into()),
         }
     }
 }

@@ -71,7 +71,8 @@ pub struct McapReplay {
     /// Topic of sensor_msgs/msg/Imu, feeding `orientation` and `acceleration` (ROS 2 bags).
     #[serde(default)]
     pub imu: String,
-    /// Largest capture-time difference of a left and a right image paired into one stereo message, ms.
+    /// Largest capture-time difference of a left and a right image paired into one stereo
+    /// message, ms (images logged at the same time, as flow records pairs, always pair).
     #[serde(default = "default_pair_tolerance")]
     #[schemars(range(min = 0.0, max = 10000.0))]
     pub pair_tolerance_ms: f64,
@@ -221,6 +222,8 @@ struct Captured {
     image: Image,
     capture_ns: i64,
     stamp_ns: i64,
+    /// The recording's log time: flow's recorder gives both images of a pair the same one.
+    log_time: u64,
 }
 
 struct Replay {
@@ -360,7 +363,7 @@ impl Replay {
         let c = &self.config;
         if topic == c.left || topic == c.right {
             let (image, capture_ns) = decode_image(schema, data).ok_or_else(|| wrong("an image"))??;
-            let captured = Captured { image, capture_ns, stamp_ns: stamp_of(capture_ns) };
+            let captured = Captured { image, capture_ns, stamp_ns: stamp_of(capture_ns), log_time: message.log_time };
             if topic == c.left {
                 self.pending_left = Some(captured);
             } else {
@@ -434,7 +437,7 @@ impl Replay {
             return Ok(SourceStatus::Continue);
         };
         let skew = right.capture_ns - left.capture_ns;
-        if skew.abs() > tolerance {
+        if left.log_time != right.log_time && skew.abs() > tolerance {
             // Keep the newer of the two: it may still find its partner.
             if left.capture_ns < right.capture_ns {
                 self.pending_left = None;

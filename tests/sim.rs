@@ -1,0 +1,191 @@
+//! The simulator: deterministic, with the skew, ground truth and phone
+//! sensors the scenarios describe, written by `flow sim` into MCAP.
+
+mod common;
+
+use std::path::Path;
+
+use common::{flow_in, root, stderr, stdout};
+
+fn run(dir: &Path, graph: &str) -> Vec<serde_json::Value> {
+    std::fs::write(dir.join("g.toml"), graph).unwrap();
+    let output = flow_in(dir, &["run", "--quiet", "g.toml"]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    serde_json::from_str(&std::fs::read_to_string(dir.join("out.json")).unwrap()).unwrap()
+}
+
+fn sim_graph(scenario: &str, extra: &str) -> String {
+    format!(
+        r#"
+        [nodes.sim]
+        op = "sim.rig"
+        scenario = "{scenario}"
+        width = 96
+        height = 64
+        {extra}
+        [nodes.log]
+        op = "debug.json"
+        path = "out.json"
+        inputs.in0 = "sim.stereo"
+        inputs.in1 = "sim.truth"
+        inputs.in2 = "sim.orientation"
+        inputs.in3 = "sim.true_orientation"
+        "#
+    )
+}
+
+fn of<'a>(records: &'a [serde_json::Value], input: &str) -> Vec<&'a serde_json::Value> {
+    records.iter().filter(|r| r["input"] == input).collect()
+}
+
+#[test]
+fn the_same_seed_renders_the_same_recording() {
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let graph = sim_graph("parking-loop", "duration_s = 1.0");
+    assert_eq!(run(a.path(), &graph), run(b.path(), &graph));
+    let other = run(a.path(), &sim_graph("parking-loop", "duration_s = 1.0\nseed = 99"));
+    let first = run(b.path(), &graph);
+    assert_ne!(of(&other, "in0")[0]["value"]["left"]["digest"], of(&first, "in0")[0]["value"]["left"]["digest"]);
+}
+
+#[test]
+fn software_sync_skews_up_to_a_frame_and_hardware_sync_not_at_all() {
+    let dir = tempfile::tempdir().unwrap();
+    let software = run(dir.path(), &sim_graph("parking-loop", "duration_s = 2.0"));
+    let skews: Vec<i64> = of(&software, "in0").iter().map(|r| r["value"]["skew_ns"].as_i64().unwrap()).collect();
+    assert_eq!(skews.len(), 60);
+    assert!(skews.iter().all(|s| (0..=33_333_334).contains(s)), "{skews:?}");
+    let mean = skews.iter().sum::<i64>() as f64 / skews.len() as f64;
+    assert!((10e6..23e6).contains(&mean), "uniform over a frame has a mean near 16.7 ms, got {mean}");
+    let hardware = run(dir.path(), &sim_graph("parking-loop", "duration_s = 1.0\nskew = \"hardware\""));
+    assert!(of(&hardware, "in0").iter().all(|r| r["value"]["skew_ns"] == 0));
+}
+
+#[test]
+fn ground_truth_walks_the_loop_and_the_phone_points_to_magnetic_north() {
+    let dir = tempfile::tempdir().unwrap();
+    let records = run(dir.path(), &sim_graph("parking-loop", "duration_s = 20.0"));
+    let truth: Vec<[f64; 3]> = of(&records, "in1")
+        .iter()
+        .map(|r| {
+            let t = &r["value"]["translation"];
+            [t[0].as_f64().unwrap(), t[1].as_f64().unwrap(), t[2].as_f64().unwrap()]
+        })
+        .collect();
+    assert_eq!(truth.len(), 600);
+    assert!((truth[0][2] - 1.5).abs() < 0.05, "the cameras are 1.5 m up: {:?}", truth[0]);
+    let walked: f64 =
+        truth.windows(2).map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt()).sum();
+    assert!((walked - 28.0).abs() < 1.5, "20 s at 1.4 m/s is 28 m, walked {walked:.2}");
+    // The rotation vector's heading differs from the truth by the declination
+    // at Santa Maria (about -16°) plus a little drift.
+    let yaw = |r: &serde_json::Value| {
+        let q: Vec<f64> = r["value"]["rotation_wxyz"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        (2.0 * (q[0] * q[3] + q[1] * q[2])).atan2(1.0 - 2.0 * (q[2] * q[2] + q[3] * q[3])).to_degrees()
+    };
+    let (measured, true_) = (of(&records, "in2"), of(&records, "in3"));
+    assert_eq!(measured.len(), 2000, "100 Hz for 20 s");
+    let offset = (yaw(measured[0]) - yaw(true_[0]) + 540.0) % 360.0 - 180.0;
+    assert!((-19.0..-13.0).contains(&offset), "heading offset {offset:.2}°");
+    assert!(
+        measured[0]["stamp_ns"].as_i64().unwrap() >= 180_000_000,
+        "phone samples are on the phone's clock, 180 ms ahead"
+    );
+    assert_eq!(measured[0]["clock"], serde_json::json!({ "device": 0 }));
+}
+
+#[test]
+fn gps_errors_stay_within_what_the_phone_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = r#"
+        [nodes.sim]
+        op = "sim.rig"
+        scenario = "open-field"
+        width = 32
+        height = 24
+        duration_s = 60.0
+        [nodes.log]
+        op = "debug.json"
+        path = "out.json"
+        inputs.in0 = "sim.gps"
+        inputs.in1 = "sim.true_gps"
+    "#;
+    let records = run(dir.path(), graph);
+    let (fixes, truth) = (of(&records, "in0"), of(&records, "in1"));
+    assert_eq!(fixes.len(), 60, "1 Hz for 60 s");
+    let metres = |a: &serde_json::Value, b: &serde_json::Value| {
+        let lat =
+            (a["value"]["latitude_deg"].as_f64().unwrap() - b["value"]["latitude_deg"].as_f64().unwrap()).to_radians();
+        let lon = (a["value"]["longitude_deg"].as_f64().unwrap() - b["value"]["longitude_deg"].as_f64().unwrap())
+            .to_radians();
+        6_371_008.8 * (lat.powi(2) + (lon * (-29.72f64).to_radians().cos()).powi(2)).sqrt()
+    };
+    let errors: Vec<f64> = fixes.iter().zip(&truth).map(|(f, t)| metres(f, t)).collect();
+    let accuracies: Vec<f64> = fixes.iter().map(|f| f["value"]["accuracy_m"].as_f64().unwrap()).collect();
+    assert!(accuracies.iter().all(|a| (3.0..=12.0).contains(a)), "{accuracies:?}");
+    let rms = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+    assert!((1.0..20.0).contains(&rms), "GPS error rms {rms:.1} m");
+    assert!(
+        errors.windows(2).filter(|w| (w[1] - w[0]).abs() < 5.0).count() > 45,
+        "the error is correlated from fix to fix"
+    );
+}
+
+#[test]
+fn flow_sim_writes_every_stream_and_the_true_rig_into_mcap() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = flow_in(
+        dir.path(),
+        &["sim", "car-loop", "--seconds", "2", "--width", "64", "--height", "48", "-o", "car.mcap", "-q"],
+    );
+    assert!(output.status.success(), "{}", stderr(&output));
+    let info = stdout(&flow_in(dir.path(), &["mcap-info", "car.mcap"]));
+    for topic in [
+        "/camera/left/image",
+        "/camera/right/image",
+        "/ground_truth/pose",
+        "/phone/rotation_vector",
+        "/phone/linear_acceleration",
+        "/phone/gps",
+        "/ground_truth/rotation_vector",
+        "/ground_truth/linear_acceleration",
+        "/ground_truth/gps",
+    ] {
+        assert!(info.contains(topic), "{topic} missing:\n{info}");
+    }
+    let text = String::from_utf8_lossy(&std::fs::read(dir.path().join("car.mcap")).unwrap()).into_owned();
+    assert!(text.contains("flow.rig") && text.contains("declination_deg") && text.contains("left_fx_fy_cx_cy"));
+}
+
+#[test]
+fn the_main_graph_replays_a_simulated_sample() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(dir.path().join("graphs")).unwrap();
+    std::fs::copy(root().join("graphs/offline.toml"), dir.path().join("graphs/offline.toml")).unwrap();
+    let sim = flow_in(
+        dir.path(),
+        &["sim", "parking-loop", "--seconds", "1", "--width", "64", "--height", "48", "-o", "data/sample.mcap", "-q"],
+    );
+    assert!(sim.status.success(), "{}", stderr(&sim));
+    let output = flow_in(dir.path(), &["run", "--quiet", "graphs/offline.toml"]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let records: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out/offline.json")).unwrap()).unwrap();
+    assert_eq!(of(&records, "in0").len(), 30);
+    assert_eq!(of(&records, "in1").len(), 30);
+}
+
+#[test]
+fn a_scenario_file_of_ones_own_runs_and_a_bad_one_is_explained() {
+    let dir = tempfile::tempdir().unwrap();
+    let own =
+        std::fs::read_to_string(root().join("scenarios/parking-loop.toml")).unwrap().replace("parking-loop", "my-loop");
+    std::fs::write(dir.path().join("mine.toml"), own).unwrap();
+    let records = run(dir.path(), &sim_graph("mine.toml", "duration_s = 0.5"));
+    assert_eq!(of(&records, "in0").len(), 15);
+    std::fs::write(dir.path().join("bad.toml"), "[scenario]\nname = \"bad\"\n").unwrap();
+    std::fs::write(dir.path().join("g.toml"), sim_graph("bad.toml", "")).unwrap();
+    let output = flow_in(dir.path(), &["check", "g.toml"]);
+    assert_eq!(output.status.code(), Some(1));
+    assert!(stderr(&output).contains("scenario `bad.toml`: missing field `latitude_deg`"), "{}", stderr(&output));
+}
