@@ -9,6 +9,7 @@
 
 pub mod geo;
 pub mod mcap;
+mod output;
 pub mod sim;
 pub mod sinks;
 pub mod sources;

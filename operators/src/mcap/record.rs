@@ -124,11 +124,7 @@ impl BuiltinOperator for McapRecord {
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
-        let path = ctx.resolve(&self.path);
-        if path.is_dir() {
-            return Err(BuildError::param("path", format!("`{}` is a folder", path.display()))
-                .help("name the file to write, e.g. `recordings/run.mcap`"));
-        }
+        crate::output::check(ctx, &self.path, "recordings/run.mcap")?;
         for file in &self.attach {
             if !ctx.resolve(file).is_file() {
                 return Err(BuildError::param(
@@ -141,13 +137,7 @@ impl BuiltinOperator for McapRecord {
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
-        let path = ctx.resolve(&self.path);
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)
-                .map_err(|e| BuildError::param("path", format!("cannot create folder `{}`: {e}", dir.display())))?;
-        }
-        let file = File::create(&path)
-            .map_err(|e| BuildError::param("path", format!("cannot create `{}`: {e}", path.display())))?;
+        let (path, file) = crate::output::create(ctx, &self.path)?;
         let options = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(self.chunk_kib * 1024))

@@ -98,32 +98,26 @@ pub struct McapReplay {
     pub reorder_ms: f64,
 }
 
-/// The topics flow's recorder writes, as defaults.
+/// The topics flow's recorder writes, as serde defaults.
 mod topics {
-    pub fn left() -> String {
-        super::super::LEFT.into()
+    macro_rules! defaults {
+        ($($name:ident = $topic:ident),* $(,)?) => {$(
+            pub fn $name() -> String {
+                super::super::$topic.into()
+            }
+        )*};
     }
-    pub fn right() -> String {
-        super::super::RIGHT.into()
-    }
-    pub fn image() -> String {
-        super::super::IMAGE.into()
-    }
-    pub fn pose() -> String {
-        super::super::POSE.into()
-    }
-    pub fn truth() -> String {
-        super::super::TRUTH.into()
-    }
-    pub fn orientation() -> String {
-        super::super::ORIENTATION.into()
-    }
-    pub fn acceleration() -> String {
-        super::super::ACCELERATION.into()
-    }
-    pub fn gps() -> String {
-        super::super::GPS.into()
-    }
+
+    defaults!(
+        left = LEFT,
+        right = RIGHT,
+        image = IMAGE,
+        pose = POSE,
+        truth = TRUTH,
+        orientation = ORIENTATION,
+        acceleration = ACCELERATION,
+        gps = GPS,
+    );
 }
 
 fn default_pair_tolerance() -> f64 {

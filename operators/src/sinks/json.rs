@@ -42,30 +42,11 @@ impl BuiltinOperator for Json {
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
-        let path = ctx.resolve(&self.path);
-        if path.is_dir() {
-            return Err(BuildError::param("path", format!("`{}` is a folder", path.display()))
-                .help("name a file to write, e.g. `out/log.json`"));
-        }
-        // The nearest existing ancestor must be a folder to create things in.
-        match path.ancestors().skip(1).find(|a| a.exists()) {
-            Some(existing) if !existing.is_dir() => Err(BuildError::param(
-                "path",
-                format!("`{}` is a file, so `{}` cannot be created", existing.display(), path.display()),
-            )
-            .help("choose a path whose folders are folders")),
-            _ => Ok(()),
-        }
+        crate::output::check(ctx, &self.path, "out/log.json")
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
-        let path = ctx.resolve(&self.path);
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)
-                .map_err(|e| BuildError::param("path", format!("cannot create folder `{}`: {e}", dir.display())))?;
-        }
-        let file = File::create(&path)
-            .map_err(|e| BuildError::param("path", format!("cannot create `{}`: {e}", path.display())))?;
+        let (_, file) = crate::output::create(ctx, &self.path)?;
         let mut out = BufWriter::new(file);
         out.write_all(b"[").map_err(|e| BuildError::param("path", e.to_string()))?;
         Ok(NodeImpl::Sink(Box::new(JsonSink { out, records: 0 })))
