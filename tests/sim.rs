@@ -155,6 +155,15 @@ fn flow_sim_writes_every_stream_and_the_true_rig_into_mcap() {
     }
     let text = String::from_utf8_lossy(&std::fs::read(dir.path().join("car.mcap")).unwrap()).into_owned();
     assert!(text.contains("flow.rig") && text.contains("declination_deg") && text.contains("left_fx_fy_cx_cy"));
+    // Every simulated stream replays, true values included.
+    std::fs::write(
+        dir.path().join("play.toml"),
+        "[nodes.play]\nop = \"mcap.replay\"\npath = \"car.mcap\"\n[nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"play.true_gps\"\ninputs.in1 = \"play.gps\"\ninputs.in2 = \"play.true_acceleration\"\ninputs.in3 = \"play.truth\"\n",
+    )
+    .unwrap();
+    let records = run(dir.path(), &std::fs::read_to_string(dir.path().join("play.toml")).unwrap());
+    assert_eq!((of(&records, "in0").len(), of(&records, "in1").len()), (2, 2));
+    assert_eq!((of(&records, "in2").len(), of(&records, "in3").len()), (200, 60));
 }
 
 #[test]

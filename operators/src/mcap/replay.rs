@@ -71,6 +71,15 @@ pub struct McapReplay {
     /// Topic of sensor_msgs/msg/Imu, feeding `orientation` and `acceleration` (ROS 2 bags).
     #[serde(default)]
     pub imu: String,
+    /// Topic of true rotation samples (simulations; flow.RotationVector).
+    #[serde(default = "topics::true_orientation")]
+    pub true_orientation: String,
+    /// Topic of true acceleration samples (simulations; flow.LinearAcceleration).
+    #[serde(default = "topics::true_acceleration")]
+    pub true_acceleration: String,
+    /// Topic of true positions (simulations; foxglove.LocationFix).
+    #[serde(default = "topics::true_gps")]
+    pub true_gps: String,
     /// Largest capture-time difference of a left and a right image paired into one stereo
     /// message, ms (images logged at the same time, as flow records pairs, always pair).
     #[serde(default = "default_pair_tolerance")]
@@ -117,6 +126,9 @@ mod topics {
         orientation = ORIENTATION,
         acceleration = ACCELERATION,
         gps = GPS,
+        true_orientation = TRUE_ORIENTATION,
+        true_acceleration = TRUE_ACCELERATION,
+        true_gps = TRUE_GPS,
     );
 }
 
@@ -140,6 +152,9 @@ const TRUTH: usize = 3;
 const ORIENTATION: usize = 4;
 const ACCELERATION: usize = 5;
 const GPS: usize = 6;
+const TRUE_ORIENTATION: usize = 7;
+const TRUE_ACCELERATION: usize = 8;
+const TRUE_GPS: usize = 9;
 
 impl BuiltinOperator for McapReplay {
     const NAME: &'static str = "mcap.replay";
@@ -154,6 +169,9 @@ impl BuiltinOperator for McapReplay {
             PortSpec::new("orientation", PortType::Orientation, "Rotation-vector samples"),
             PortSpec::new("acceleration", PortType::Acceleration, "Linear-acceleration samples"),
             PortSpec::new("gps", PortType::Gps, "GPS fixes"),
+            PortSpec::new("true_orientation", PortType::Orientation, "True rotation (simulations)"),
+            PortSpec::new("true_acceleration", PortType::Acceleration, "True linear acceleration (simulations)"),
+            PortSpec::new("true_gps", PortType::Gps, "True position (simulations)"),
         ]
     }
 
@@ -206,7 +224,17 @@ fn expected_messages(path: &std::path::Path, config: &McapReplay) -> Option<u64>
             .map(|c| stats.channel_message_counts.get(&c.id).copied().unwrap_or(0))
             .sum::<u64>()
     };
-    let topics = [&config.image, &config.pose, &config.truth, &config.orientation, &config.acceleration, &config.gps];
+    let topics = [
+        &config.image,
+        &config.pose,
+        &config.truth,
+        &config.orientation,
+        &config.acceleration,
+        &config.gps,
+        &config.true_orientation,
+        &config.true_acceleration,
+        &config.true_gps,
+    ];
     let per_loop = count(&config.left) + topics.iter().map(|t| count(t)).sum::<u64>() + 2 * count(&config.imu);
     Some(per_loop * config.loops as u64)
 }
@@ -376,24 +404,27 @@ impl Replay {
             let port = if topic == c.pose { POSE } else { TRUTH };
             let header = pose.timestamp.as_ref().map_or(message.log_time as i64, nanos);
             (port, stamp_of(header), Payload::Pose(Arc::new(pose_from(&pose))))
-        } else if topic == c.orientation && schema == "flow.RotationVector" {
+        } else if (topic == c.orientation || topic == c.true_orientation) && schema == "flow.RotationVector" {
             let v: serde_json::Value = serde_json::from_slice(data)?;
             let q = |k: &str| v[k].as_f64().ok_or_else(|| format!("{topic}: `{k}` is missing"));
             let rotation = UnitQuaternion::from_quaternion(Quaternion::new(q("w")?, q("x")?, q("y")?, q("z")?));
             let orientation = Orientation { rotation, accuracy_rad: v["accuracy_rad"].as_f64() };
-            (ORIENTATION, stamp_of(v["timestamp_ns"].as_i64().unwrap_or(log_stamp)), Payload::Orientation(orientation))
-        } else if topic == c.acceleration && schema == "flow.LinearAcceleration" {
+            let port = if topic == c.orientation { ORIENTATION } else { TRUE_ORIENTATION };
+            (port, stamp_of(v["timestamp_ns"].as_i64().unwrap_or(log_stamp)), Payload::Orientation(orientation))
+        } else if (topic == c.acceleration || topic == c.true_acceleration) && schema == "flow.LinearAcceleration" {
             let v: serde_json::Value = serde_json::from_slice(data)?;
             let a = |k: &str| v[k].as_f64().ok_or_else(|| format!("{topic}: `{k}` is missing"));
             let linear = Vector3::new(a("x")?, a("y")?, a("z")?);
+            let port = if topic == c.acceleration { ACCELERATION } else { TRUE_ACCELERATION };
             (
-                ACCELERATION,
+                port,
                 stamp_of(v["timestamp_ns"].as_i64().unwrap_or(log_stamp)),
                 Payload::Acceleration(Acceleration { linear }),
             )
-        } else if topic == c.gps {
+        } else if topic == c.gps || topic == c.true_gps {
             let (fix, header) = decode_gps(schema, data).ok_or_else(|| wrong("a GPS fix"))??;
-            (GPS, stamp_of(header.unwrap_or(message.log_time as i64)), Payload::Gps(Arc::new(fix)))
+            let port = if topic == c.gps { GPS } else { TRUE_GPS };
+            (port, stamp_of(header.unwrap_or(message.log_time as i64)), Payload::Gps(Arc::new(fix)))
         } else if !c.imu.is_empty() && topic == c.imu {
             if schema != "sensor_msgs/msg/Imu" {
                 return Err(wrong("an IMU sample").into());
