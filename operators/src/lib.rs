@@ -13,6 +13,7 @@ mod output;
 pub mod sim;
 pub mod sinks;
 pub mod sources;
+pub mod stereo;
 pub mod transforms;
 
 use flow_engine::Registry;
@@ -25,6 +26,9 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sources::kitti::KittiReplay>();
     registry.register::<sources::euroc::EurocReplay>();
     registry.register::<sim::SimRig>();
+    registry.register::<stereo::bm::StereoBm>();
+    registry.register::<stereo::sgbm::StereoSgbm>();
+    registry.register::<transforms::density::DensityFilter>();
     registry.register::<transforms::passthrough::Passthrough>();
     registry.register::<transforms::fail::Fail>();
     registry.register::<transforms::scale::Scale>();

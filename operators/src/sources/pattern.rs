@@ -64,10 +64,12 @@ impl PatternSource {
     /// The pattern as seen `frames` frame periods into the sequence, moved by `shift` pixels.
     fn image(&self, frames: f64, shift: u32) -> Result<Image, NodeError> {
         let (w, h) = (self.config.width, self.config.height);
-        // The pattern drifts 2 px per frame.
+        // The pattern drifts 2 px right and 3 px down per frame, so a late
+        // right image is also misaligned vertically, as a moving rig's is.
         let drift = (2.0 * frames).round() as u32;
+        let drop = (3.0 * frames).round() as u32;
         let pixels: Vec<u8> = (0..h)
-            .flat_map(|y| (0..w).map(move |x| (x + shift + drift, y)))
+            .flat_map(|y| (0..w).map(move |x| (x + shift + drift, y + drop)))
             .map(|(x, y)| ((x / 16 + y / 16) % 2 * 160) as u8 ^ ((x * 7 + y * 3) % 64) as u8)
             .collect();
         Ok(Image::packed(w, h, PixelFormat::Gray8, Bytes::from(pixels))?)

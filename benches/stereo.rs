@@ -1,0 +1,85 @@
+//! Stereo matching cost per 1280x720 pair: `cargo bench --bench stereo`.
+//!
+//! Times `stereo.bm` (64 disparities, block 15) and `stereo.sgbm` through the
+//! operator, single-threaded and with 2 OpenCV threads, against OpenCV's own
+//! `compute` on the same images in the same run (the operator's overhead is
+//! the difference).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use flow_engine::payload::{Image, PixelFormat, StereoPair};
+use flow_engine::{BuildContext, Header, Message, NodeImpl, Outputs, Payload, PortType, Timestamp};
+
+fn pair(width: u32, height: u32) -> StereoPair {
+    // A textured pair with a known 20 px shift, like a rectified outdoor scene.
+    let pixel = |x: u32, y: u32| ((x.wrapping_mul(2654435761) ^ y.wrapping_mul(40503)) >> 7) as u8;
+    let left: Vec<u8> = (0..height).flat_map(|y| (0..width).map(move |x| pixel(x + 20, y))).collect();
+    let right: Vec<u8> = (0..height).flat_map(|y| (0..width).map(move |x| pixel(x, y))).collect();
+    StereoPair {
+        left: Image::packed(width, height, PixelFormat::Gray8, left).unwrap(),
+        right: Image::packed(width, height, PixelFormat::Gray8, right).unwrap(),
+        skew_ns: Some(0),
+    }
+}
+
+fn time_operator(op: &str, params: &str, pair: &StereoPair, runs: u32) -> f64 {
+    let registry = flow_operators::builtin_registry();
+    let params: toml::Table = toml::from_str(params).unwrap();
+    let ctx = BuildContext { node: "bench".into(), graph_dir: ".".into(), live: false };
+    let NodeImpl::Transform(mut node) = registry.get(op).unwrap().factory.build(&params, &ctx).unwrap() else {
+        panic!()
+    };
+    let msg = Message {
+        header: Header { stamp: Timestamp::dataset(0), seq: 0, origin_ns: 0 },
+        payload: Payload::Stereo(Arc::new(pair.clone())),
+    };
+    let mut out = Outputs::detached(&[PortType::Disparity]);
+    node.process(0, &msg, &mut out).unwrap();
+    let started = Instant::now();
+    for _ in 0..runs {
+        node.process(0, &msg, &mut out).unwrap();
+    }
+    started.elapsed().as_secs_f64() * 1e3 / runs as f64
+}
+
+/// OpenCV alone: StereoBM::compute on Mats made once, output reused.
+fn time_opencv_bm(pair: &StereoPair, runs: u32) -> f64 {
+    use opencv::calib3d::{StereoBM, StereoMatcherTrait};
+    use opencv::core::{CV_8UC1, Mat};
+    use opencv::prelude::MatTraitConst;
+    let mat = |image: &Image| {
+        let data: Vec<u8> = image.data().to_vec();
+        Mat::new_rows_cols_with_data(image.height() as i32, image.width() as i32, &data).unwrap().try_clone().unwrap()
+    };
+    let (left, right) = (mat(&pair.left), mat(&pair.right));
+    assert_eq!(left.typ(), CV_8UC1);
+    let mut bm = StereoBM::create(64, 15).unwrap();
+    let mut disparity = Mat::default();
+    bm.compute(&left, &right, &mut disparity).unwrap();
+    let started = Instant::now();
+    for _ in 0..runs {
+        bm.compute(&left, &right, &mut disparity).unwrap();
+    }
+    started.elapsed().as_secs_f64() * 1e3 / runs as f64
+}
+
+fn main() {
+    let pair = pair(1280, 720);
+    let bm = "num_disparities = 64\nblock_size = 15\n";
+    let sgbm = "num_disparities = 64\nblock_size = 5\np1 = 200\np2 = 800\nmode = \"sgbm3way\"\n";
+    println!("stereo matching per 1280x720 pair, ms (mean of 20)\n");
+    println!("{:<22} {:>10} {:>10}", "", "1 thread", "2 threads");
+    flow_operators::stereo::set_opencv_threads(1).unwrap();
+    let raw_one = time_opencv_bm(&pair, 20);
+    flow_operators::stereo::set_opencv_threads(2).unwrap();
+    let raw_two = time_opencv_bm(&pair, 20);
+    println!("{:<22} {raw_one:>10.1} {raw_two:>10.1}", "OpenCV StereoBM alone");
+    for (op, params) in [("stereo.bm", bm), ("stereo.sgbm", sgbm)] {
+        flow_operators::stereo::set_opencv_threads(1).unwrap();
+        let one = time_operator(op, params, &pair, 20);
+        flow_operators::stereo::set_opencv_threads(2).unwrap();
+        let two = time_operator(op, params, &pair, 20);
+        println!("{op:<22} {one:>10.1} {two:>10.1}");
+    }
+}

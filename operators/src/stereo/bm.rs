@@ -1,0 +1,173 @@
+//! `stereo.bm`: OpenCV's block matcher (Konolige), every parameter exposed.
+
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
+    PortType, Transform,
+};
+use opencv::calib3d::{StereoBM, StereoBMTrait, StereoMatcherTrait};
+use opencv::core::{Ptr, Rect};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use super::{DisparityBuffer, Window, gray_mat};
+
+/// StereoBM's prefilter.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum PreFilter {
+    /// Normalised response (PREFILTER_NORMALIZED_RESPONSE).
+    NormalizedResponse,
+    /// Horizontal Sobel (PREFILTER_XSOBEL), OpenCV's default.
+    #[default]
+    Xsobel,
+}
+
+/// Computes a disparity map with OpenCV's StereoBM from rectified gray pairs,
+/// and its density (percent of matched pixels over the region BM can fill).
+/// Defaults are OpenCV's. BM is far more sensitive to bad rectification (and
+/// so to desynchronised pairs) than SGBM, which is why the density filter uses it.
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct StereoBm {
+    /// Disparity search range, a positive multiple of 16.
+    #[schemars(range(min = 16, max = 1024))]
+    pub num_disparities: i32,
+    /// Matched block side, odd, 5 to 255.
+    #[schemars(range(min = 5, max = 255))]
+    pub block_size: i32,
+    /// Smallest disparity searched.
+    pub min_disparity: i32,
+    /// Prefilter.
+    pub pre_filter_type: PreFilter,
+    /// Prefilter window, odd, 5 to 255.
+    #[schemars(range(min = 5, max = 255))]
+    pub pre_filter_size: i32,
+    /// Prefilter output clip, 1 to 63.
+    #[schemars(range(min = 1, max = 63))]
+    pub pre_filter_cap: i32,
+    /// Minimum texture in a block for a match.
+    #[schemars(range(min = 0))]
+    pub texture_threshold: i32,
+    /// Margin, percent, by which the best match must beat the second.
+    #[schemars(range(min = 0))]
+    pub uniqueness_ratio: i32,
+    /// Largest speckle region (px) treated as noise; 0 disables speckle filtering.
+    #[schemars(range(min = 0))]
+    pub speckle_window_size: i32,
+    /// Largest disparity variation within a connected component (with speckle filtering).
+    #[schemars(range(min = 0))]
+    pub speckle_range: i32,
+    /// Largest left-right check difference, px; negative disables the check.
+    pub disp12_max_diff: i32,
+    /// Smaller block size (OpenCV's `smallerBlockSize`; unused by its CPU implementation).
+    #[schemars(range(min = 0))]
+    pub smaller_block_size: i32,
+    /// Valid region of the left image [x, y, width, height] from stereoRectify (all 0: whole image).
+    pub roi1: [i32; 4],
+    /// Valid region of the right image.
+    pub roi2: [i32; 4],
+}
+
+impl Default for StereoBm {
+    fn default() -> Self {
+        Self {
+            num_disparities: 64,
+            block_size: 21,
+            min_disparity: 0,
+            pre_filter_type: PreFilter::Xsobel,
+            pre_filter_size: 9,
+            pre_filter_cap: 31,
+            texture_threshold: 10,
+            uniqueness_ratio: 15,
+            speckle_window_size: 0,
+            speckle_range: 0,
+            disp12_max_diff: -1,
+            smaller_block_size: 0,
+            roi1: [0; 4],
+            roi2: [0; 4],
+        }
+    }
+}
+
+impl BuiltinOperator for StereoBm {
+    const NAME: &'static str = "stereo.bm";
+    const KIND: NodeKind = NodeKind::Transform;
+
+    fn inputs() -> Vec<PortSpec> {
+        vec![PortSpec::new("stereo", PortType::Stereo, "Rectified gray stereo pairs")]
+    }
+
+    fn outputs() -> Vec<PortSpec> {
+        vec![PortSpec::new(
+            "disparity",
+            PortType::Disparity,
+            "16-bit fixed-point disparity (×16), its density, the left image",
+        )]
+    }
+
+    fn check(&self, _ctx: &BuildContext) -> Result<(), BuildError> {
+        if self.num_disparities % 16 != 0 {
+            return Err(BuildError::param("num_disparities", "`num_disparities` must be a multiple of 16"));
+        }
+        for (name, value) in [("block_size", self.block_size), ("pre_filter_size", self.pre_filter_size)] {
+            if value % 2 == 0 {
+                return Err(BuildError::param(name, format!("`{name}` must be odd")));
+            }
+        }
+        Ok(())
+    }
+
+    fn build(self, _ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        let matcher = self.matcher().map_err(|e| BuildError::new(format!("OpenCV refused the parameters: {e}")))?;
+        let window = Window {
+            min_disparity: self.min_disparity,
+            num_disparities: self.num_disparities,
+            block_size: self.block_size,
+        };
+        Ok(NodeImpl::Transform(Box::new(BlockMatcher { matcher, window })))
+    }
+}
+
+impl StereoBm {
+    fn matcher(&self) -> opencv::Result<Ptr<StereoBM>> {
+        let rect = |r: [i32; 4]| Rect::new(r[0], r[1], r[2], r[3]);
+        let mut bm = StereoBM::create(self.num_disparities, self.block_size)?;
+        bm.set_min_disparity(self.min_disparity)?;
+        bm.set_pre_filter_type(match self.pre_filter_type {
+            PreFilter::NormalizedResponse => opencv::calib3d::StereoBM_PREFILTER_NORMALIZED_RESPONSE,
+            PreFilter::Xsobel => opencv::calib3d::StereoBM_PREFILTER_XSOBEL,
+        })?;
+        bm.set_pre_filter_size(self.pre_filter_size)?;
+        bm.set_pre_filter_cap(self.pre_filter_cap)?;
+        bm.set_texture_threshold(self.texture_threshold)?;
+        bm.set_uniqueness_ratio(self.uniqueness_ratio)?;
+        bm.set_speckle_window_size(self.speckle_window_size)?;
+        bm.set_speckle_range(self.speckle_range)?;
+        bm.set_disp12_max_diff(self.disp12_max_diff)?;
+        bm.set_smaller_block_size(self.smaller_block_size)?;
+        bm.set_roi1(rect(self.roi1))?;
+        bm.set_roi2(rect(self.roi2))?;
+        Ok(bm)
+    }
+}
+
+struct BlockMatcher {
+    matcher: Ptr<StereoBM>,
+    window: Window,
+}
+
+// OpenCV's matcher objects are used by one thread at a time; the engine never shares a node.
+unsafe impl Send for BlockMatcher {}
+
+impl Transform for BlockMatcher {
+    fn process(&mut self, _input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
+        let Payload::Stereo(pair) = &msg.payload else { return Err("stereo.bm takes stereo pairs".into()) };
+        let (left, right) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
+        let mut buffer = DisparityBuffer::new(pair.left.width(), pair.left.height());
+        {
+            let mut disparity = buffer.mat()?;
+            self.matcher.compute(&left, &right, &mut disparity)?;
+        }
+        Ok(out.send(0, buffer.into_payload(&self.window, &pair.left)?)?)
+    }
+}

@@ -1,0 +1,101 @@
+//! Stereo matching with OpenCV: `stereo.bm` and `stereo.sgbm`, and what they
+//! share — zero-copy views of images as `Mat`s and the density of a disparity map.
+
+pub mod bm;
+pub mod sgbm;
+
+use std::ffi::c_void;
+use std::sync::Arc;
+
+use flow_engine::payload::{Disparity, Image, PixelFormat};
+use flow_engine::{NodeError, Payload};
+use opencv::core::{CV_8UC1, CV_16SC1, Mat};
+
+/// A `Mat` header over an 8-bit gray image's pixels: no copy. Other formats are converted.
+pub(crate) fn gray_mat(image: &Image) -> Result<Mat, NodeError> {
+    let (rows, cols) = (image.height() as i32, image.width() as i32);
+    match image.format() {
+        // SAFETY: the Mat only reads the pixels, which `image` keeps alive for the call.
+        PixelFormat::Gray8 => Ok(unsafe {
+            Mat::new_rows_cols_with_data_unsafe(
+                rows,
+                cols,
+                CV_8UC1,
+                image.data().as_ptr() as *mut c_void,
+                image.stride(),
+            )?
+        }),
+        other => Err(format!("stereo matching takes gray 8-bit images, got {other:?} (convert it upstream)").into()),
+    }
+}
+
+/// A disparity map's pixels, allocated here so OpenCV writes straight into them.
+pub(crate) struct DisparityBuffer {
+    data: Vec<u8>,
+    width: u32,
+    height: u32,
+}
+
+impl DisparityBuffer {
+    pub(crate) fn new(width: u32, height: u32) -> Self {
+        Self { data: vec![0; width as usize * height as usize * 2], width, height }
+    }
+
+    /// A `Mat` header over the buffer (16-bit signed).
+    pub(crate) fn mat(&mut self) -> Result<Mat, NodeError> {
+        // SAFETY: the buffer outlives the Mat, which is dropped before the buffer is moved.
+        Ok(unsafe {
+            Mat::new_rows_cols_with_data_unsafe(
+                self.height as i32,
+                self.width as i32,
+                CV_16SC1,
+                self.data.as_mut_ptr() as *mut c_void,
+                self.width as usize * 2,
+            )?
+        })
+    }
+
+    /// The finished map as a payload, with its density and the left image.
+    pub(crate) fn into_payload(self, window: &Window, left: &Image) -> Result<Payload, NodeError> {
+        let density = window.density(&self.data, self.width, self.height);
+        let map = Image::packed(self.width, self.height, PixelFormat::Gray16, self.data)?;
+        Ok(Payload::Disparity(Arc::new(Disparity { map, density, left: Some(left.clone()) })))
+    }
+}
+
+/// The part of the image a matcher can compute, and what counts as a match.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Window {
+    pub min_disparity: i32,
+    pub num_disparities: i32,
+    pub block_size: i32,
+}
+
+impl Window {
+    /// Percentage of matched pixels over the region the matcher can fill: the
+    /// left `min + num − 1` columns have no candidates in the right image, and a
+    /// half block is lost at every border.
+    pub(crate) fn density(&self, data: &[u8], width: u32, height: u32) -> f32 {
+        let half = self.block_size / 2;
+        let x0 = (self.min_disparity + self.num_disparities - 1 + half).max(half) as usize;
+        let x1 = (width as i32 - half).max(0) as usize;
+        let (y0, y1) = (half as usize, (height as i32 - half).max(0) as usize);
+        if x0 >= x1 || y0 >= y1 {
+            return 0.0;
+        }
+        // OpenCV marks unmatched pixels with (min_disparity − 1) × 16.
+        let invalid = ((self.min_disparity - 1) * 16) as i16;
+        let mut matched = 0usize;
+        for y in y0..y1 {
+            let row = &data[(y * width as usize) * 2..((y + 1) * width as usize) * 2];
+            matched +=
+                row[x0 * 2..x1 * 2].chunks_exact(2).filter(|p| i16::from_ne_bytes([p[0], p[1]]) > invalid).count();
+        }
+        100.0 * matched as f32 / ((x1 - x0) * (y1 - y0)) as f32
+    }
+}
+
+/// Sets how many threads OpenCV's parallel loops use (process-wide; 0 = OpenCV's default).
+pub fn set_opencv_threads(threads: i32) -> Result<(), NodeError> {
+    Ok(opencv::core::set_num_threads(threads)?)
+}

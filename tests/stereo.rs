@@ -1,0 +1,215 @@
+//! Stereo matching on real pairs with ground truth: the Middlebury pairs in
+//! ../shared/data/middlebury and Aloe from Debian's opencv-doc. Prints the
+//! bad-pixel table of docs/stereo.md (`cargo test --test stereo -- --nocapture`).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use flow_engine::payload::{Image, PixelFormat, StereoPair};
+use flow_engine::{BuildContext, Header, Message, NodeImpl, Outputs, Payload, PortType, Timestamp};
+
+fn gray(path: &Path) -> Image {
+    let image = image::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).into_luma8();
+    let (w, h) = image.dimensions();
+    Image::packed(w, h, PixelFormat::Gray8, image.into_raw()).unwrap()
+}
+
+/// Runs a matcher operator on one pair; returns disparities in px (None: unmatched) and the density.
+fn match_pair(op: &str, params: &str, left: &Image, right: &Image) -> (Vec<Option<f32>>, f32) {
+    let registry = flow_operators::builtin_registry();
+    let params: toml::Table = toml::from_str(params).unwrap();
+    let ctx = BuildContext { node: "test".into(), graph_dir: ".".into(), live: false };
+    let NodeImpl::Transform(mut node) =
+        registry.get(op).unwrap().factory.build(&params, &ctx).unwrap_or_else(|e| panic!("{e}"))
+    else {
+        panic!("{op} is a transform")
+    };
+    let pair = StereoPair { left: left.clone(), right: right.clone(), skew_ns: Some(0) };
+    let msg = Message {
+        header: Header { stamp: Timestamp::dataset(0), seq: 0, origin_ns: 0 },
+        payload: Payload::Stereo(Arc::new(pair)),
+    };
+    let mut out = Outputs::detached(&[PortType::Disparity]);
+    node.process(0, &msg, &mut out).unwrap();
+    let Payload::Disparity(d) = &out.captured()[0].1.payload else { panic!("a disparity") };
+    let min_disparity: i32 = params.get("min_disparity").and_then(|v| v.as_integer()).unwrap_or(0) as i32;
+    let values = d
+        .map
+        .data()
+        .chunks_exact(2)
+        .map(|p| {
+            let v = i16::from_ne_bytes([p[0], p[1]]);
+            (v as i32 >= min_disparity * 16).then_some(v as f32 / 16.0)
+        })
+        .collect();
+    (values, d.density)
+}
+
+/// Share of ground-truth pixels whose estimate is off by more than 1 and 2 px (unmatched counts as bad).
+fn bad_pixels(estimate: &[Option<f32>], truth: &[u8], scale: f32) -> (f64, f64) {
+    let (mut total, mut bad1, mut bad2) = (0usize, 0usize, 0usize);
+    for (e, t) in estimate.iter().zip(truth) {
+        if *t == 0 {
+            continue;
+        }
+        total += 1;
+        let error = e.map_or(f32::INFINITY, |e| (e - *t as f32 / scale).abs());
+        bad1 += (error > 1.0) as usize;
+        bad2 += (error > 2.0) as usize;
+    }
+    (100.0 * bad1 as f64 / total as f64, 100.0 * bad2 as f64 / total as f64)
+}
+
+struct Scene {
+    name: &'static str,
+    left: PathBuf,
+    right: PathBuf,
+    truth: PathBuf,
+    scale: f32,
+}
+
+fn scenes() -> Vec<Scene> {
+    let mut scenes = Vec::new();
+    let middlebury = std::env::var_os("FLOW_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| common::root().join("../shared/data"))
+        .join("middlebury");
+    if middlebury.is_dir() {
+        for (name, l, r, gt, scale) in [
+            ("tsukuba", "im3.png", "im4.png", "disp3.pgm", 16.0),
+            ("venus", "im2.png", "im6.png", "disp2.pgm", 8.0),
+            ("teddy", "im2.png", "im6.png", "disp2.png", 4.0),
+            ("cones", "im2.png", "im6.png", "disp2.png", 4.0),
+        ] {
+            let dir = middlebury.join(name);
+            scenes.push(Scene { name, left: dir.join(l), right: dir.join(r), truth: dir.join(gt), scale });
+        }
+    } else {
+        eprintln!("skipped Middlebury: {} is absent", middlebury.display());
+    }
+    let doc = Path::new("/usr/share/doc/opencv-doc/examples/data");
+    if doc.join("aloeGT.png").is_file() {
+        scenes.push(Scene {
+            name: "aloe",
+            left: doc.join("aloeL.jpg"),
+            right: doc.join("aloeR.jpg"),
+            truth: doc.join("aloeGT.png"),
+            scale: 1.0,
+        });
+    } else {
+        eprintln!("skipped Aloe: install Debian's opencv-doc");
+    }
+    scenes
+}
+
+#[test]
+fn bm_and_sgbm_bad_pixel_rates_on_middlebury_and_aloe() {
+    let scenes = scenes();
+    if scenes.is_empty() {
+        return;
+    }
+    println!("| scene | matcher | bad > 1 px | bad > 2 px | density |\n|---|---|---|---|---|");
+    for scene in scenes {
+        let (left, right) = (gray(&scene.left), gray(&scene.right));
+        let truth = image::open(&scene.truth).unwrap().into_luma8().into_raw();
+        let max = *truth.iter().max().unwrap() as f32 / scene.scale;
+        let range = ((max as i32 + 16) / 16) * 16;
+        let bm = format!(
+            "num_disparities = {range}\nblock_size = 9\nspeckle_window_size = 100\nspeckle_range = 32\nuniqueness_ratio = 10\n"
+        );
+        let sgbm = format!(
+            "num_disparities = {range}\nblock_size = 5\np1 = 200\np2 = 800\nuniqueness_ratio = 10\nspeckle_window_size = 100\nspeckle_range = 32\ndisp12_max_diff = 1\n"
+        );
+        for (op, params) in [("stereo.bm", &bm), ("stereo.sgbm", &sgbm)] {
+            let (estimate, density) = match_pair(op, params, &left, &right);
+            let (bad1, bad2) = bad_pixels(&estimate, &truth, scene.scale);
+            println!("| {} | {op} | {bad1:.1}% | {bad2:.1}% | {density:.1}% |", scene.name);
+            assert!(density > 20.0, "{} {op}: density {density}", scene.name);
+            // Generous bounds: a regression (wrong disparity scale, a copy gone
+            // wrong, swapped images) sends these towards 100%.
+            assert!(bad2 < 60.0, "{} {op}: {bad2:.1}% of pixels off by more than 2 px", scene.name);
+        }
+    }
+}
+
+#[test]
+fn sgbm_beats_bm_where_texture_is_poor() {
+    let Some(scene) = scenes().into_iter().find(|s| s.name == "teddy") else { return };
+    let (left, right) = (gray(&scene.left), gray(&scene.right));
+    let truth = image::open(&scene.truth).unwrap().into_luma8().into_raw();
+    let (bm, _) = match_pair("stereo.bm", "num_disparities = 64\nblock_size = 9\n", &left, &right);
+    let (sgbm, _) =
+        match_pair("stereo.sgbm", "num_disparities = 64\nblock_size = 5\np1 = 200\np2 = 800\n", &left, &right);
+    assert!(bad_pixels(&sgbm, &truth, 4.0).1 < bad_pixels(&bm, &truth, 4.0).1);
+}
+
+#[test]
+fn parameters_opencv_would_reject_are_caught_by_check() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("g.toml"),
+        "[nodes.cam]\nop = \"test.pattern\"\n[nodes.bm]\nop = \"stereo.bm\"\nnum_disparities = 60\nblock_size = 8\ninputs.stereo = \"cam.stereo\"\n[nodes.sgbm]\nop = \"stereo.sgbm\"\np1 = 10\np2 = 5\ninputs.stereo = \"cam.stereo\"\n[nodes.a]\nop = \"null\"\ninputs.in = \"bm.disparity\"\n[nodes.b]\nop = \"null\"\ninputs.in = \"sgbm.disparity\"\n",
+    )
+    .unwrap();
+    let output = common::flow_in(dir.path(), &["check", "g.toml"]);
+    let text = common::stderr(&output);
+    assert!(text.contains("must be a multiple of 16") && text.contains("`p2` must be at least `p1`"), "{text}");
+}
+
+#[test]
+fn the_density_filter_drops_the_more_skewed_pairs() {
+    // test.pattern's right image is taken up to 33 ms late, and the pattern
+    // moves meanwhile: the more skew, the worse BM matches.
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("g.toml"),
+        r#"
+        [nodes.cam]
+        op = "test.pattern"
+        width = 320
+        height = 240
+        frames = 120
+        max_skew_ms = 33.3
+        [nodes.bm]
+        op = "stereo.bm"
+        num_disparities = 32
+        block_size = 15
+        inputs.stereo = "cam.stereo"
+        [nodes.filter]
+        op = "filter.density"
+        inputs.stereo = "cam.stereo"
+        inputs.disparity = "bm.disparity"
+        [nodes.log]
+        op = "debug.json"
+        path = "out.json"
+        inputs.in0 = "filter.verdict"
+        inputs.in1 = "filter.stereo"
+        inputs.in2 = "cam.stereo"
+        "#,
+    )
+    .unwrap();
+    let output = common::flow_in(dir.path(), &["run", "--quiet", "g.toml"]);
+    assert!(output.status.success(), "{}", common::stderr(&output));
+    let records: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out.json")).unwrap()).unwrap();
+    let verdicts: Vec<&serde_json::Value> = records.iter().filter(|r| r["input"] == "in0").collect();
+    let skews: Vec<i64> =
+        records.iter().filter(|r| r["input"] == "in2").map(|r| r["value"]["skew_ns"].as_i64().unwrap()).collect();
+    assert_eq!(verdicts.len(), 120, "a verdict for every frame");
+    let kept = records.iter().filter(|r| r["input"] == "in1").count();
+    assert_eq!(kept, verdicts.iter().filter(|v| v["value"]["kept"] == true).count(), "kept pairs are passed on");
+    let mean = |keep: bool| {
+        let s: Vec<i64> =
+            verdicts.iter().zip(&skews).filter(|(v, _)| v["value"]["kept"] == keep).map(|(_, s)| *s).collect();
+        s.iter().sum::<i64>() as f64 / s.len().max(1) as f64 / 1e6
+    };
+    assert!(kept > 10 && kept < 120, "{kept} kept");
+    assert!(
+        mean(true) < mean(false),
+        "kept pairs average {:.1} ms of skew, dropped ones {:.1} ms",
+        mean(true),
+        mean(false)
+    );
+}
