@@ -7,6 +7,7 @@
 
 #![warn(missing_docs)]
 
+pub mod calib;
 pub mod geo;
 pub mod mcap;
 mod output;
@@ -25,10 +26,13 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sources::pattern::Pattern>();
     registry.register::<sources::kitti::KittiReplay>();
     registry.register::<sources::euroc::EurocReplay>();
+    registry.register::<sources::images::ImagesReplay>();
     registry.register::<sim::SimRig>();
+    registry.register::<stereo::rectify::Rectify>();
     registry.register::<stereo::bm::StereoBm>();
     registry.register::<stereo::sgbm::StereoSgbm>();
     registry.register::<transforms::density::DensityFilter>();
+    registry.register::<calib::stereo::CalibrateStereo>();
     registry.register::<transforms::passthrough::Passthrough>();
     registry.register::<transforms::fail::Fail>();
     registry.register::<transforms::scale::Scale>();

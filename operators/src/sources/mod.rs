@@ -3,6 +3,7 @@
 pub mod counter;
 mod dataset;
 pub mod euroc;
+pub mod images;
 pub mod kitti;
 pub mod pattern;
 pub mod ticker;

@@ -2,6 +2,7 @@
 //! share — zero-copy views of images as `Mat`s and the density of a disparity map.
 
 pub mod bm;
+pub mod rectify;
 pub mod sgbm;
 
 use std::ffi::c_void;

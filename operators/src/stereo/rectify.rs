@@ -1,0 +1,168 @@
+//! `rectify`: undistorts and rectifies stereo pairs with a calibration's maps.
+
+use std::ffi::c_void;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use flow_engine::payload::{Image, PixelFormat, StereoPair};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
+    PortType, Transform,
+};
+use opencv::core::{BORDER_CONSTANT, CV_8UC1, CV_16SC2, Mat, Scalar, Size};
+use opencv::{calib3d, imgproc};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use super::gray_mat;
+use crate::calib::{StereoCalibration, matrix};
+
+/// Interpolation of the remap.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Interpolation {
+    /// Nearest neighbour: fastest.
+    Nearest,
+    /// Bilinear: OpenCV's usual choice.
+    #[default]
+    Linear,
+    /// Bicubic.
+    Cubic,
+}
+
+/// Undistorts and rectifies stereo pairs with a stereo calibration (OpenCV's
+/// FileStorage YAML, as `calibrate.stereo` writes it). The maps are computed
+/// once, in OpenCV's fixed-point form; each frame is then only two remaps.
+/// `scale` below 1 downsizes the output (the projections are scaled with it).
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Rectify {
+    /// The calibration file; relative paths resolve from the graph file's folder.
+    pub calibration: PathBuf,
+    /// Output size relative to the calibration's image size.
+    #[serde(default = "one")]
+    #[schemars(range(min = 0.05, max = 1.0))]
+    pub scale: f64,
+    /// Interpolation.
+    #[serde(default)]
+    pub interpolation: Interpolation,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+impl BuiltinOperator for Rectify {
+    const NAME: &'static str = "rectify";
+    const KIND: NodeKind = NodeKind::Transform;
+
+    fn inputs() -> Vec<PortSpec> {
+        vec![PortSpec::new("stereo", PortType::Stereo, "Raw gray stereo pairs")]
+    }
+
+    fn outputs() -> Vec<PortSpec> {
+        vec![PortSpec::new("stereo", PortType::Stereo, "Rectified pairs: corresponding points share a row")]
+    }
+
+    fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
+        StereoCalibration::read(&ctx.resolve(&self.calibration))
+            .map(|_| ())
+            .map_err(|e| BuildError::param("calibration", e.to_string()))
+    }
+
+    fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        let calibration = StereoCalibration::read(&ctx.resolve(&self.calibration))
+            .map_err(|e| BuildError::param("calibration", e.to_string()))?;
+        let maps = Maps::new(&calibration, self.scale)
+            .map_err(|e| BuildError::new(format!("computing the rectification maps: {e}")))?;
+        let interpolation = match self.interpolation {
+            Interpolation::Nearest => imgproc::INTER_NEAREST,
+            Interpolation::Linear => imgproc::INTER_LINEAR,
+            Interpolation::Cubic => imgproc::INTER_CUBIC,
+        };
+        Ok(NodeImpl::Transform(Box::new(Rectifier { maps, interpolation, input_size: calibration.image_size })))
+    }
+}
+
+/// Both cameras' fixed-point remap tables.
+struct Maps {
+    left: (Mat, Mat),
+    right: (Mat, Mat),
+    size: Size,
+}
+
+impl Maps {
+    fn new(c: &StereoCalibration, scale: f64) -> opencv::Result<Self> {
+        let size =
+            Size::new((c.image_size.0 as f64 * scale).round() as i32, (c.image_size.1 as f64 * scale).round() as i32);
+        let scaled =
+            |p: &[f64]| -> Vec<f64> { p.iter().enumerate().map(|(i, v)| if i < 8 { v * scale } else { *v }).collect() };
+        let map = |m: &[f64], d: &[f64], r: &[f64], p: &[f64]| -> opencv::Result<(Mat, Mat)> {
+            let (mut map1, mut map2) = (Mat::default(), Mat::default());
+            let distortion = matrix(d, 1)?;
+            calib3d::init_undistort_rectify_map(
+                &matrix(m, 3)?,
+                &distortion,
+                &matrix(r, 3)?,
+                &matrix(&scaled(p), 3)?,
+                size,
+                CV_16SC2,
+                &mut map1,
+                &mut map2,
+            )?;
+            Ok((map1, map2))
+        };
+        Ok(Self { left: map(&c.m1, &c.d1, &c.r1, &c.p1)?, right: map(&c.m2, &c.d2, &c.r2, &c.p2)?, size })
+    }
+}
+
+struct Rectifier {
+    maps: Maps,
+    interpolation: i32,
+    input_size: (u32, u32),
+}
+
+// The maps are read-only Mats, used by one thread at a time.
+unsafe impl Send for Rectifier {}
+
+impl Rectifier {
+    fn remap(&self, image: &Image, (map1, map2): &(Mat, Mat)) -> Result<Image, NodeError> {
+        let src = gray_mat(image)?;
+        let (w, h) = (self.maps.size.width as u32, self.maps.size.height as u32);
+        let mut pixels = vec![0u8; w as usize * h as usize];
+        {
+            // SAFETY: `pixels` outlives the Mat header, which OpenCV writes through.
+            let mut dst = unsafe {
+                Mat::new_rows_cols_with_data_unsafe(
+                    h as i32,
+                    w as i32,
+                    CV_8UC1,
+                    pixels.as_mut_ptr() as *mut c_void,
+                    w as usize,
+                )?
+            };
+            imgproc::remap(&src, &mut dst, map1, map2, self.interpolation, BORDER_CONSTANT, Scalar::all(0.0))?;
+        }
+        Ok(Image::packed(w, h, PixelFormat::Gray8, pixels)?)
+    }
+}
+
+impl Transform for Rectifier {
+    fn process(&mut self, _input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
+        let Payload::Stereo(pair) = &msg.payload else { return Err("rectify takes stereo pairs".into()) };
+        let size = (pair.left.width(), pair.left.height());
+        if size != self.input_size {
+            return Err(format!(
+                "the images are {}x{} but the calibration is for {}x{}: calibrate at the capture size",
+                size.0, size.1, self.input_size.0, self.input_size.1
+            )
+            .into());
+        }
+        let rectified = StereoPair {
+            left: self.remap(&pair.left, &self.maps.left)?,
+            right: self.remap(&pair.right, &self.maps.right)?,
+            skew_ns: pair.skew_ns,
+        };
+        Ok(out.send(0, Payload::Stereo(Arc::new(rectified)))?)
+    }
+}

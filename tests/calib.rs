@@ -1,0 +1,141 @@
+//! `calibrate.stereo` on real chessboard sets: OpenCV's stereo sample images
+//! (Debian's opencv-doc) and ../shared/data/mrpt_stereo_calib. The RMS must
+//! match OpenCV's own stereoCalibrate (its Python bindings, an independent
+//! build) on the same images with the same flags, within 0.01 px.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use common::{flow_in, root, stderr};
+
+/// Runs images.replay → calibrate.stereo; returns the YAML's report values.
+fn calibrate(folder: &Path, left: &str, right: &str) -> std::collections::HashMap<String, f64> {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = format!(
+        "[nodes.images]\nop = \"images.replay\"\npath = {:?}\nleft = {left:?}\nright = {right:?}\n[nodes.calib]\nop = \"calibrate.stereo\"\npath = \"stereo.yaml\"\nsquare_m = 1.0\nmax_motion_px = 0.0\ninputs.stereo = \"images.stereo\"\n",
+        folder.to_str().unwrap()
+    );
+    std::fs::write(dir.path().join("g.toml"), graph).unwrap();
+    let output = flow_in(dir.path(), &["run", "--quiet", "g.toml"]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let yaml = std::fs::read_to_string(dir.path().join("stereo.yaml")).unwrap();
+    for key in ["M1:", "D1:", "M2:", "D2:", "R:", "T:", "R1:", "R2:", "P1:", "P2:", "Q:", "image_width:"] {
+        assert!(yaml.contains(key), "{key} missing from the calibration:\n{yaml}");
+    }
+    yaml.lines()
+        .filter_map(|l| l.split_once(": "))
+        .filter_map(|(k, v)| v.trim().parse::<f64>().ok().map(|v| (k.trim().to_string(), v)))
+        .collect()
+}
+
+/// OpenCV's own RMS on the same images, if its Python bindings are installed.
+fn opencv_rms(folder: &Path, left: &str, right: &str) -> Option<(f64, u64)> {
+    let output = Command::new("python3")
+        .arg(root().join("tests/calib/opencv_stereo_calibrate.py"))
+        .args([folder.to_str().unwrap(), left, right, "9", "6"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success());
+    let Some(output) = output else {
+        eprintln!("skipped the OpenCV cross-check: pip install opencv-python-headless");
+        return None;
+    };
+    let v: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    Some((v["rms"].as_f64().unwrap(), v["views"].as_u64().unwrap()))
+}
+
+#[test]
+fn opencv_sample_images_calibrate_to_opencvs_own_rms() {
+    let folder = Path::new("/usr/share/doc/opencv-doc/examples/data");
+    if !folder.join("left01.jpg").is_file() {
+        eprintln!("skipped: install Debian's opencv-doc for OpenCV's stereo calibration images");
+        return;
+    }
+    let report = calibrate(folder, "left??.jpg", "right??.jpg");
+    let rms = report["rms"];
+    assert!(rms > 0.0 && rms < 1.0, "rms {rms}");
+    assert_eq!(report["views_used"], 13.0, "the 13 numbered pairs (there is no 10)");
+    assert!(report["epipolar_error"] < 1.0);
+    assert!((report["baseline"] - 3.34).abs() < 0.1, "baseline {} squares", report["baseline"]);
+    if let Some((reference, views)) = opencv_rms(folder, "left??.jpg", "right??.jpg") {
+        assert_eq!(views, 13);
+        assert!((rms - reference).abs() < 0.01, "ours {rms:.5} px, OpenCV's {reference:.5} px");
+    }
+}
+
+#[test]
+fn mrpt_pairs_calibrate_to_opencvs_own_rms() {
+    let folder = std::env::var_os("FLOW_DATA")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| root().join("../shared/data"))
+        .join("mrpt_stereo_calib");
+    if !folder.is_dir() {
+        eprintln!("skipped: {} is absent", folder.display());
+        return;
+    }
+    let report = calibrate(&folder, "*_left.jpg", "*_right.jpg");
+    assert_eq!(report["views_used"], 4.0);
+    assert!(report["rms"] < 0.5, "rms {}", report["rms"]);
+    if let Some((reference, _)) = opencv_rms(&folder, "*_left.jpg", "*_right.jpg") {
+        assert!((report["rms"] - reference).abs() < 0.01, "ours {} px, OpenCV's {reference} px", report["rms"]);
+    }
+}
+
+#[test]
+fn too_few_views_is_a_clear_error() {
+    let folder = Path::new("/usr/share/doc/opencv-doc/examples/data");
+    if !folder.join("left01.jpg").is_file() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let graph = format!(
+        "[nodes.images]\nop = \"images.replay\"\npath = {:?}\nleft = \"left01.jpg\"\nright = \"right01.jpg\"\n[nodes.calib]\nop = \"calibrate.stereo\"\npath = \"s.yaml\"\nmax_motion_px = 0.0\ninputs.stereo = \"images.stereo\"\n",
+        folder.to_str().unwrap()
+    );
+    std::fs::write(dir.path().join("g.toml"), graph).unwrap();
+    let output = flow_in(dir.path(), &["run", "--quiet", "g.toml"]);
+    assert_eq!(output.status.code(), Some(1));
+    assert!(
+        stderr(&output).contains("only 1 usable views of the 9x6 board")
+            && stderr(&output).contains("at least 3 are needed"),
+        "{}",
+        stderr(&output)
+    );
+}
+
+#[test]
+fn rectification_with_the_calibration_helps_block_matching() {
+    let folder = Path::new("/usr/share/doc/opencv-doc/examples/data");
+    if !folder.join("left01.jpg").is_file() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let images = format!(
+        "[nodes.images]\nop = \"images.replay\"\npath = {:?}\nleft = \"left??.jpg\"\nright = \"right??.jpg\"\n",
+        folder.to_str().unwrap()
+    );
+    let calibrate = format!(
+        "{images}[nodes.calib]\nop = \"calibrate.stereo\"\npath = \"stereo.yaml\"\nmax_motion_px = 0.0\ninputs.stereo = \"images.stereo\"\n"
+    );
+    let compare = format!(
+        "{images}[nodes.rect]\nop = \"rectify\"\ncalibration = \"stereo.yaml\"\ninputs.stereo = \"images.stereo\"\n\
+         [nodes.raw]\nop = \"stereo.bm\"\nblock_size = 15\ninputs.stereo = \"images.stereo\"\n\
+         [nodes.bm]\nop = \"stereo.bm\"\nblock_size = 15\ninputs.stereo = \"rect.stereo\"\n\
+         [nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"raw.disparity\"\ninputs.in1 = \"bm.disparity\"\n"
+    );
+    for (name, graph) in [("calibrate.toml", calibrate), ("compare.toml", compare)] {
+        std::fs::write(dir.path().join(name), graph).unwrap();
+        let output = flow_in(dir.path(), &["run", "--quiet", name]);
+        assert!(output.status.success(), "{name}: {}", stderr(&output));
+    }
+    let records: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out.json")).unwrap()).unwrap();
+    let mean = |input: &str| {
+        let d: Vec<f64> =
+            records.iter().filter(|r| r["input"] == input).map(|r| r["value"]["density"].as_f64().unwrap()).collect();
+        d.iter().sum::<f64>() / d.len() as f64
+    };
+    assert!(mean("in1") > mean("in0") + 3.0, "density raw {:.1}% vs rectified {:.1}%", mean("in0"), mean("in1"));
+}
