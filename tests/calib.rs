@@ -139,3 +139,35 @@ fn rectification_with_the_calibration_helps_block_matching() {
     };
     assert!(mean("in1") > mean("in0") + 3.0, "density raw {:.1}% vs rectified {:.1}%", mean("in0"), mean("in1"));
 }
+
+#[test]
+fn the_accelerometer_bias_of_a_still_phone_joins_the_calibration() {
+    let folder = Path::new("/usr/share/doc/opencv-doc/examples/data");
+    if !folder.join("left01.jpg").is_file() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let stereo = format!(
+        "[nodes.images]\nop = \"images.replay\"\npath = {:?}\nleft = \"left??.jpg\"\nright = \"right??.jpg\"\n[nodes.calib]\nop = \"calibrate.stereo\"\npath = \"stereo.yaml\"\nmax_motion_px = 0.0\ninputs.stereo = \"images.stereo\"\n",
+        folder.to_str().unwrap()
+    );
+    // The simulator's calibration scenario: a still phone with bias [0.03, -0.02, 0.05] m/s².
+    let imu = "[nodes.sim]\nop = \"sim.rig\"\nscenario = \"calibration\"\nwidth = 32\nheight = 24\nduration_s = 5.0\n[nodes.imu]\nop = \"calibrate.imu\"\ncalibration = \"stereo.yaml\"\ninputs.acceleration = \"sim.acceleration\"\n";
+    for (name, graph) in [("stereo.toml", stereo.as_str()), ("imu.toml", imu)] {
+        std::fs::write(dir.path().join(name), graph).unwrap();
+        let output = flow_in(dir.path(), &["run", "--quiet", name]);
+        assert!(output.status.success(), "{name}: {}", stderr(&output));
+    }
+    let yaml = std::fs::read_to_string(dir.path().join("stereo.yaml")).unwrap();
+    let bias_line = yaml
+        .split("accel_bias:")
+        .nth(1)
+        .and_then(|rest| rest.split("data: [").nth(1))
+        .and_then(|d| d.split(']').next())
+        .unwrap();
+    let bias: Vec<f64> = bias_line.split(',').map(|v| v.trim().parse().unwrap()).collect();
+    for (estimate, truth) in bias.iter().zip([0.03, -0.02, 0.05]) {
+        assert!((estimate - truth).abs() < 0.01, "bias {bias:?}");
+    }
+    assert!(yaml.contains("rms:") && yaml.contains("accel_bias_samples: 500."), "the stereo report is kept:\n{yaml}");
+}

@@ -33,6 +33,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<stereo::sgbm::StereoSgbm>();
     registry.register::<transforms::density::DensityFilter>();
     registry.register::<calib::stereo::CalibrateStereo>();
+    registry.register::<calib::imu::CalibrateImu>();
     registry.register::<transforms::passthrough::Passthrough>();
     registry.register::<transforms::fail::Fail>();
     registry.register::<transforms::scale::Scale>();

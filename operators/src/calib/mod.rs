@@ -1,6 +1,7 @@
 //! Stereo calibrations: the file format (OpenCV FileStorage YAML with the
 //! keys of OpenCV's stereo sample) and `calibrate.stereo`.
 
+pub mod imu;
 pub mod stereo;
 
 use std::path::Path;
@@ -51,7 +52,20 @@ pub struct StereoCalibration {
     pub q: Vec<f64>,
     /// Accelerometer bias from a stationary stretch (`calibrate.imu`), m/s².
     pub accel_bias: Option<[f64; 3]>,
+    /// How the calibration was made (rms, epipolar error, views, baseline, ...).
+    pub report: Vec<(String, f64)>,
 }
+
+/// Scalar report keys kept when a calibration file is read and written again.
+const REPORT_KEYS: [&str; 7] = [
+    "rms",
+    "epipolar_error",
+    "views_used",
+    "views_rejected_moving",
+    "frames_without_board",
+    "baseline",
+    "accel_bias_samples",
+];
 
 /// A matrix's values, row-major, as f64.
 pub(crate) fn values(mat: &Mat) -> opencv::Result<Vec<f64>> {
@@ -67,7 +81,96 @@ pub(crate) fn matrix(values: &[f64], rows: i32) -> opencv::Result<Mat> {
     flat.reshape(1, rows)?.try_clone()
 }
 
+/// One camera of a ROS `camera_info` YAML file.
+struct CameraInfo {
+    size: (u32, u32),
+    k: Vec<f64>,
+    d: Vec<f64>,
+    r: Vec<f64>,
+    p: Vec<f64>,
+}
+
+impl CameraInfo {
+    fn read(path: &Path) -> Result<Self, CalibrationError> {
+        let text = std::fs::read_to_string(path).map_err(|e| error(path, e))?;
+        // OpenCV's reader wants its YAML header, which ROS files lack.
+        let fs = FileStorage::new(
+            format!("%YAML:1.0\n{text}"),
+            opencv::core::FileStorage_READ | opencv::core::FileStorage_MEMORY,
+            "",
+        )
+        .map_err(|e| error(path, e))?;
+        let list = |key: &str, len: usize| -> Result<Vec<f64>, CalibrationError> {
+            let data = fs.get(key).and_then(|n| n.get("data")).map_err(|e| error(path, e))?;
+            let count = data.size().map_err(|e| error(path, e))?;
+            let values: Vec<f64> = (0..count as i32)
+                .map(|i| data.at(i).and_then(|v| v.real()))
+                .collect::<opencv::Result<_>>()
+                .map_err(|e| error(path, e))?;
+            if values.len() != len && len > 0 {
+                return Err(error(path, format!("`{key}.data` has {} values, expected {len}", values.len())));
+            }
+            Ok(values)
+        };
+        let int = |key: &str| fs.get(key).and_then(|n| n.to_i32()).map_err(|e| error(path, e));
+        Ok(Self {
+            size: (int("image_width")? as u32, int("image_height")? as u32),
+            k: list("camera_matrix", 9)?,
+            d: list("distortion_coefficients", 0)?,
+            r: list("rectification_matrix", 9)?,
+            p: list("projection_matrix", 12)?,
+        })
+    }
+}
+
 impl StereoCalibration {
+    /// Reads a pair of ROS `camera_info` YAML files (left and right of a
+    /// stereo pair calibrated by ROS's camera_calibration): R and T come from
+    /// the rectification rotations and the right projection, Q as OpenCV's
+    /// stereoRectify would give it.
+    pub fn read_ros_pair(left: &Path, right: &Path) -> Result<Self, CalibrationError> {
+        use nalgebra::{Matrix3, Vector3};
+        let (l, r) = (CameraInfo::read(left)?, CameraInfo::read(right)?);
+        if l.size != r.size {
+            return Err(error(
+                right,
+                format!("the right camera is {}x{}, the left {}x{}", r.size.0, r.size.1, l.size.0, l.size.1),
+            ));
+        }
+        // With X_r = R X + T and both rectified frames related by (tx, 0, 0):
+        // R2 R = R1 and R2 T = (tx, 0, 0).
+        let (r1, r2) = (Matrix3::from_row_slice(&l.r), Matrix3::from_row_slice(&r.r));
+        let tx = r.p[3] / r.p[0];
+        let rotation = r2.transpose() * r1;
+        let translation = r2.transpose() * Vector3::new(tx, 0.0, 0.0);
+        let (f, cx, cy, cx2) = (l.p[0], l.p[2], l.p[6], r.p[2]);
+        let q = vec![1.0, 0.0, 0.0, -cx, 0.0, 1.0, 0.0, -cy, 0.0, 0.0, 0.0, f, 0.0, 0.0, -1.0 / tx, (cx - cx2) / tx];
+        Ok(Self {
+            image_size: l.size,
+            m1: l.k,
+            d1: l.d,
+            m2: r.k,
+            d2: r.d,
+            r: rotation.transpose().iter().copied().collect(),
+            t: translation.iter().copied().collect(),
+            r1: l.r,
+            r2: r.r,
+            p1: l.p,
+            p2: r.p,
+            q,
+            accel_bias: None,
+            report: Vec::new(),
+        })
+    }
+
+    /// A calibration file, or a ROS camera_info pair when `ros_right` names the right camera's file.
+    pub fn load(path: &Path, ros_right: Option<&Path>) -> Result<Self, CalibrationError> {
+        match ros_right {
+            Some(right) => Self::read_ros_pair(path, right),
+            None => Self::read(path),
+        }
+    }
+
     /// The rectified geometry: focal length, principal point (px) and baseline (m), from P1 and P2.
     pub fn rectified(&self) -> (f64, f64, f64, f64) {
         let f = self.p1[0];
@@ -115,6 +218,13 @@ impl StereoCalibration {
             p2: mat("P2")?,
             q: mat("Q")?,
             accel_bias: bias.filter(|b| b.len() == 3).map(|b| [b[0], b[1], b[2]]),
+            report: REPORT_KEYS
+                .iter()
+                .filter_map(|key| {
+                    let node = fs.get(key).ok().filter(|n| !n.empty().unwrap_or(true))?;
+                    node.real().ok().map(|v| (key.to_string(), v))
+                })
+                .collect(),
         };
         for (key, values, len) in [
             ("M1", &calibration.m1, 9),
@@ -131,8 +241,13 @@ impl StereoCalibration {
         Ok(calibration)
     }
 
-    /// Writes the calibration (and any `report` lines as scalars) in OpenCV's FileStorage YAML.
-    pub fn write(&self, path: &Path, report: &[(&str, f64)]) -> Result<(), CalibrationError> {
+    /// Writes the calibration, its report and any `more` report lines in OpenCV's FileStorage YAML.
+    pub fn write(&self, path: &Path, more: &[(&str, f64)]) -> Result<(), CalibrationError> {
+        let mut report: Vec<(&str, f64)> = self.report.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+        for (key, value) in more {
+            report.retain(|(k, _)| k != key);
+            report.push((key, *value));
+        }
         let run = || -> opencv::Result<()> {
             let mut fs = FileStorage::new(path, opencv::core::FileStorage_WRITE, "")?;
             fs.write_i32("image_width", self.image_size.0 as i32)?;
@@ -155,11 +270,42 @@ impl StereoCalibration {
             if let Some(bias) = self.accel_bias {
                 fs.write_mat("accel_bias", &matrix(&bias, 3)?)?;
             }
-            for (key, value) in report {
+            for (key, value) in &report {
                 fs.write_f64(key, *value)?;
             }
             fs.release()
         };
         run().map_err(|e| error(path, e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LEFT: &str = "image_width: 640\nimage_height: 360\ncamera_name: left\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: [500.0, 0.0, 320.0, 0.0, 500.0, 180.0, 0.0, 0.0, 1.0]\ndistortion_model: plumb_bob\ndistortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [-0.1, 0.01, 0.0, 0.0, 0.0]\nrectification_matrix:\n  rows: 3\n  cols: 3\n  data: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]\nprojection_matrix:\n  rows: 3\n  cols: 4\n  data: [480.0, 0.0, 318.0, 0.0, 0.0, 480.0, 181.0, 0.0, 0.0, 0.0, 1.0, 0.0]\n";
+
+    #[test]
+    fn a_ros_camera_info_pair_gives_the_stereo_geometry() {
+        let dir = std::env::temp_dir().join(format!("flow-ros-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let right = LEFT
+            .replace("camera_name: left", "camera_name: right")
+            .replace("318.0, 0.0, 0.0, 480.0", "318.0, -57.6, 0.0, 480.0");
+        std::fs::write(dir.join("left.yaml"), LEFT).unwrap();
+        std::fs::write(dir.join("right.yaml"), right).unwrap();
+        let c = StereoCalibration::load(&dir.join("left.yaml"), Some(&dir.join("right.yaml"))).unwrap();
+        assert_eq!(c.image_size, (640, 360));
+        let (f, cu, cv, baseline) = c.rectified();
+        assert_eq!((f, cu, cv), (480.0, 318.0, 181.0));
+        assert!((baseline - 0.12).abs() < 1e-12, "baseline {baseline}");
+        assert!((c.t[0] + 0.12).abs() < 1e-12 && c.t[1].abs() < 1e-12, "T {:?}", c.t);
+        assert_eq!(c.q[11], 480.0);
+        assert!((c.q[14] - 1.0 / 0.12).abs() < 1e-9, "Q {:?}", c.q);
+        // It survives a round trip through OpenCV's format.
+        c.write(&dir.join("stereo.yaml"), &[]).unwrap();
+        let again = StereoCalibration::read(&dir.join("stereo.yaml")).unwrap();
+        assert!((again.t[0] - c.t[0]).abs() < 1e-12 && again.p2 == c.p2);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -255,6 +255,7 @@ impl Calibrator {
             p2: values(&p2)?,
             q: values(&q)?,
             accel_bias: None,
+            report: Vec::new(),
         };
         let report = Report {
             rms,

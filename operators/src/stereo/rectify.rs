@@ -37,8 +37,12 @@ pub enum Interpolation {
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Rectify {
-    /// The calibration file; relative paths resolve from the graph file's folder.
+    /// The calibration file (OpenCV YAML), or the left camera's ROS camera_info YAML with
+    /// `right_camera_info`; relative paths resolve from the graph file's folder.
     pub calibration: PathBuf,
+    /// The right camera's ROS camera_info YAML, when `calibration` is the left one's.
+    #[serde(default)]
+    pub right_camera_info: Option<PathBuf>,
     /// Output size relative to the calibration's image size.
     #[serde(default = "one")]
     #[schemars(range(min = 0.05, max = 1.0))]
@@ -65,14 +69,11 @@ impl BuiltinOperator for Rectify {
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
-        StereoCalibration::read(&ctx.resolve(&self.calibration))
-            .map(|_| ())
-            .map_err(|e| BuildError::param("calibration", e.to_string()))
+        self.load(ctx).map(|_| ())
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
-        let calibration = StereoCalibration::read(&ctx.resolve(&self.calibration))
-            .map_err(|e| BuildError::param("calibration", e.to_string()))?;
+        let calibration = self.load(ctx)?;
         let maps = Maps::new(&calibration, self.scale)
             .map_err(|e| BuildError::new(format!("computing the rectification maps: {e}")))?;
         let interpolation = match self.interpolation {
@@ -81,6 +82,14 @@ impl BuiltinOperator for Rectify {
             Interpolation::Cubic => imgproc::INTER_CUBIC,
         };
         Ok(NodeImpl::Transform(Box::new(Rectifier { maps, interpolation, input_size: calibration.image_size })))
+    }
+}
+
+impl Rectify {
+    fn load(&self, ctx: &BuildContext) -> Result<StereoCalibration, BuildError> {
+        let right = self.right_camera_info.as_ref().map(|p| ctx.resolve(p));
+        StereoCalibration::load(&ctx.resolve(&self.calibration), right.as_deref())
+            .map_err(|e| BuildError::param("calibration", e.to_string()))
     }
 }
 
