@@ -213,3 +213,57 @@ fn the_density_filter_drops_the_more_skewed_pairs() {
         mean(false)
     );
 }
+
+#[test]
+fn kitti_frames_make_a_coloured_map_in_a_valid_ply() {
+    let kitti = std::env::var_os("FLOW_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| common::root().join("../shared/data"))
+        .join("kitti06_0-50");
+    if !kitti.is_dir() {
+        eprintln!("skipped: {} is absent", kitti.display());
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let graph = format!(
+        r#"
+        [nodes.kitti]
+        op = "kitti.replay"
+        path = {:?}
+        [nodes.bm]
+        op = "stereo.bm"
+        num_disparities = 96
+        block_size = 15
+        inputs.stereo = "kitti.stereo"
+        [nodes.points]
+        op = "pointcloud"
+        f = 707.0912
+        cu = 601.8873
+        cv = 183.1104
+        baseline_m = 0.5372
+        step = 4
+        inputs.pose = "kitti.truth"
+        inputs.disparity = "bm.disparity"
+        [nodes.map]
+        op = "ply.write"
+        path = "map.ply"
+        voxel_m = 0.2
+        inputs.cloud = "points.cloud"
+        "#,
+        kitti.to_str().unwrap()
+    );
+    std::fs::write(dir.path().join("g.toml"), graph).unwrap();
+    let output = common::flow_in(dir.path(), &["run", "--quiet", "g.toml"]);
+    assert!(output.status.success(), "{}", common::stderr(&output));
+    let ply = std::fs::read(dir.path().join("map.ply")).unwrap();
+    let end = ply.windows(11).position(|w| w == b"end_header\n").expect("a PLY header") + 11;
+    let header = String::from_utf8_lossy(&ply[..end]).into_owned();
+    assert!(header.starts_with("ply\nformat binary_little_endian 1.0\n"), "{header}");
+    let vertices: usize = header.lines().find_map(|l| l.strip_prefix("element vertex ")).unwrap().parse().unwrap();
+    assert!(vertices > 5_000, "{vertices} points");
+    assert_eq!(ply.len() - end, vertices * 15, "3 floats and 3 bytes per vertex");
+    // The car drives 60 m forward (+z): the map spans about that, not more.
+    let z: Vec<f32> = ply[end..].chunks_exact(15).map(|v| f32::from_le_bytes([v[8], v[9], v[10], v[11]])).collect();
+    let (min, max) = z.iter().fold((f32::MAX, f32::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+    assert!(min > -5.0 && max < 100.0 && max - min > 40.0, "z from {min} to {max}");
+}

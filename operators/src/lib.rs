@@ -32,6 +32,8 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<stereo::bm::StereoBm>();
     registry.register::<stereo::sgbm::StereoSgbm>();
     registry.register::<transforms::density::DensityFilter>();
+    registry.register::<stereo::pointcloud::Pointcloud>();
+    registry.register::<sinks::ply::PlyWrite>();
     registry.register::<calib::stereo::CalibrateStereo>();
     registry.register::<calib::imu::CalibrateImu>();
     registry.register::<transforms::passthrough::Passthrough>();

@@ -2,4 +2,5 @@
 
 pub mod json;
 pub mod null;
+pub mod ply;
 pub mod slow;

@@ -2,6 +2,7 @@
 //! share — zero-copy views of images as `Mat`s and the density of a disparity map.
 
 pub mod bm;
+pub mod pointcloud;
 pub mod rectify;
 pub mod sgbm;
 
