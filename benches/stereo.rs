@@ -1,6 +1,7 @@
 //! Stereo matching cost per 1280x720 pair: `cargo bench --bench stereo`.
 //!
-//! Times `stereo.bm` (64 disparities, block 15) and `stereo.sgbm` through the
+//! Times `rectify` (both images), `stereo.bm` (64 disparities, block 15) and
+//! `stereo.sgbm` through the
 //! operator, single-threaded and with 2 OpenCV threads, against OpenCV's own
 //! `compute` on the same images in the same run (the operator's overhead is
 //! the difference).
@@ -23,7 +24,7 @@ fn pair(width: u32, height: u32) -> StereoPair {
     }
 }
 
-fn time_operator(op: &str, params: &str, pair: &StereoPair, runs: u32) -> f64 {
+fn time_operator(op: &str, params: &str, output: PortType, pair: &StereoPair, runs: u32) -> f64 {
     let registry = flow_operators::builtin_registry();
     let params: toml::Table = toml::from_str(params).unwrap();
     let ctx = BuildContext { node: "bench".into(), graph_dir: ".".into(), live: false };
@@ -34,7 +35,7 @@ fn time_operator(op: &str, params: &str, pair: &StereoPair, runs: u32) -> f64 {
         header: Header { stamp: Timestamp::dataset(0), seq: 0, origin_ns: 0 },
         payload: Payload::Stereo(Arc::new(pair.clone())),
     };
-    let mut out = Outputs::detached(&[PortType::Disparity]);
+    let mut out = Outputs::detached(&[output]);
     node.process(0, &msg, &mut out).unwrap();
     let started = Instant::now();
     for _ in 0..runs {
@@ -64,6 +65,36 @@ fn time_opencv_bm(pair: &StereoPair, runs: u32) -> f64 {
     started.elapsed().as_secs_f64() * 1e3 / runs as f64
 }
 
+/// A plausible 1280x720 calibration (70° field of view, mild distortion, 12 cm baseline).
+fn calibration(dir: &std::path::Path) -> std::path::PathBuf {
+    use flow_operators::calib::StereoCalibration;
+    let f = 914.0;
+    let m = vec![f, 0.0, 640.0, 0.0, f, 360.0, 0.0, 0.0, 1.0];
+    let identity = vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+    let p1 = vec![f, 0.0, 640.0, 0.0, 0.0, f, 360.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+    let mut p2 = p1.clone();
+    p2[3] = -f * 0.12;
+    let calibration = StereoCalibration {
+        image_size: (1280, 720),
+        m1: m.clone(),
+        d1: vec![-0.18, 0.05, 0.0008, -0.0005, 0.0],
+        m2: m,
+        d2: vec![-0.18, 0.05, 0.0008, -0.0005, 0.0],
+        r: identity.clone(),
+        t: vec![-0.12, 0.0, 0.0],
+        r1: identity.clone(),
+        r2: identity,
+        p1,
+        p2,
+        q: vec![1.0, 0.0, 0.0, -640.0, 0.0, 1.0, 0.0, -360.0, 0.0, 0.0, 0.0, f, 0.0, 0.0, 1.0 / 0.12, 0.0],
+        accel_bias: None,
+        report: Vec::new(),
+    };
+    let path = dir.join("bench-calibration.yaml");
+    calibration.write(&path, &[]).unwrap();
+    path
+}
+
 fn main() {
     let pair = pair(1280, 720);
     let bm = "num_disparities = 64\nblock_size = 15\n";
@@ -75,11 +106,17 @@ fn main() {
     flow_operators::stereo::set_opencv_threads(2).unwrap();
     let raw_two = time_opencv_bm(&pair, 20);
     println!("{:<22} {raw_one:>10.1} {raw_two:>10.1}", "OpenCV StereoBM alone");
-    for (op, params) in [("stereo.bm", bm), ("stereo.sgbm", sgbm)] {
+    let dir = std::env::temp_dir();
+    let rectify = format!("calibration = {:?}\n", calibration(&dir).to_str().unwrap());
+    for (op, params, output) in [
+        ("rectify", rectify.as_str(), PortType::Stereo),
+        ("stereo.bm", bm, PortType::Disparity),
+        ("stereo.sgbm", sgbm, PortType::Disparity),
+    ] {
         flow_operators::stereo::set_opencv_threads(1).unwrap();
-        let one = time_operator(op, params, &pair, 20);
+        let one = time_operator(op, params, output, &pair, 20);
         flow_operators::stereo::set_opencv_threads(2).unwrap();
-        let two = time_operator(op, params, &pair, 20);
+        let two = time_operator(op, params, output, &pair, 20);
         println!("{op:<22} {one:>10.1} {two:>10.1}");
     }
 }
