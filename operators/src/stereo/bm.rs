@@ -1,15 +1,12 @@
 //! `stereo.bm`: OpenCV's block matcher (Konolige), every parameter exposed.
 
-use flow_engine::{
-    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Transform,
-};
+use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeImpl, NodeKind, PortSpec};
 use opencv::calib3d::{StereoBM, StereoBMTrait, StereoMatcherTrait};
 use opencv::core::{Ptr, Rect};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::{DisparityBuffer, Window, gray_mat};
+use super::{Matcher, Window, check_window, matcher_inputs, matcher_outputs};
 
 /// StereoBM's prefilter.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
@@ -94,41 +91,32 @@ impl BuiltinOperator for StereoBm {
     const KIND: NodeKind = NodeKind::Transform;
 
     fn inputs() -> Vec<PortSpec> {
-        vec![PortSpec::new("stereo", PortType::Stereo, "Rectified gray stereo pairs")]
+        matcher_inputs()
     }
 
     fn outputs() -> Vec<PortSpec> {
-        vec![PortSpec::new(
-            "disparity",
-            PortType::Disparity,
-            "16-bit fixed-point disparity (×16), its density, the left image",
-        )]
+        matcher_outputs()
     }
 
     fn check(&self, _ctx: &BuildContext) -> Result<(), BuildError> {
-        if self.num_disparities % 16 != 0 {
-            return Err(BuildError::param("num_disparities", "`num_disparities` must be a multiple of 16"));
-        }
-        for (name, value) in [("block_size", self.block_size), ("pre_filter_size", self.pre_filter_size)] {
-            if value % 2 == 0 {
-                return Err(BuildError::param(name, format!("`{name}` must be odd")));
-            }
+        check_window(&self.window())?;
+        if self.pre_filter_size % 2 == 0 {
+            return Err(BuildError::param("pre_filter_size", "`pre_filter_size` must be odd"));
         }
         Ok(())
     }
 
     fn build(self, _ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
         let matcher = self.matcher().map_err(|e| BuildError::new(format!("OpenCV refused the parameters: {e}")))?;
-        let window = Window {
-            min_disparity: self.min_disparity,
-            num_disparities: self.num_disparities,
-            block_size: self.block_size,
-        };
-        Ok(NodeImpl::Transform(Box::new(BlockMatcher { matcher, window })))
+        Ok(NodeImpl::Transform(Box::new(Matcher { matcher, window: self.window() })))
     }
 }
 
 impl StereoBm {
+    fn window(&self) -> Window {
+        Window { min_disparity: self.min_disparity, num_disparities: self.num_disparities, block_size: self.block_size }
+    }
+
     fn matcher(&self) -> opencv::Result<Ptr<StereoBM>> {
         let rect = |r: [i32; 4]| Rect::new(r[0], r[1], r[2], r[3]);
         let mut bm = StereoBM::create(self.num_disparities, self.block_size)?;
@@ -148,26 +136,5 @@ impl StereoBm {
         bm.set_roi1(rect(self.roi1))?;
         bm.set_roi2(rect(self.roi2))?;
         Ok(bm)
-    }
-}
-
-struct BlockMatcher {
-    matcher: Ptr<StereoBM>,
-    window: Window,
-}
-
-// OpenCV's matcher objects are used by one thread at a time; the engine never shares a node.
-unsafe impl Send for BlockMatcher {}
-
-impl Transform for BlockMatcher {
-    fn process(&mut self, _input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
-        let Payload::Stereo(pair) = &msg.payload else { return Err("stereo.bm takes stereo pairs".into()) };
-        let (left, right) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
-        let mut buffer = DisparityBuffer::new(pair.left.width(), pair.left.height());
-        {
-            let mut disparity = buffer.mat()?;
-            self.matcher.compute(&left, &right, &mut disparity)?;
-        }
-        Ok(out.send(0, buffer.into_payload(&self.window, &pair.left)?)?)
     }
 }

@@ -10,7 +10,8 @@ use std::ffi::c_void;
 use std::sync::Arc;
 
 use flow_engine::payload::{Disparity, Image, PixelFormat};
-use flow_engine::{NodeError, Payload};
+use flow_engine::{BuildError, Message, NodeError, Outputs, Payload, PortSpec, PortType, Transform};
+use opencv::calib3d::StereoMatcherTrait;
 use opencv::core::{CV_8UC1, CV_16SC1, Mat};
 
 /// A `Mat` header over an 8-bit gray image's pixels: no copy. Other formats are converted.
@@ -94,6 +95,53 @@ impl Window {
                 row[x0 * 2..x1 * 2].chunks_exact(2).filter(|p| i16::from_ne_bytes([p[0], p[1]]) > invalid).count();
         }
         100.0 * matched as f32 / ((x1 - x0) * (y1 - y0)) as f32
+    }
+}
+
+/// The ports of both matchers.
+pub(crate) fn matcher_inputs() -> Vec<PortSpec> {
+    vec![PortSpec::new("stereo", PortType::Stereo, "Rectified gray stereo pairs")]
+}
+
+/// The ports of both matchers.
+pub(crate) fn matcher_outputs() -> Vec<PortSpec> {
+    vec![PortSpec::new(
+        "disparity",
+        PortType::Disparity,
+        "16-bit fixed-point disparity (×16), its density, the left image",
+    )]
+}
+
+/// The checks OpenCV would otherwise fail on at the first frame.
+pub(crate) fn check_window(window: &Window) -> Result<(), BuildError> {
+    if window.num_disparities % 16 != 0 {
+        return Err(BuildError::param("num_disparities", "`num_disparities` must be a multiple of 16"));
+    }
+    if window.block_size % 2 == 0 {
+        return Err(BuildError::param("block_size", "`block_size` must be odd"));
+    }
+    Ok(())
+}
+
+/// A running matcher (StereoBM or StereoSGBM).
+pub(crate) struct Matcher<M> {
+    pub(crate) matcher: M,
+    pub(crate) window: Window,
+}
+
+// OpenCV's matcher objects are used by one thread at a time; the engine never shares a node.
+unsafe impl<M> Send for Matcher<M> {}
+
+impl<M: StereoMatcherTrait> Transform for Matcher<M> {
+    fn process(&mut self, _input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
+        let Payload::Stereo(pair) = &msg.payload else { return Err("stereo matching takes stereo pairs".into()) };
+        let (left, right) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
+        let mut buffer = DisparityBuffer::new(pair.left.width(), pair.left.height());
+        {
+            let mut disparity = buffer.mat()?;
+            self.matcher.compute(&left, &right, &mut disparity)?;
+        }
+        Ok(out.send(0, buffer.into_payload(&self.window, &pair.left)?)?)
     }
 }
 

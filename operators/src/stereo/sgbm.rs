@@ -1,15 +1,11 @@
 //! `stereo.sgbm`: OpenCV's semi-global block matcher (Hirschmüller), every parameter exposed.
 
-use flow_engine::{
-    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Transform,
-};
-use opencv::calib3d::{StereoMatcherTrait, StereoSGBM};
-use opencv::core::Ptr;
+use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeImpl, NodeKind, PortSpec};
+use opencv::calib3d::StereoSGBM;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::{DisparityBuffer, Window, gray_mat};
+use super::{Matcher, Window, check_window, matcher_inputs, matcher_outputs};
 
 /// SGBM's cost aggregation.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
@@ -82,29 +78,26 @@ impl Default for StereoSgbm {
     }
 }
 
+impl StereoSgbm {
+    fn window(&self) -> Window {
+        Window { min_disparity: self.min_disparity, num_disparities: self.num_disparities, block_size: self.block_size }
+    }
+}
+
 impl BuiltinOperator for StereoSgbm {
     const NAME: &'static str = "stereo.sgbm";
     const KIND: NodeKind = NodeKind::Transform;
 
     fn inputs() -> Vec<PortSpec> {
-        vec![PortSpec::new("stereo", PortType::Stereo, "Rectified gray stereo pairs")]
+        matcher_inputs()
     }
 
     fn outputs() -> Vec<PortSpec> {
-        vec![PortSpec::new(
-            "disparity",
-            PortType::Disparity,
-            "16-bit fixed-point disparity (×16), its density, the left image",
-        )]
+        matcher_outputs()
     }
 
     fn check(&self, _ctx: &BuildContext) -> Result<(), BuildError> {
-        if self.num_disparities % 16 != 0 {
-            return Err(BuildError::param("num_disparities", "`num_disparities` must be a multiple of 16"));
-        }
-        if self.block_size % 2 == 0 {
-            return Err(BuildError::param("block_size", "`block_size` must be odd"));
-        }
+        check_window(&self.window())?;
         if self.p2 < self.p1 {
             return Err(BuildError::param("p2", "`p2` must be at least `p1`"));
         }
@@ -132,32 +125,6 @@ impl BuiltinOperator for StereoSgbm {
             mode,
         )
         .map_err(|e| BuildError::new(format!("OpenCV refused the parameters: {e}")))?;
-        let window = Window {
-            min_disparity: self.min_disparity,
-            num_disparities: self.num_disparities,
-            block_size: self.block_size,
-        };
-        Ok(NodeImpl::Transform(Box::new(SemiGlobalMatcher { matcher, window })))
-    }
-}
-
-struct SemiGlobalMatcher {
-    matcher: Ptr<StereoSGBM>,
-    window: Window,
-}
-
-// OpenCV's matcher objects are used by one thread at a time; the engine never shares a node.
-unsafe impl Send for SemiGlobalMatcher {}
-
-impl Transform for SemiGlobalMatcher {
-    fn process(&mut self, _input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
-        let Payload::Stereo(pair) = &msg.payload else { return Err("stereo.sgbm takes stereo pairs".into()) };
-        let (left, right) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
-        let mut buffer = DisparityBuffer::new(pair.left.width(), pair.left.height());
-        {
-            let mut disparity = buffer.mat()?;
-            self.matcher.compute(&left, &right, &mut disparity)?;
-        }
-        Ok(out.send(0, buffer.into_payload(&self.window, &pair.left)?)?)
+        Ok(NodeImpl::Transform(Box::new(Matcher { matcher, window: self.window() })))
     }
 }
