@@ -203,6 +203,7 @@ impl BuiltinOperator for McapReplay {
             pending_right: None,
             window: BinaryHeap::new(),
             read: 0,
+            latest_read: None,
             expected,
         })))
     }
@@ -263,6 +264,8 @@ struct Replay {
     window: BinaryHeap<Reverse<Queued>>,
     /// Messages read so far in this loop (ties keep file order).
     read: u64,
+    /// The latest log time read into the window in this loop.
+    latest_read: Option<u64>,
     expected: Option<u64>,
 }
 
@@ -304,13 +307,13 @@ impl Source for Replay {
         // latest read one, or the file ends.
         loop {
             let earliest = self.window.peek().map(|Reverse(q)| q.0);
-            let latest = self.window.iter().map(|Reverse(q)| q.0).max();
-            if matches!((earliest, latest), (Some(e), Some(l)) if l - e >= window) {
+            if matches!((earliest, self.latest_read), (Some(e), Some(l)) if l - e >= window) {
                 break;
             }
             match self.reader.as_mut().and_then(Iterator::next) {
                 Some(Ok(message)) => {
                     self.read += 1;
+                    self.latest_read = Some(self.latest_read.map_or(message.log_time, |l| l.max(message.log_time)));
                     self.window.push(Reverse(Queued(message.log_time, self.read, message)));
                 }
                 Some(Err(error)) => {
@@ -342,6 +345,7 @@ impl Replay {
     fn end_loop(&mut self) {
         self.reader = None;
         self.window.clear();
+        self.latest_read = None;
         self.pending_left = None;
         self.pending_right = None;
         // The next loop starts just after this one's last stamp.

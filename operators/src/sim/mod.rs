@@ -267,6 +267,8 @@ struct Simulation {
     phone: PhoneModel,
     rng: ChaCha8Rng,
     duration_s: f64,
+    /// Magnetic declination at the scenario's place, degrees east.
+    declination_deg: f64,
     frame: u64,
     imu_sample: u64,
     gps_sample: u64,
@@ -299,6 +301,7 @@ impl Simulation {
             board,
             phone,
             duration_s,
+            declination_deg: declination,
             frame: 0,
             imu_sample: 0,
             gps_sample: 0,
@@ -367,13 +370,8 @@ impl Simulation {
             right: [c.right.fx, c.right.fy, c.right.cx, c.right.cy],
             distortion: c.left.distortion,
             right_in_left: c.left_to_right,
-            declination_deg: self.phone_declination(),
+            declination_deg: self.declination_deg,
         }
-    }
-
-    fn phone_declination(&self) -> f64 {
-        let m = &self.scenario.scenario;
-        declination_deg(m.latitude_deg, m.longitude_deg, m.altitude_m, &m.date).unwrap_or(0.0)
     }
 }
 
