@@ -21,6 +21,7 @@ fn pair(width: u32, height: u32) -> StereoPair {
         left: Image::packed(width, height, PixelFormat::Gray8, left).unwrap(),
         right: Image::packed(width, height, PixelFormat::Gray8, right).unwrap(),
         skew_ns: Some(0),
+        geometry: None,
     }
 }
 

@@ -1,6 +1,7 @@
 //! `flow`: check, draw, describe and run dataflow graphs declared in TOML.
 
 mod describe;
+mod eval;
 mod run;
 mod sim;
 
@@ -29,6 +30,8 @@ enum Command {
     Run(run::RunArgs),
     /// Simulate a scenario (stereo rig and phone, with ground truth) into an MCAP recording.
     Sim(sim::SimArgs),
+    /// Evaluate a run: the density filter against the true skew (and trajectories), as Markdown, JSON and SVG.
+    Eval(eval::EvalArgs),
     /// Validate a graph without running it; reports every problem at once.
     Check {
         /// The graph file.
@@ -86,6 +89,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Run(args) => run::run(&registry, &args),
         Command::Sim(args) => sim::sim(&registry, &args),
+        Command::Eval(args) => eval::eval(&args),
         Command::Check { graph } => {
             let plan = load_plan(&graph, &registry)?;
             plan.check_context()?;

@@ -39,6 +39,9 @@ pub struct SimArgs {
     /// Store images as png (lossless, smaller) or raw.
     #[arg(long, default_value = "png", value_parser = ["png", "raw"])]
     images: String,
+    /// Also write the rig's true calibration here (OpenCV YAML, as `calibrate.stereo` writes), for `rectify`.
+    #[arg(long, value_name = "FILE.yaml")]
+    calibration: Option<PathBuf>,
     /// No progress bar and no summary table.
     #[arg(long, short)]
     quiet: bool,
@@ -56,6 +59,10 @@ pub fn sim(registry: &Registry, args: &SimArgs) -> anyhow::Result<ExitCode> {
         max_skew_ms: args.max_skew_ms,
     };
     let (scenario, truth) = flow_operators::sim::rig_truth(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
+    if let Some(path) = &args.calibration {
+        let calibration = truth.calibration(&scenario).context("rectifying the true rig")?;
+        calibration.write(path, &[("baseline", scenario.rig.baseline_m)])?;
+    }
     let images = if args.images == "raw" { ImageEncoding::Raw } else { ImageEncoding::Png };
     let output = std::path::absolute(&args.output).with_context(|| format!("resolving {}", args.output.display()))?;
     let mut sim = toml::Table::try_from(&config)?;

@@ -26,7 +26,7 @@ fn match_pair(op: &str, params: &str, left: &Image, right: &Image) -> (Vec<Optio
     else {
         panic!("{op} is a transform")
     };
-    let pair = StereoPair { left: left.clone(), right: right.clone(), skew_ns: Some(0) };
+    let pair = StereoPair { left: left.clone(), right: right.clone(), skew_ns: Some(0), geometry: None };
     let msg = Message {
         header: Header { stamp: Timestamp::dataset(0), seq: 0, origin_ns: 0 },
         payload: Payload::Stereo(Arc::new(pair)),
@@ -266,4 +266,57 @@ fn kitti_frames_make_a_coloured_map_in_a_valid_ply() {
     let z: Vec<f32> = ply[end..].chunks_exact(15).map(|v| f32::from_le_bytes([v[8], v[9], v[10], v[11]])).collect();
     let (min, max) = z.iter().fold((f32::MAX, f32::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
     assert!(min > -5.0 && max < 100.0 && max - min > 40.0, "z from {min} to {max}");
+}
+
+#[test]
+fn a_simulated_walk_reproduces_table_4_1() {
+    // The shipped study graph on a short simulated walk with known skews,
+    // rectified with the simulator's true calibration.
+    let dir = tempfile::tempdir().unwrap();
+    let sim = common::flow_in(
+        dir.path(),
+        &[
+            "sim",
+            "parking-loop",
+            "--seconds",
+            "6",
+            "--width",
+            "640",
+            "--height",
+            "360",
+            "--calibration",
+            "rig.yaml",
+            "-o",
+            "study.mcap",
+            "-q",
+        ],
+    );
+    assert!(sim.status.success(), "{}", common::stderr(&sim));
+    let graph = std::fs::read_to_string(common::root().join("graphs/density-study.toml"))
+        .unwrap()
+        .replace("../data/study.mcap", "study.mcap")
+        .replace("../data/study-rig.yaml", "rig.yaml")
+        .replace("../out/study/", "");
+    std::fs::write(dir.path().join("study.toml"), graph).unwrap();
+    let run = common::flow_in(dir.path(), &["run", "--quiet", "study.toml"]);
+    assert!(run.status.success(), "{}", common::stderr(&run));
+    let eval =
+        common::flow_in(dir.path(), &["eval", "--verdicts", "bm=bm.csv", "--verdicts", "sgbm=sgbm.csv", "-o", "eval"]);
+    assert!(eval.status.success(), "{}", common::stderr(&eval));
+    println!("{}", common::stdout(&eval));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("eval/report.json")).unwrap()).unwrap();
+    let filter = |name: &str| report["filters"].as_array().unwrap().iter().find(|f| f[0] == name).unwrap()[1].clone();
+    let (bm, sgbm) = (filter("bm"), filter("sgbm"));
+    assert_eq!(bm["frames"], 180);
+    let variation =
+        |f: &serde_json::Value| f["density_synced"].as_f64().unwrap() / f["density_desynced"].as_f64().unwrap();
+    assert!(variation(&bm) > 1.1, "BM loses density when the cameras drift apart: {bm}");
+    assert!(variation(&bm) > variation(&sgbm), "BM is the more sensitive matcher, as in Table 4.1");
+    let class = &bm["classification"];
+    assert!(class["precision"].as_f64().unwrap() > 0.8, "dropped frames are mostly desynchronised: {class}");
+    assert!(class["recall"].as_f64().unwrap() > 0.3, "{class}");
+    assert!(bm["density_kept"].as_f64() > bm["density"].as_f64(), "filtering raises the mean density (Table 5.1)");
+    let svg = std::fs::read_to_string(dir.path().join("eval/density.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.contains("polyline"), "a density plot");
 }

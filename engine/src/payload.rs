@@ -223,6 +223,21 @@ pub struct StereoPair {
     pub right: Image,
     /// Right capture time minus left capture time, in ns, where known (0 for hardware sync).
     pub skew_ns: Option<i64>,
+    /// For rectified pairs: what depth from disparity needs.
+    pub geometry: Option<StereoGeometry>,
+}
+
+/// The geometry of a rectified stereo pair (the dissertation's f, cu, cv, base).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StereoGeometry {
+    /// Focal length, px.
+    pub focal_px: f64,
+    /// Principal point column, px.
+    pub cu: f64,
+    /// Principal point row, px.
+    pub cv: f64,
+    /// Baseline (the right camera's offset along x), m.
+    pub baseline_m: f64,
 }
 
 /// A disparity map in OpenCV's 16-bit fixed point (4 fractional bits).
@@ -296,6 +311,8 @@ pub struct FrameVerdict {
     pub density: f32,
     /// Whether the frame was kept.
     pub kept: bool,
+    /// The pair's skew (right minus left capture time), ns, where known.
+    pub skew_ns: Option<i64>,
 }
 
 /// Opaque bytes tagged with the name of their schema.

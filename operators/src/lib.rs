@@ -8,6 +8,7 @@
 #![warn(missing_docs)]
 
 pub mod calib;
+pub mod eval;
 pub mod geo;
 pub mod mcap;
 mod output;
@@ -34,6 +35,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<transforms::density::DensityFilter>();
     registry.register::<stereo::pointcloud::Pointcloud>();
     registry.register::<sinks::ply::PlyWrite>();
+    registry.register::<sinks::verdicts::VerdictWrite>();
     registry.register::<calib::stereo::CalibrateStereo>();
     registry.register::<calib::imu::CalibrateImu>();
     registry.register::<transforms::passthrough::Passthrough>();

@@ -225,6 +225,8 @@ pub(super) unsafe fn payload_from_abi(raw: &abi::FlowMessage, buffers: &mut dyn 
                 left: image_from_abi(&s.left, buffers)?,
                 right: image_from_abi(&s.right, buffers)?,
                 skew_ns: (s.has_skew != 0).then_some(s.skew_ns),
+                // ABI v1 pairs carry no geometry.
+                geometry: None,
             }))
         }
         PortType::Image => Payload::Image(image_from_abi(unsafe { &p.image }, buffers)?),
@@ -281,7 +283,13 @@ pub(super) unsafe fn payload_from_abi(raw: &abi::FlowMessage, buffers: &mut dyn 
         }
         PortType::Verdict => {
             let v = unsafe { &p.verdict };
-            Payload::Verdict(FrameVerdict { frame_seq: v.frame_seq, density: v.density, kept: v.kept != 0 })
+            // ABI v1 verdicts carry no skew.
+            Payload::Verdict(FrameVerdict {
+                frame_seq: v.frame_seq,
+                density: v.density,
+                kept: v.kept != 0,
+                skew_ns: None,
+            })
         }
         PortType::Bytes => {
             let b = unsafe { &p.bytes };

@@ -123,7 +123,71 @@ impl CameraInfo {
     }
 }
 
+/// Two calibrated cameras before rectification: what `stereoCalibrate` finds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cameras {
+    /// Image size (width, height).
+    pub image_size: (u32, u32),
+    /// Left camera matrix (3x3, row-major).
+    pub m1: Vec<f64>,
+    /// Left distortion coefficients.
+    pub d1: Vec<f64>,
+    /// Right camera matrix.
+    pub m2: Vec<f64>,
+    /// Right distortion coefficients.
+    pub d2: Vec<f64>,
+    /// Rotation taking left-camera coordinates to the right camera's (3x3).
+    pub r: Vec<f64>,
+    /// Translation of the same transform (3).
+    pub t: Vec<f64>,
+}
+
 impl StereoCalibration {
+    /// Rectifies two calibrated cameras with OpenCV's `stereoRectify`
+    /// (zero disparity at infinity; `alpha` −1 for OpenCV's default crop,
+    /// 0 for only valid pixels, 1 for all source pixels).
+    pub fn rectify(cameras: Cameras, alpha: f64) -> opencv::Result<Self> {
+        let size = opencv::core::Size::new(cameras.image_size.0 as i32, cameras.image_size.1 as i32);
+        let (mut r1, mut r2, mut p1, mut p2, mut q) =
+            (Mat::default(), Mat::default(), Mat::default(), Mat::default(), Mat::default());
+        opencv::calib3d::stereo_rectify(
+            &matrix(&cameras.m1, 3)?,
+            &matrix(&cameras.d1, 1)?,
+            &matrix(&cameras.m2, 3)?,
+            &matrix(&cameras.d2, 1)?,
+            size,
+            &matrix(&cameras.r, 3)?,
+            &matrix(&cameras.t, 3)?,
+            &mut r1,
+            &mut r2,
+            &mut p1,
+            &mut p2,
+            &mut q,
+            opencv::calib3d::CALIB_ZERO_DISPARITY,
+            alpha,
+            size,
+            None,
+            None,
+        )?;
+        let Cameras { image_size, m1, d1, m2, d2, r, t } = cameras;
+        Ok(Self {
+            image_size,
+            m1,
+            d1,
+            m2,
+            d2,
+            r,
+            t,
+            r1: values(&r1)?,
+            r2: values(&r2)?,
+            p1: values(&p1)?,
+            p2: values(&p2)?,
+            q: values(&q)?,
+            accel_bias: None,
+            report: Vec::new(),
+        })
+    }
+
     /// Reads a pair of ROS `camera_info` YAML files (left and right of a
     /// stereo pair calibrated by ROS's camera_calibration): R and T come from
     /// the rectification rotations and the right projection, Q as OpenCV's
@@ -248,6 +312,11 @@ impl StereoCalibration {
             report.retain(|(k, _)| k != key);
             report.push((key, *value));
         }
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| error(path, format!("cannot create its folder: {e}")))?;
+        }
+        // OpenCV's own message for an unwritable file is about a null emitter.
+        std::fs::File::create(path).map_err(|e| error(path, format!("cannot create it: {e}")))?;
         let run = || -> opencv::Result<()> {
             let mut fs = FileStorage::new(path, opencv::core::FileStorage_WRITE, "")?;
             fs.write_i32("image_width", self.image_size.0 as i32)?;

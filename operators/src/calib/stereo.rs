@@ -12,7 +12,7 @@ use opencv::imgproc;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::{StereoCalibration, values};
+use super::{Cameras, StereoCalibration, values};
 use crate::stereo::gray_mat;
 
 /// OpenCV calibration flags `calibrate.stereo` accepts.
@@ -217,46 +217,18 @@ impl Calibrator {
             &objects, &lefts, &rights, &mut m1, &mut d1, &mut m2, &mut d2, size, &mut r, &mut t, &mut e, &mut f, flags,
             criteria,
         )?;
-        let (mut r1, mut r2, mut p1, mut p2, mut q) =
-            (Mat::default(), Mat::default(), Mat::default(), Mat::default(), Mat::default());
-        calib3d::stereo_rectify(
-            &m1,
-            &d1,
-            &m2,
-            &d2,
-            size,
-            &r,
-            &t,
-            &mut r1,
-            &mut r2,
-            &mut p1,
-            &mut p2,
-            &mut q,
-            calib3d::CALIB_ZERO_DISPARITY,
-            self.config.alpha,
-            size,
-            None,
-            None,
-        )?;
         let epipolar_error = epipolar_error(&lefts, &rights, &m1, &d1, &m2, &d2, &f)?;
-        let t_values = values(&t)?;
-        let baseline = t_values.iter().map(|v| v * v).sum::<f64>().sqrt();
-        let calibration = StereoCalibration {
+        let cameras = Cameras {
             image_size: (size.width as u32, size.height as u32),
             m1: values(&m1)?,
             d1: values(&d1)?,
             m2: values(&m2)?,
             d2: values(&d2)?,
             r: values(&r)?,
-            t: t_values,
-            r1: values(&r1)?,
-            r2: values(&r2)?,
-            p1: values(&p1)?,
-            p2: values(&p2)?,
-            q: values(&q)?,
-            accel_bias: None,
-            report: Vec::new(),
+            t: values(&t)?,
         };
+        let calibration = StereoCalibration::rectify(cameras, self.config.alpha)?;
+        let baseline = calibration.t.iter().map(|v| v * v).sum::<f64>().sqrt();
         let report = Report {
             rms,
             epipolar_error,

@@ -47,7 +47,7 @@ pub const ROTATION_VECTOR_SCHEMA: &str = r#"{"title":"flow.RotationVector","desc
 /// JSON schema of `flow.LinearAcceleration`.
 pub const LINEAR_ACCELERATION_SCHEMA: &str = r#"{"title":"flow.LinearAcceleration","description":"Acceleration without gravity in the device's axes, m/s^2","type":"object","properties":{"timestamp_ns":{"type":"integer"},"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}},"required":["timestamp_ns","x","y","z"]}"#;
 /// JSON schema of `flow.FrameVerdict`.
-pub const VERDICT_SCHEMA: &str = r#"{"title":"flow.FrameVerdict","description":"The density filter's decision about a frame","type":"object","properties":{"frame_seq":{"type":"integer"},"density":{"type":"number"},"kept":{"type":"boolean"}},"required":["frame_seq","density","kept"]}"#;
+pub const VERDICT_SCHEMA: &str = r#"{"title":"flow.FrameVerdict","description":"The density filter's decision about a frame","type":"object","properties":{"frame_seq":{"type":"integer"},"density":{"type":"number"},"kept":{"type":"boolean"},"skew_ms":{"type":["number","null"],"description":"Right minus left capture time, ms, where known"}},"required":["frame_seq","density","kept"]}"#;
 
 /// A stamp in ns as a Foxglove timestamp (stamps before the epoch clamp to 0).
 fn foxglove_time(nanos: i64) -> FoxgloveTime {

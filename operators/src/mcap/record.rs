@@ -430,7 +430,12 @@ impl TopicWriter {
                 self.put(topic, stamp, stamp, &location)
             }
             Payload::Verdict(v) => {
-                let value = json!({ "frame_seq": v.frame_seq, "density": v.density, "kept": v.kept });
+                let value = json!({
+                    "frame_seq": v.frame_seq,
+                    "density": v.density,
+                    "kept": v.kept,
+                    "skew_ms": v.skew_ns.map(|s| s as f64 / 1e6),
+                });
                 self.put_json(topic, ("flow.FrameVerdict", super::VERDICT_SCHEMA), stamp, value)
             }
             other => Err(format!("input `{port}` cannot record a {} message", other.port_type()).into()),

@@ -478,7 +478,7 @@ impl Replay {
         let (left, right) = (self.pending_left.take().expect("checked"), self.pending_right.take().expect("checked"));
         // A pair is stamped with its left image's capture, as live capture stamps it.
         let stamp = self.stamp(left.stamp_ns);
-        let pair = StereoPair { left: left.image, right: right.image, skew_ns: Some(skew) };
+        let pair = StereoPair { left: left.image, right: right.image, skew_ns: Some(skew), geometry: None };
         out.send_at(STEREO, stamp, Payload::Stereo(Arc::new(pair)))?;
         Ok(SourceStatus::Continue)
     }

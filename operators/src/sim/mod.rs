@@ -143,6 +143,23 @@ pub struct RigTruth {
 }
 
 impl RigTruth {
+    /// The true rig as a rectified calibration (what a perfect `calibrate.stereo` would write).
+    pub fn calibration(&self, scenario: &Scenario) -> opencv::Result<crate::calib::StereoCalibration> {
+        let intrinsics = |[fx, fy, cx, cy]: [f64; 4]| vec![fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0];
+        // OpenCV's R, T take left-camera coordinates to the right camera's: the inverse of its pose.
+        let left_to_right = self.right_in_left.inverse();
+        let cameras = crate::calib::Cameras {
+            image_size: (scenario.rig.width, scenario.rig.height),
+            m1: intrinsics(self.left),
+            d1: self.distortion.to_vec(),
+            m2: intrinsics(self.right),
+            d2: self.distortion.to_vec(),
+            r: left_to_right.rotation.to_rotation_matrix().matrix().transpose().iter().copied().collect(),
+            t: left_to_right.translation.vector.iter().copied().collect(),
+        };
+        crate::calib::StereoCalibration::rectify(cameras, 0.0)
+    }
+
     /// As key-value metadata (for `mcap.record`'s `rig`).
     pub fn metadata(&self, scenario: &Scenario) -> BTreeMap<String, String> {
         let list = |v: &[f64]| v.iter().map(|x| format!("{x:.9}")).collect::<Vec<_>>().join(" ");
@@ -358,6 +375,7 @@ impl Simulation {
             left: Image::packed(w, h, PixelFormat::Gray8, left)?,
             right: Image::packed(w, h, PixelFormat::Gray8, right)?,
             skew_ns: Some(skew),
+            geometry: None,
         };
         Ok((pair, left_pose))
     }

@@ -13,6 +13,7 @@ pub struct Trajectory {
     length: f64,
     speed: f64,
     bob: f64,
+    shake: f64,
     step_hz: f64,
     height: f64,
 }
@@ -46,7 +47,15 @@ impl Trajectory {
             }
         }
         length += (samples[0].0 - previous.expect("samples")).norm();
-        Self { samples, length, speed: path.speed_mps, bob: path.bob_m, step_hz: path.step_hz, height: rig.height_m }
+        Self {
+            samples,
+            length,
+            speed: path.speed_mps,
+            bob: path.bob_m,
+            shake: path.shake_deg.to_radians(),
+            step_hz: path.step_hz,
+            height: rig.height_m,
+        }
     }
 
     /// Length of one lap, m.
@@ -79,9 +88,13 @@ impl Trajectory {
         let yaw = forward.y.atan2(forward.x) - std::f64::consts::FRAC_PI_2;
         let phase = 2.0 * std::f64::consts::PI * self.step_hz * t;
         let up = self.height + self.bob * phase.sin();
-        let roll = 0.004 * (phase / 2.0).sin() * (self.bob / 0.02).min(1.0);
-        let rotation =
-            UnitQuaternion::from_euler_angles(0.0, 0.0, yaw) * UnitQuaternion::from_euler_angles(0.0, roll, 0.0);
+        // Incommensurate harmonics of the gait, so the sway never quite repeats.
+        let a = self.shake;
+        let pitch = a * (0.7 * phase.sin() + 0.3 * (2.3 * phase + 1.0).sin());
+        let sway = a * (0.6 * (phase / 2.0 + 0.5).sin() + 0.4 * (1.7 * phase).sin());
+        let roll = 0.004 * (phase / 2.0).sin() * (self.bob / 0.02).min(1.0) + 0.5 * a * (phase / 2.0 + 2.0).sin();
+        let rotation = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw + sway)
+            * UnitQuaternion::from_euler_angles(pitch, roll, 0.0);
         Isometry3::from_parts(Translation3::new(ground.x, ground.y, up), rotation)
     }
 }

@@ -137,7 +137,12 @@ pub struct PathSpec {
     /// Vertical bob of a walking gait, m (0 for a car).
     #[serde(default)]
     pub bob_m: f64,
-    /// Steps per second of the gait.
+    /// Angular sway of the rig, degrees: a hand-held rig pitches with each
+    /// step and yaws and rolls with each stride. This is what makes
+    /// unsynchronised cameras see different views.
+    #[serde(default)]
+    pub shake_deg: f64,
+    /// Steps per second of the gait (or the vibration of a mounted rig).
     #[serde(default = "default_step_hz")]
     pub step_hz: f64,
 }

@@ -19,7 +19,6 @@ use serde_json::{Value, json};
 /// The array is closed when the stream ends or the run is stopped, so the
 /// file is valid JSON after any orderly stop: handy for golden tests.
 /// Missing parent folders are created.
-/// Missing parent folders are created.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Json {
@@ -91,7 +90,12 @@ fn summary(payload: &Payload) -> Value {
             json!({ "left": image_summary(&pair.left), "right": image_summary(&pair.right), "skew_ns": pair.skew_ns })
         }
         Payload::Disparity(d) => json!({ "map": image_summary(&d.map), "density": d.density }),
-        Payload::Verdict(v) => json!({ "frame_seq": v.frame_seq, "density": v.density, "kept": v.kept }),
+        Payload::Verdict(v) => json!({
+            "frame_seq": v.frame_seq,
+            "density": v.density,
+            "kept": v.kept,
+            "skew_ms": v.skew_ns.map(|s| s as f64 / 1e6),
+        }),
         Payload::Bytes(blob) => {
             json!({ "schema": &*blob.schema, "len": blob.data.len(), "digest": digest(&blob.data) })
         }

@@ -4,3 +4,4 @@ pub mod json;
 pub mod null;
 pub mod ply;
 pub mod slow;
+pub mod verdicts;

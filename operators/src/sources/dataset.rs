@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use flow_engine::payload::{Image, PixelFormat, Pose, StereoPair};
+use flow_engine::payload::{Image, PixelFormat, Pose, StereoGeometry, StereoPair};
 use flow_engine::{NodeError, Outputs, Payload, Source, SourceStatus, Timestamp};
 use nalgebra::{Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuaternion};
 
@@ -22,12 +22,19 @@ pub(crate) enum Event {
 pub(crate) struct Timeline {
     events: Vec<(i64, Event)>,
     next: usize,
+    /// The pairs' geometry, for datasets of rectified pairs.
+    geometry: Option<StereoGeometry>,
 }
 
 impl Timeline {
     pub(crate) fn new(mut events: Vec<(i64, Event)>) -> Self {
         events.sort_by_key(|(stamp, _)| *stamp);
-        Self { events, next: 0 }
+        Self { events, next: 0, geometry: None }
+    }
+
+    /// The same events, their pairs rectified with `geometry`.
+    pub(crate) fn rectified(self, geometry: StereoGeometry) -> Self {
+        Self { geometry: Some(geometry), ..self }
     }
 
     fn len(&self) -> u64 {
@@ -41,7 +48,12 @@ impl Timeline {
         let stamp = Timestamp::dataset(stamp);
         match event {
             Event::Pair { left, right } => {
-                let pair = StereoPair { left: load_gray(&left)?, right: load_gray(&right)?, skew_ns: Some(0) };
+                let pair = StereoPair {
+                    left: load_gray(&left)?,
+                    right: load_gray(&right)?,
+                    skew_ns: Some(0),
+                    geometry: self.geometry,
+                };
                 out.send_at(STEREO, stamp, Payload::Stereo(Arc::new(pair)))?;
             }
             Event::Ready { port, payload } => out.send_at(port, stamp, payload)?,

@@ -3,6 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use flow_engine::payload::StereoGeometry;
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType,
 };
@@ -33,36 +34,22 @@ fn default_fps() -> f64 {
     10.0
 }
 
-/// The camera geometry in `calib.txt`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct KittiCalibration {
-    /// Focal length, px.
-    pub f: f64,
-    /// Principal point, px.
-    pub cu: f64,
-    /// Principal point, px.
-    pub cv: f64,
-    /// Baseline, m (from P1's `-fx * baseline` term).
-    pub baseline: f64,
-}
-
-impl KittiCalibration {
-    /// Reads P0 and P1 from a `calib.txt` (with or without `P0:` labels).
-    pub fn read(path: &Path) -> Result<Self, NodeError> {
-        let text = read_text(path)?;
-        let rows: Vec<Vec<f64>> = text
-            .lines()
-            .filter(|l| !l.trim().is_empty())
-            .take(2)
-            .map(|l| numbers(l.split_once(':').map_or(l, |(_, rest)| rest)))
-            .collect::<Result<_, _>>()
-            .map_err(|e| dataset_error(path, e))?;
-        let [p0, p1] = rows.as_slice() else { return Err(dataset_error(path, "expected the P0 and P1 lines").into()) };
-        if p0.len() != 12 || p1.len() != 12 {
-            return Err(dataset_error(path, "P0 and P1 must have 12 numbers each").into());
-        }
-        Ok(Self { f: p0[0], cu: p0[2], cv: p0[6], baseline: -p1[3] / p1[0] })
+/// Reads the rectified geometry from P0 and P1 of a `calib.txt` (with or
+/// without `P0:` labels); the baseline is P1's `-fx * baseline` term over fx.
+pub fn read_calib(path: &Path) -> Result<StereoGeometry, NodeError> {
+    let text = read_text(path)?;
+    let rows: Vec<Vec<f64>> = text
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .take(2)
+        .map(|l| numbers(l.split_once(':').map_or(l, |(_, rest)| rest)))
+        .collect::<Result<_, _>>()
+        .map_err(|e| dataset_error(path, e))?;
+    let [p0, p1] = rows.as_slice() else { return Err(dataset_error(path, "expected the P0 and P1 lines").into()) };
+    if p0.len() != 12 || p1.len() != 12 {
+        return Err(dataset_error(path, "P0 and P1 must have 12 numbers each").into());
     }
+    Ok(StereoGeometry { focal_px: p0[0], cu: p0[2], cv: p0[6], baseline_m: -p1[3] / p1[0] })
 }
 
 /// The sequence's left and right image folders.
@@ -93,7 +80,7 @@ impl BuiltinOperator for KittiReplay {
             return Err(BuildError::param("path", format!("`{}` is not a KITTI sequence folder", root.display()))
                 .help("it needs image_0/ and image_1/ (or image_l/ and image_r/) and calib.txt"));
         }
-        KittiCalibration::read(&root.join("calib.txt")).map_err(|e| BuildError::param("path", e.to_string()))?;
+        read_calib(&root.join("calib.txt")).map_err(|e| BuildError::param("path", e.to_string()))?;
         Ok(())
     }
 
@@ -144,5 +131,5 @@ fn timeline(root: &Path, config: &KittiReplay, ctx: &BuildContext) -> Result<Tim
             ));
         }
     }
-    Ok(Timeline::new(events))
+    Ok(Timeline::new(events).rectified(read_calib(&root.join("calib.txt"))?))
 }

@@ -97,6 +97,7 @@ impl Source for PatternSource {
             left: self.image(frame, self.config.disparity)?,
             right: self.image(frame + skew_frames, 0)?,
             skew_ns: Some(skew_ns),
+            geometry: None,
         };
         let stamp = Timestamp::dataset((frame * 1e9 / self.config.fps) as i64);
         out.send_at(0, stamp, Payload::Stereo(Arc::new(pair)))?;

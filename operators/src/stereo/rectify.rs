@@ -4,7 +4,7 @@ use std::ffi::c_void;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use flow_engine::payload::{Image, PixelFormat, StereoPair};
+use flow_engine::payload::{Image, PixelFormat, StereoGeometry, StereoPair};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
     PortType, Transform,
@@ -81,7 +81,15 @@ impl BuiltinOperator for Rectify {
             Interpolation::Linear => imgproc::INTER_LINEAR,
             Interpolation::Cubic => imgproc::INTER_CUBIC,
         };
-        Ok(NodeImpl::Transform(Box::new(Rectifier { maps, interpolation, input_size: calibration.image_size })))
+        let (f, cu, cv, baseline_m) = calibration.rectified();
+        let s = self.scale;
+        let geometry = StereoGeometry { focal_px: f * s, cu: cu * s, cv: cv * s, baseline_m };
+        Ok(NodeImpl::Transform(Box::new(Rectifier {
+            maps,
+            interpolation,
+            input_size: calibration.image_size,
+            geometry,
+        })))
     }
 }
 
@@ -129,6 +137,7 @@ struct Rectifier {
     maps: Maps,
     interpolation: i32,
     input_size: (u32, u32),
+    geometry: StereoGeometry,
 }
 
 // The maps are read-only Mats, used by one thread at a time.
@@ -171,6 +180,7 @@ impl Transform for Rectifier {
             left: self.remap(&pair.left, &self.maps.left)?,
             right: self.remap(&pair.right, &self.maps.right)?,
             skew_ns: pair.skew_ns,
+            geometry: Some(self.geometry),
         };
         Ok(out.send(0, Payload::Stereo(Arc::new(rectified)))?)
     }

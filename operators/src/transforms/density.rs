@@ -128,6 +128,10 @@ impl Transform for Filter {
         let i = self.frame;
         self.frame += 1;
         let kept = self.rule.keep(i, disparity.density as f64);
+        let skew_ns = match pair.as_ref().map(|p| &p.payload) {
+            Some(Payload::Stereo(stereo)) => stereo.skew_ns,
+            _ => None,
+        };
         if kept {
             if let Some(pair) = pair {
                 self.pairs.pop_front();
@@ -135,10 +139,8 @@ impl Transform for Filter {
             }
             out.send(DISPARITY, msg.payload.clone())?;
         }
-        out.send(
-            VERDICT,
-            Payload::Verdict(FrameVerdict { frame_seq: msg.header.seq, density: disparity.density, kept }),
-        )?;
+        let verdict = FrameVerdict { frame_seq: msg.header.seq, density: disparity.density, kept, skew_ns };
+        out.send(VERDICT, Payload::Verdict(verdict))?;
         Ok(())
     }
 }
