@@ -25,6 +25,20 @@ fn pair(width: u32, height: u32) -> StereoPair {
     }
 }
 
+/// Median milliseconds of `runs` calls (the median resists this VM's noisy neighbours).
+fn median_ms(runs: u32, mut call: impl FnMut()) -> f64 {
+    call();
+    let mut times: Vec<f64> = (0..runs)
+        .map(|_| {
+            let started = Instant::now();
+            call();
+            started.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
 fn time_operator(op: &str, params: &str, output: PortType, pair: &StereoPair, runs: u32) -> f64 {
     let registry = flow_operators::builtin_registry();
     let params: toml::Table = toml::from_str(params).unwrap();
@@ -37,12 +51,21 @@ fn time_operator(op: &str, params: &str, output: PortType, pair: &StereoPair, ru
         payload: Payload::Stereo(Arc::new(pair.clone())),
     };
     let mut out = Outputs::detached(&[output]);
-    node.process(0, &msg, &mut out).unwrap();
-    let started = Instant::now();
-    for _ in 0..runs {
+    median_ms(runs, || {
         node.process(0, &msg, &mut out).unwrap();
-    }
-    started.elapsed().as_secs_f64() * 1e3 / runs as f64
+        // Outputs are freed as downstream nodes would free them.
+        drop(out.take_captured());
+    })
+}
+
+/// An image as an OpenCV Mat of its own.
+fn mat(image: &Image) -> opencv::core::Mat {
+    use opencv::prelude::MatTraitConst;
+    let data: Vec<u8> = image.data().to_vec();
+    opencv::core::Mat::new_rows_cols_with_data(image.height() as i32, image.width() as i32, &data)
+        .unwrap()
+        .try_clone()
+        .unwrap()
 }
 
 /// OpenCV alone: StereoBM::compute on Mats made once, output reused.
@@ -50,20 +73,44 @@ fn time_opencv_bm(pair: &StereoPair, runs: u32) -> f64 {
     use opencv::calib3d::{StereoBM, StereoMatcherTrait};
     use opencv::core::{CV_8UC1, Mat};
     use opencv::prelude::MatTraitConst;
-    let mat = |image: &Image| {
-        let data: Vec<u8> = image.data().to_vec();
-        Mat::new_rows_cols_with_data(image.height() as i32, image.width() as i32, &data).unwrap().try_clone().unwrap()
-    };
     let (left, right) = (mat(&pair.left), mat(&pair.right));
     assert_eq!(left.typ(), CV_8UC1);
     let mut bm = StereoBM::create(64, 15).unwrap();
     let mut disparity = Mat::default();
-    bm.compute(&left, &right, &mut disparity).unwrap();
-    let started = Instant::now();
-    for _ in 0..runs {
-        bm.compute(&left, &right, &mut disparity).unwrap();
-    }
-    started.elapsed().as_secs_f64() * 1e3 / runs as f64
+    median_ms(runs, || bm.compute(&left, &right, &mut disparity).unwrap())
+}
+
+/// OpenCV alone: both images remapped with fixed-point maps made once, outputs reused.
+fn time_opencv_remap(pair: &StereoPair, calibration: &std::path::Path, runs: u32) -> f64 {
+    use opencv::core::{BORDER_CONSTANT, CV_16SC2, Mat, Scalar, Size};
+    use opencv::prelude::MatTraitConst;
+    use opencv::{calib3d, imgproc};
+    let c = flow_operators::calib::StereoCalibration::read(calibration).unwrap();
+    let m = |values: &[f64], rows: i32| Mat::from_slice(values).unwrap().reshape(1, rows).unwrap().try_clone().unwrap();
+    let size = Size::new(c.image_size.0 as i32, c.image_size.1 as i32);
+    let maps = [(&c.m1, &c.d1, &c.r1, &c.p1), (&c.m2, &c.d2, &c.r2, &c.p2)].map(|(k, d, r, p)| {
+        let (mut map1, mut map2) = (Mat::default(), Mat::default());
+        calib3d::init_undistort_rectify_map(
+            &m(k, 3),
+            &m(d, 1),
+            &m(r, 3),
+            &m(p, 3),
+            size,
+            CV_16SC2,
+            &mut map1,
+            &mut map2,
+        )
+        .unwrap();
+        (map1, map2)
+    });
+    let images = [mat(&pair.left), mat(&pair.right)];
+    let mut outputs = [Mat::default(), Mat::default()];
+    median_ms(runs, || {
+        for ((image, (map1, map2)), output) in images.iter().zip(&maps).zip(outputs.iter_mut()) {
+            imgproc::remap(image, output, map1, map2, imgproc::INTER_LINEAR, BORDER_CONSTANT, Scalar::all(0.0))
+                .unwrap();
+        }
+    })
 }
 
 /// A plausible 1280x720 calibration (70° field of view, mild distortion, 12 cm baseline).
@@ -100,24 +147,30 @@ fn main() {
     let pair = pair(1280, 720);
     let bm = "num_disparities = 64\nblock_size = 15\n";
     let sgbm = "num_disparities = 64\nblock_size = 5\np1 = 200\np2 = 800\nmode = \"sgbm3way\"\n";
-    println!("stereo matching per 1280x720 pair, ms (mean of 20)\n");
+    println!("stereo matching per 1280x720 pair, ms (median of 30)\n");
     println!("{:<22} {:>10} {:>10}", "", "1 thread", "2 threads");
     flow_operators::stereo::set_opencv_threads(1).unwrap();
-    let raw_one = time_opencv_bm(&pair, 20);
+    let raw_one = time_opencv_bm(&pair, 30);
     flow_operators::stereo::set_opencv_threads(2).unwrap();
-    let raw_two = time_opencv_bm(&pair, 20);
+    let raw_two = time_opencv_bm(&pair, 30);
     println!("{:<22} {raw_one:>10.1} {raw_two:>10.1}", "OpenCV StereoBM alone");
     let dir = std::env::temp_dir();
-    let rectify = format!("calibration = {:?}\n", calibration(&dir).to_str().unwrap());
+    let calibration = calibration(&dir);
+    flow_operators::stereo::set_opencv_threads(1).unwrap();
+    let remap_one = time_opencv_remap(&pair, &calibration, 30);
+    flow_operators::stereo::set_opencv_threads(2).unwrap();
+    let remap_two = time_opencv_remap(&pair, &calibration, 30);
+    println!("{:<22} {remap_one:>10.1} {remap_two:>10.1}", "OpenCV remap alone (2)");
+    let rectify = format!("calibration = {:?}\n", calibration.to_str().unwrap());
     for (op, params, output) in [
         ("rectify", rectify.as_str(), PortType::Stereo),
         ("stereo.bm", bm, PortType::Disparity),
         ("stereo.sgbm", sgbm, PortType::Disparity),
     ] {
         flow_operators::stereo::set_opencv_threads(1).unwrap();
-        let one = time_operator(op, params, output, &pair, 20);
+        let one = time_operator(op, params, output, &pair, 30);
         flow_operators::stereo::set_opencv_threads(2).unwrap();
-        let two = time_operator(op, params, output, &pair, 20);
+        let two = time_operator(op, params, output, &pair, 30);
         println!("{op:<22} {one:>10.1} {two:>10.1}");
     }
 }

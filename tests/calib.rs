@@ -171,3 +171,43 @@ fn the_accelerometer_bias_of_a_still_phone_joins_the_calibration() {
     }
     assert!(yaml.contains("rms:") && yaml.contains("accel_bias_samples: 500."), "the stereo report is kept:\n{yaml}");
 }
+
+#[test]
+fn a_simulated_calibration_recording_recovers_the_true_rig() {
+    // The dissertation's path: a chessboard video recorded to a file, replayed
+    // into calibrate.stereo, which keeps only the frames where the board was still.
+    let dir = tempfile::tempdir().unwrap();
+    let sim = flow_in(
+        dir.path(),
+        &[
+            "sim",
+            "calibration",
+            "--seconds",
+            "20",
+            "--width",
+            "640",
+            "--height",
+            "360",
+            "--calibration",
+            "truth.yaml",
+            "-o",
+            "cal.mcap",
+            "-q",
+        ],
+    );
+    assert!(sim.status.success(), "{}", stderr(&sim));
+    let graph = "[nodes.replay]\nop = \"mcap.replay\"\npath = \"cal.mcap\"\n[nodes.calib]\nop = \"calibrate.stereo\"\npath = \"stereo.yaml\"\nsquare_m = 0.05\ninputs.stereo = \"replay.stereo\"\n";
+    std::fs::write(dir.path().join("cal.toml"), graph).unwrap();
+    let run = flow_in(dir.path(), &["run", "--quiet", "cal.toml"]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let read = |name: &str| flow_operators::calib::StereoCalibration::read(&dir.path().join(name)).unwrap();
+    let (estimate, truth) = (read("stereo.yaml"), read("truth.yaml"));
+    let report: std::collections::HashMap<&str, f64> = estimate.report.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+    assert!(report["rms"] < 0.5, "rms {}", report["rms"]);
+    assert!(report["views_rejected_moving"] > 0.0, "moving frames are rejected: {report:?}");
+    for (name, e, t) in [("fx", estimate.m1[0], truth.m1[0]), ("right fx", estimate.m2[0], truth.m2[0])] {
+        assert!((e / t - 1.0).abs() < 0.02, "{name}: {e:.1} vs the true {t:.1}");
+    }
+    let baseline = report["baseline"];
+    assert!((baseline - 0.12).abs() < 0.12 * 0.02, "baseline {baseline:.4} m vs the true 0.12 m");
+}

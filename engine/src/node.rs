@@ -164,6 +164,12 @@ impl Outputs {
         self.captured.as_deref().unwrap_or_default()
     }
 
+    /// Takes what a [`Outputs::detached`] handle was sent so far, so a long
+    /// test or benchmark does not hold every output.
+    pub fn take_captured(&mut self) -> Vec<(usize, Message)> {
+        self.captured.as_mut().map(std::mem::take).unwrap_or_default()
+    }
+
     /// Makes `header` the message being processed, whose stamp and origin
     /// [`Outputs::send`] inherits. The engine calls it before each
     /// [`Transform::process`]; operator tests call it themselves.

@@ -32,37 +32,47 @@ pub(crate) fn gray_mat(image: &Image) -> Result<Mat, NodeError> {
     }
 }
 
-/// A disparity map's pixels, allocated here so OpenCV writes straight into them.
-pub(crate) struct DisparityBuffer {
+/// Pixels an OpenCV call writes in full: allocated, not zeroed (zeroing a
+/// 720p map costs about as much as the copy we avoid).
+pub(crate) struct OutputPixels {
     data: Vec<u8>,
     width: u32,
     height: u32,
+    bytes_per_pixel: usize,
 }
 
-impl DisparityBuffer {
-    pub(crate) fn new(width: u32, height: u32) -> Self {
-        Self { data: vec![0; width as usize * height as usize * 2], width, height }
+impl OutputPixels {
+    pub(crate) fn new(width: u32, height: u32, bytes_per_pixel: usize) -> Self {
+        let data = Vec::with_capacity(width as usize * height as usize * bytes_per_pixel);
+        Self { data, width, height, bytes_per_pixel }
     }
 
-    /// A `Mat` header over the buffer (16-bit signed).
-    pub(crate) fn mat(&mut self) -> Result<Mat, NodeError> {
-        // SAFETY: the buffer outlives the Mat, which is dropped before the buffer is moved.
-        Ok(unsafe {
+    /// Lets `write` fill the pixels through a `Mat` header of type `mat_type`, then keeps them.
+    pub(crate) fn fill(
+        mut self,
+        mat_type: i32,
+        write: impl FnOnce(&mut Mat) -> opencv::Result<()>,
+    ) -> Result<Vec<u8>, NodeError> {
+        let stride = self.width as usize * self.bytes_per_pixel;
+        // SAFETY: the header spans exactly the allocated capacity and is dropped before the Vec is touched.
+        let mut mat = unsafe {
             Mat::new_rows_cols_with_data_unsafe(
                 self.height as i32,
                 self.width as i32,
-                CV_16SC1,
+                mat_type,
                 self.data.as_mut_ptr() as *mut c_void,
-                self.width as usize * 2,
+                stride,
             )?
-        })
-    }
-
-    /// The finished map as a payload, with its density and the left image.
-    pub(crate) fn into_payload(self, window: &Window, left: &Image) -> Result<Payload, NodeError> {
-        let density = window.density(&self.data, self.width, self.height);
-        let map = Image::packed(self.width, self.height, PixelFormat::Gray16, self.data)?;
-        Ok(Payload::Disparity(Arc::new(Disparity { map, density, left: Some(left.clone()) })))
+        };
+        write(&mut mat)?;
+        // OpenCV reallocates rather than write into a header of the wrong size or type.
+        if opencv::prelude::MatTraitConst::data(&mat) != self.data.as_ptr() {
+            return Err("OpenCV did not write the output in place".into());
+        }
+        drop(mat);
+        // SAFETY: the call wrote every pixel of the map (StereoBM, StereoSGBM and remap do).
+        unsafe { self.data.set_len(stride * self.height as usize) };
+        Ok(self.data)
     }
 }
 
@@ -136,12 +146,13 @@ impl<M: StereoMatcherTrait> Transform for Matcher<M> {
     fn process(&mut self, _input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
         let Payload::Stereo(pair) = &msg.payload else { return Err("stereo matching takes stereo pairs".into()) };
         let (left, right) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
-        let mut buffer = DisparityBuffer::new(pair.left.width(), pair.left.height());
-        {
-            let mut disparity = buffer.mat()?;
-            self.matcher.compute(&left, &right, &mut disparity)?;
-        }
-        Ok(out.send(0, buffer.into_payload(&self.window, &pair.left)?)?)
+        let (width, height) = (pair.left.width(), pair.left.height());
+        let data = OutputPixels::new(width, height, 2)
+            .fill(CV_16SC1, |disparity| self.matcher.compute(&left, &right, disparity))?;
+        let density = self.window.density(&data, width, height);
+        let map = Image::packed(width, height, PixelFormat::Gray16, data)?;
+        let disparity = Disparity { map, density, left: Some(pair.left.clone()) };
+        Ok(out.send(0, Payload::Disparity(Arc::new(disparity)))?)
     }
 }
 

@@ -1,6 +1,5 @@
 //! `rectify`: undistorts and rectifies stereo pairs with a calibration's maps.
 
-use std::ffi::c_void;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -14,7 +13,7 @@ use opencv::{calib3d, imgproc};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::gray_mat;
+use super::{OutputPixels, gray_mat};
 use crate::calib::{StereoCalibration, matrix};
 
 /// Interpolation of the remap.
@@ -147,20 +146,9 @@ impl Rectifier {
     fn remap(&self, image: &Image, (map1, map2): &(Mat, Mat)) -> Result<Image, NodeError> {
         let src = gray_mat(image)?;
         let (w, h) = (self.maps.size.width as u32, self.maps.size.height as u32);
-        let mut pixels = vec![0u8; w as usize * h as usize];
-        {
-            // SAFETY: `pixels` outlives the Mat header, which OpenCV writes through.
-            let mut dst = unsafe {
-                Mat::new_rows_cols_with_data_unsafe(
-                    h as i32,
-                    w as i32,
-                    CV_8UC1,
-                    pixels.as_mut_ptr() as *mut c_void,
-                    w as usize,
-                )?
-            };
-            imgproc::remap(&src, &mut dst, map1, map2, self.interpolation, BORDER_CONSTANT, Scalar::all(0.0))?;
-        }
+        let pixels = OutputPixels::new(w, h, 1).fill(CV_8UC1, |dst| {
+            imgproc::remap(&src, dst, map1, map2, self.interpolation, BORDER_CONSTANT, Scalar::all(0.0))
+        })?;
         Ok(Image::packed(w, h, PixelFormat::Gray8, pixels)?)
     }
 }
