@@ -6,7 +6,8 @@ use std::process::ExitCode;
 use anyhow::{Context, bail};
 use clap::Args;
 use flow_operators::eval::filter::{SkewClasses, read_verdicts};
-use flow_operators::eval::report::Report;
+use flow_operators::eval::report::{Inputs, Report};
+use flow_operators::eval::trajectory;
 
 /// Options of `flow eval`.
 #[derive(Debug, Args)]
@@ -14,6 +15,21 @@ pub struct EvalArgs {
     /// A `verdict.write` file, optionally named: `bm=out/bm.csv` (repeatable).
     #[arg(long = "verdicts", value_name = "[NAME=]FILE")]
     verdicts: Vec<String>,
+    /// Ground-truth trajectory (TUM, KITTI or CSV).
+    #[arg(long, value_name = "FILE")]
+    truth: Option<PathBuf>,
+    /// An estimated trajectory, optionally named: `vo=out/vo.tum` (repeatable).
+    #[arg(long = "estimate", value_name = "[NAME=]FILE")]
+    estimates: Vec<String>,
+    /// A `flow run --metrics` file: per-stage timing joins the report.
+    #[arg(long, value_name = "FILE")]
+    metrics: Option<PathBuf>,
+    /// A straight stretch, `START_S:END_S`, for the NRMSE against a line.
+    #[arg(long, value_name = "START:END")]
+    straight: Option<String>,
+    /// RPE stretch, m.
+    #[arg(long, default_value_t = 10.0)]
+    rpe_m: f64,
     /// Camera frame rate, for skews in frame periods.
     #[arg(long, default_value_t = 30.0)]
     fps: f64,
@@ -42,8 +58,8 @@ fn named(arg: &str) -> (String, PathBuf) {
 
 /// Runs `flow eval`.
 pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
-    if args.verdicts.is_empty() {
-        bail!("nothing to evaluate: pass --verdicts FILE (written by `verdict.write`)");
+    if args.verdicts.is_empty() && args.estimates.is_empty() && args.truth.is_none() {
+        bail!("nothing to evaluate: pass --estimate FILE (and --truth FILE), or --verdicts FILE");
     }
     if args.fps.is_nan() || args.fps <= 0.0 {
         bail!("--fps must be positive, got {}", args.fps);
@@ -56,12 +72,39 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
             Ok((name, read_verdicts(&path)?))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    let estimates = args
+        .estimates
+        .iter()
+        .map(|arg| {
+            let (name, path) = named(arg);
+            Ok((name, trajectory::read(&path)?))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let truth = args.truth.as_deref().map(trajectory::read).transpose()?;
+    let metrics = args
+        .metrics
+        .as_ref()
+        .map(|path| -> anyhow::Result<serde_json::Value> {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("{} is not a `flow run --metrics` file", path.display()))
+        })
+        .transpose()?;
+    let straight = args
+        .straight
+        .as_deref()
+        .map(|s| -> anyhow::Result<(f64, f64)> {
+            let (a, b) = s.split_once(':').context("--straight takes START_S:END_S")?;
+            Ok((a.trim().parse().context("--straight START_S")?, b.trim().parse().context("--straight END_S")?))
+        })
+        .transpose()?;
+    let inputs = Inputs { verdicts, truth, estimates, metrics, straight, rpe_delta_m: args.rpe_m };
     let classes = SkewClasses {
         desynced_frames: args.desynced_frames,
         synced_frames: args.synced_frames,
         ..SkewClasses::at_fps(args.fps)
     };
-    let report = Report::new(verdicts, classes);
+    let report = Report::new(inputs, classes);
     print!("{}", report.markdown());
     if let Some(dir) = &args.output {
         let written = report.write(dir).with_context(|| format!("writing the report into {}", dir.display()))?;

@@ -17,6 +17,7 @@ pub mod sinks;
 pub mod sources;
 pub mod stereo;
 pub mod transforms;
+pub mod vo;
 
 use flow_engine::Registry;
 
@@ -33,9 +34,11 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<stereo::bm::StereoBm>();
     registry.register::<stereo::sgbm::StereoSgbm>();
     registry.register::<transforms::density::DensityFilter>();
+    registry.register::<vo::StereoVo>();
     registry.register::<stereo::pointcloud::Pointcloud>();
     registry.register::<sinks::ply::PlyWrite>();
     registry.register::<sinks::verdicts::VerdictWrite>();
+    registry.register::<sinks::trajectory::TrajectoryWrite>();
     registry.register::<calib::stereo::CalibrateStereo>();
     registry.register::<calib::imu::CalibrateImu>();
     registry.register::<transforms::passthrough::Passthrough>();

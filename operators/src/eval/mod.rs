@@ -4,6 +4,7 @@
 pub mod filter;
 pub mod plot;
 pub mod report;
+pub mod trajectory;
 
 use std::path::Path;
 

@@ -6,6 +6,7 @@ use plotters::prelude::*;
 
 use super::EvalError;
 use super::filter::{SkewClasses, Verdict};
+use super::trajectory::{Stamped, anchored, ground_plane};
 
 /// One colour per series, distinguishable in print.
 const PALETTE: [RGBColor; 6] = [
@@ -82,5 +83,85 @@ pub fn density(path: &Path, runs: &[(String, Vec<Verdict>)], classes: &SkewClass
         let line = classes.desynced_frames;
         chart.draw_series(LineSeries::new([(0.0, line), (frames, line)], RED)).map_err(|e| plot_error(path, e))?;
     }
+    root.present().map_err(|e| plot_error(path, e))
+}
+
+/// Every trajectory from above on one plot (the dissertation's Figs. 5.8-5.10):
+/// the truth in black, each method in its colour, estimates started on the truth.
+pub fn trajectories(
+    path: &Path,
+    truth: Option<&[Stamped]>,
+    estimates: &[(String, Vec<Stamped>)],
+) -> Result<(), EvalError> {
+    let placed: Vec<(String, Vec<Stamped>)> = estimates
+        .iter()
+        .map(|(name, poses)| (name.clone(), truth.map_or_else(|| poses.clone(), |t| anchored(poses, t))))
+        .collect();
+    let all: Vec<nalgebra::Vector3<f64>> = truth
+        .into_iter()
+        .flatten()
+        .chain(placed.iter().flat_map(|(_, p)| p))
+        .map(|s| s.pose.translation.vector)
+        .collect();
+    if all.is_empty() {
+        return Err(EvalError::file(path, "no positions to plot"));
+    }
+    // The ground plane of the truth when there is one, else of everything.
+    let reference: Vec<nalgebra::Vector3<f64>> =
+        truth.map_or_else(|| all.clone(), |t| t.iter().map(|s| s.pose.translation.vector).collect());
+    let (a, b) = ground_plane(&reference);
+    let names = ["x", "y", "z"];
+    let (lo_a, hi_a, lo_b, hi_b) =
+        all.iter().fold((f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY), |r, p| {
+            (r.0.min(p[a]), r.1.max(p[a]), r.2.min(p[b]), r.3.max(p[b]))
+        });
+    // Equal scales on both axes, with a margin.
+    let half = ((hi_a - lo_a).max(hi_b - lo_b) / 2.0 * 1.1).max(1.0);
+    let (mid_a, mid_b) = ((hi_a + lo_a) / 2.0, (hi_b + lo_b) / 2.0);
+    let root = SVGBackend::new(path, (800, 800)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| plot_error(path, e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("Trajectories, top view", ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(52)
+        .build_cartesian_2d(mid_a - half..mid_a + half, mid_b - half..mid_b + half)
+        .map_err(|e| plot_error(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc(format!("{} (m)", names[a]))
+        .y_desc(format!("{} (m)", names[b]))
+        .draw()
+        .map_err(|e| plot_error(path, e))?;
+    let line = |poses: &[Stamped]| {
+        poses.iter().map(|s| (s.pose.translation.vector[a], s.pose.translation.vector[b])).collect::<Vec<_>>()
+    };
+    if let Some(truth) = truth {
+        chart
+            .draw_series(LineSeries::new(line(truth), BLACK.stroke_width(2)))
+            .map_err(|e| plot_error(path, e))?
+            .label("ground truth")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2)));
+    }
+    for (i, (name, poses)) in placed.iter().enumerate() {
+        let c = color(i);
+        chart
+            .draw_series(LineSeries::new(line(poses), c.stroke_width(2)))
+            .map_err(|e| plot_error(path, e))?
+            .label(name.as_str())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+        if let Some(start) = poses.first() {
+            let p = start.pose.translation.vector;
+            chart
+                .draw_series(std::iter::once(Circle::new((p[a], p[b]), 4, c.filled())))
+                .map_err(|e| plot_error(path, e))?;
+        }
+    }
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE)
+        .draw()
+        .map_err(|e| plot_error(path, e))?;
     root.present().map_err(|e| plot_error(path, e))
 }

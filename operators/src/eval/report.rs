@@ -7,6 +7,56 @@ use serde::Serialize;
 
 use super::EvalError;
 use super::filter::{FilterReport, SkewClasses, Verdict};
+use super::trajectory::{Accuracy, Stamped, distance, loop_closure, straightness};
+
+/// What `flow eval` was given.
+#[derive(Debug, Default)]
+pub struct Inputs {
+    /// Named `verdict.write` files, read.
+    pub verdicts: Vec<(String, Vec<Verdict>)>,
+    /// Ground truth, when there is one.
+    pub truth: Option<Vec<Stamped>>,
+    /// Named estimated trajectories.
+    pub estimates: Vec<(String, Vec<Stamped>)>,
+    /// A `flow run --metrics` file, for per-stage timing.
+    pub metrics: Option<serde_json::Value>,
+    /// A stretch (start and end, s) that was straight, for NRMSE against a line.
+    pub straight: Option<(f64, f64)>,
+    /// RPE stretch, m.
+    pub rpe_delta_m: f64,
+}
+
+/// One trajectory's measures.
+#[derive(Debug, Serialize)]
+pub struct TrajectoryReport {
+    /// Poses in the file.
+    pub poses: usize,
+    /// Distance travelled by the trajectory itself, m.
+    pub distance_m: f64,
+    /// Distance between its first and last positions, m.
+    pub loop_closure_m: f64,
+    /// `loop_closure_m` over `distance_m`, percent.
+    pub loop_closure_percent: f64,
+    /// RMS distance from the best straight line over the `straight` stretch, percent of its length.
+    pub nrmse_percent: Option<f64>,
+    /// Against ground truth, when given.
+    pub accuracy: Option<Accuracy>,
+}
+
+/// Mean processing time of one node, from a metrics file.
+#[derive(Debug, Serialize)]
+pub struct StageTime {
+    /// Node name.
+    pub node: String,
+    /// Operator.
+    pub op: String,
+    /// Calls.
+    pub calls: u64,
+    /// Mean ms per call.
+    pub mean_ms: f64,
+    /// 99th percentile, ms.
+    pub p99_ms: f64,
+}
 
 /// Everything `flow eval` found, ready to render.
 #[derive(Debug, Serialize)]
@@ -15,24 +65,121 @@ pub struct Report {
     pub classes: SkewClasses,
     /// The density filter, per named run.
     pub filters: Vec<(String, FilterReport)>,
+    /// The trajectories, by name ("truth" first when given).
+    pub trajectories: Vec<(String, TrajectoryReport)>,
+    /// Per-stage timing.
+    pub stages: Vec<StageTime>,
+    /// Wall time of the run, s.
+    pub wall_s: Option<f64>,
     #[serde(skip)]
-    verdicts: Vec<(String, Vec<Verdict>)>,
+    inputs: Inputs,
 }
 
 fn percent(value: Option<f64>) -> String {
     value.map(|v| format!("{v:.2}%")).unwrap_or_else(|| "–".into())
 }
 
+fn number(value: Option<f64>, unit: &str) -> String {
+    value.map(|v| format!("{v:.3}{unit}")).unwrap_or_else(|| "–".into())
+}
+
+impl TrajectoryReport {
+    fn new(poses: &[Stamped], truth: Option<&[Stamped]>, straight: Option<(f64, f64)>, rpe_delta_m: f64) -> Self {
+        let distance_m = distance(poses);
+        let loop_closure_m = loop_closure(poses);
+        Self {
+            poses: poses.len(),
+            distance_m,
+            loop_closure_m,
+            loop_closure_percent: 100.0 * loop_closure_m / distance_m.max(1e-9),
+            nrmse_percent: straight.and_then(|(a, b)| straightness(poses, a, b)),
+            // Poses are matched to the truth within 20 ms.
+            accuracy: truth.and_then(|t| Accuracy::new(poses, t, 0.02, rpe_delta_m)),
+        }
+    }
+}
+
+/// The processing time of every node in a `flow run --metrics` file.
+fn stages(metrics: &serde_json::Value) -> Vec<StageTime> {
+    let nodes = metrics["nodes"].as_array().map(Vec::as_slice).unwrap_or_default();
+    nodes
+        .iter()
+        .filter(|n| n["processing"]["count"].as_u64().unwrap_or(0) > 0)
+        .map(|n| StageTime {
+            node: n["name"].as_str().unwrap_or("?").to_string(),
+            op: n["op"].as_str().unwrap_or("?").to_string(),
+            calls: n["processing"]["count"].as_u64().unwrap_or(0),
+            mean_ms: n["processing"]["mean_us"].as_f64().unwrap_or(0.0) / 1e3,
+            p99_ms: n["processing"]["p99_us"].as_f64().unwrap_or(0.0) / 1e3,
+        })
+        .collect()
+}
+
 impl Report {
-    /// Evaluates the named verdict files.
-    pub fn new(verdicts: Vec<(String, Vec<Verdict>)>, classes: SkewClasses) -> Self {
-        let filters = verdicts.iter().map(|(name, v)| (name.clone(), FilterReport::new(v, &classes))).collect();
-        Self { classes, filters, verdicts }
+    /// Evaluates what `flow eval` was given.
+    pub fn new(inputs: Inputs, classes: SkewClasses) -> Self {
+        let filters = inputs.verdicts.iter().map(|(name, v)| (name.clone(), FilterReport::new(v, &classes))).collect();
+        let truth = inputs.truth.as_deref();
+        let (straight, delta) = (inputs.straight, inputs.rpe_delta_m);
+        let trajectories = truth
+            .map(|t| ("truth".to_string(), TrajectoryReport::new(t, None, straight, delta)))
+            .into_iter()
+            .chain(
+                inputs
+                    .estimates
+                    .iter()
+                    .map(|(name, poses)| (name.clone(), TrajectoryReport::new(poses, truth, straight, delta))),
+            )
+            .collect();
+        let stages = inputs.metrics.as_ref().map(stages).unwrap_or_default();
+        let wall_s = inputs.metrics.as_ref().and_then(|m| m["wall_s"].as_f64());
+        Self { classes, filters, trajectories, stages, wall_s, inputs }
+    }
+
+    fn trajectory_markdown(&self, md: &mut String) {
+        if self.trajectories.is_empty() {
+            return;
+        }
+        md.push_str("\n## Trajectories\n\nLoop closure: distance between the first and last positions, over the distance the method itself travelled. Against the truth (both from the same start): end-point error over the true distance, ATE (RMS after rigid alignment), RPE over ");
+        let _ = write!(md, "{:.0} m of travel.\n\n", self.inputs.rpe_delta_m);
+        md.push_str("| method | poses | distance | loop closure | LCE % | NRMSE (straight) | end error | end error % | ATE | RPE % | RPE °/m |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+        for (name, t) in &self.trajectories {
+            let a = t.accuracy.as_ref();
+            let _ = writeln!(
+                md,
+                "| {name} | {} | {:.2} m | {:.2} m | {:.2}% | {} | {} | {} | {} | {} | {} |",
+                t.poses,
+                t.distance_m,
+                t.loop_closure_m,
+                t.loop_closure_percent,
+                number(t.nrmse_percent, "%"),
+                number(a.map(|a| a.end_error_m), " m"),
+                number(a.map(|a| a.end_error_percent), "%"),
+                number(a.map(|a| a.ate_m), " m"),
+                number(a.and_then(|a| a.rpe_percent), "%"),
+                number(a.and_then(|a| a.rpe_deg_per_m), ""),
+            );
+        }
+        md.push_str("\n![trajectories, top view](trajectories.svg)\n");
+    }
+
+    fn timing_markdown(&self, md: &mut String) {
+        if self.stages.is_empty() {
+            return;
+        }
+        md.push_str("\n## Per-stage timing\n\n| node | operator | calls | mean ms | p99 ms |\n|---|---|---|---|---|\n");
+        for s in &self.stages {
+            let _ = writeln!(md, "| {} | {} | {} | {:.2} | {:.2} |", s.node, s.op, s.calls, s.mean_ms, s.p99_ms);
+        }
+        if let Some(wall) = self.wall_s {
+            let _ = writeln!(md, "\nWall time {wall:.1} s.");
+        }
     }
 
     /// The report as Markdown.
     pub fn markdown(&self) -> String {
         let mut md = String::from("# flow evaluation\n");
+        self.trajectory_markdown(&mut md);
         if !self.filters.is_empty() {
             let c = &self.classes;
             let _ = write!(
@@ -86,6 +233,7 @@ impl Report {
             }
             md.push_str("\n![density per frame](density.svg)\n");
         }
+        self.timing_markdown(&mut md);
         md
     }
 
@@ -101,9 +249,15 @@ impl Report {
         };
         put("report.md", self.markdown())?;
         put("report.json", serde_json::to_string_pretty(self).map_err(|e| EvalError::file(dir, e))? + "\n")?;
-        if !self.verdicts.is_empty() {
+        if !self.inputs.verdicts.is_empty() {
             let path = dir.join("density.svg");
-            super::plot::density(&path, &self.verdicts, &self.classes)?;
+            super::plot::density(&path, &self.inputs.verdicts, &self.classes)?;
+            written.push(path);
+        }
+        if !self.trajectories.is_empty() {
+            let path = dir.join("trajectories.svg");
+            let truth = self.inputs.truth.as_deref();
+            super::plot::trajectories(&path, truth, &self.inputs.estimates)?;
             written.push(path);
         }
         Ok(written)

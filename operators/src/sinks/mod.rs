@@ -4,4 +4,5 @@ pub mod json;
 pub mod null;
 pub mod ply;
 pub mod slow;
+pub mod trajectory;
 pub mod verdicts;

@@ -1,0 +1,101 @@
+//! Visual odometry cost per frame: `cargo bench --bench vo`.
+//!
+//! Runs `vo.stereo` on the KITTI 06 frames in ../shared/data (1226x370, when
+//! present) and on a simulated 1280x720 walk rectified with its true
+//! calibration, with OpenCV on one thread and on two, and reports the
+//! operator's median and mean ms per frame. The full offline chain at 720p
+//! (rectify + StereoBM + density filter + VO) is timed the same way, against
+//! the dissertation's 3862.7 ms per frame.
+
+use flow_engine::{GraphSpec, RunOptions, SourceFile, compile};
+
+/// Median and mean ms per call of each named node.
+fn run(graph: &str, nodes: &[&str]) -> Vec<(f64, f64)> {
+    let registry = flow_operators::builtin_registry();
+    let spec = GraphSpec::parse(SourceFile { path: "bench.toml".into(), text: graph.into() }).unwrap();
+    let plan = compile(spec, &registry).unwrap_or_else(|e| panic!("{e}"));
+    let report = flow_engine::run(&plan, &RunOptions { workers: Some(1), ..RunOptions::default() }).unwrap();
+    nodes
+        .iter()
+        .map(|n| {
+            let p = &report.node(n).unwrap().processing;
+            (p.p50_us / 1e3, p.mean_us / 1e3)
+        })
+        .collect()
+}
+
+fn main() {
+    let dir = tempfile::tempdir().unwrap();
+    // A 4 s walk at 720p, hardware-synchronised, and its true calibration.
+    let sim = flow_operators::sim::SimRig {
+        scenario: "parking-loop".into(),
+        width: Some(1280),
+        height: Some(720),
+        duration_s: Some(4.0),
+        seed: None,
+        skew: Some(flow_operators::sim::scenario::SkewMode::Hardware),
+        max_skew_ms: None,
+    };
+    let (scenario, truth) = flow_operators::sim::rig_truth(&sim).unwrap();
+    let calibration = dir.path().join("rig.yaml");
+    truth.calibration(&scenario).unwrap().write(&calibration, &[]).unwrap();
+    // Rendered first into a raw recording, so rendering does not compete with what is timed.
+    let recording = dir.path().join("walk.mcap");
+    let record = format!(
+        "[nodes.cam]\nop = \"sim.rig\"\nscenario = \"parking-loop\"\nwidth = 1280\nheight = 720\nduration_s = 4.0\nskew = \"hardware\"\n[nodes.rec]\nop = \"mcap.record\"\npath = {:?}\nimages = \"raw\"\ninputs.stereo = \"cam.stereo\"\n",
+        recording.to_str().unwrap()
+    );
+    run(&record, &[]);
+    let sim_node = format!(
+        "[nodes.cam]\nop = \"mcap.replay\"\npath = {:?}\n[nodes.rectify]\nop = \"rectify\"\ncalibration = {:?}\ninputs.stereo = \"cam.stereo\"\n",
+        recording.to_str().unwrap(),
+        calibration.to_str().unwrap()
+    );
+    let vo = "[nodes.vo]\nop = \"vo.stereo\"\ninputs.stereo = \"STEREO\"\n[nodes.sink]\nop = \"null\"\ninputs.in = \"vo.pose\"\n";
+    let chain = "[nodes.bm]\nop = \"stereo.bm\"\nnum_disparities = 64\nblock_size = 15\ninputs.stereo = \"rectify.stereo\"\n[nodes.filter]\nop = \"filter.density\"\ninputs.stereo = \"rectify.stereo\"\ninputs.disparity = \"bm.disparity\"\n";
+    let kitti = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/kitti06_0-50");
+    println!("vo.stereo per frame, ms (median / mean; one engine worker)\n");
+    println!("{:<34} {:>16} {:>16}", "", "1 OpenCV thread", "2 OpenCV threads");
+    let mut rows: Vec<(String, String, Vec<&str>)> = Vec::new();
+    if kitti.is_dir() {
+        let graph = format!(
+            "[nodes.kitti]\nop = \"kitti.replay\"\npath = {:?}\n{}",
+            kitti.to_str().unwrap(),
+            vo.replace("STEREO", "kitti.stereo")
+        );
+        rows.push(("KITTI 06, 1226x370".into(), graph, vec!["vo"]));
+    } else {
+        println!("(KITTI 06 frames not found at {}: skipped)", kitti.display());
+    }
+    rows.push((
+        "simulated walk, 1280x720".into(),
+        format!("{sim_node}{}", vo.replace("STEREO", "rectify.stereo")),
+        vec!["vo"],
+    ));
+    let full = format!("{sim_node}{chain}{}", vo.replace("STEREO", "filter.stereo"));
+    for (name, graph, nodes) in &rows {
+        let cells: Vec<String> = [1, 2]
+            .map(|threads| {
+                flow_operators::stereo::set_opencv_threads(threads).unwrap();
+                let (p50, mean) = run(graph, nodes)[0];
+                format!("{p50:.1} / {mean:.1}")
+            })
+            .to_vec();
+        println!("{name:<34} {:>16} {:>16}", cells[0], cells[1]);
+    }
+    println!("\noffline chain at 1280x720, ms per frame (mean), 1 / 2 OpenCV threads:");
+    for threads in [1, 2] {
+        flow_operators::stereo::set_opencv_threads(threads).unwrap();
+        let stages = run(&full, &["rectify", "bm", "filter", "vo"]);
+        let total: f64 = stages.iter().map(|(_, mean)| mean).sum();
+        let kept_note = "vo runs on kept frames only";
+        println!(
+            "  {threads} thread(s): rectify {:.1} + BM {:.1} + filter {:.2} + VO {:.1} = {total:.1} ms ({:.1} fps; dissertation 3862.7 ms, 0.26 fps; {kept_note})",
+            stages[0].1,
+            stages[1].1,
+            stages[2].1,
+            stages[3].1,
+            1000.0 / total
+        );
+    }
+}

@@ -1,0 +1,308 @@
+//! `vo.stereo`: stereo visual odometry on rectified pairs.
+//!
+//! Each frame: track the previous frame's features into the new left image
+//! (checked forward and backward), find them again in the new right image,
+//! estimate the motion that best explains where the previous frame's 3D
+//! points are now seen (RANSAC + Gauss-Newton, [`motion`]), and top the
+//! tracks up with fresh corners where the grid has room ([`tracker`]).
+
+pub mod motion;
+pub mod tracker;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use bytes::Bytes;
+use flow_engine::payload::{Blob, Pose, StereoGeometry};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
+    PortType, Transform,
+};
+use nalgebra::Isometry3;
+use opencv::core::Point2f;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use self::motion::{Camera, Correspondence, Estimator, Observation};
+use self::tracker::{Pyramid, TrackerConfig};
+use crate::calib::StereoCalibration;
+use crate::stereo::gray_mat;
+
+/// Stereo visual odometry in the manner of StereoScan (Geiger, Ziegler and
+/// Stiller 2011), written from the paper: corners spread over a grid, tracked
+/// frame to frame and matched left to right with pyramidal Lucas-Kanade
+/// (each checked both ways), and the motion from a 3-point RANSAC with
+/// Gauss-Newton on the reprojection error in both images. Outputs the
+/// camera's pose in the first frame's axes (x right, y down, z forward, as
+/// KITTI's ground truth), each frame's motion, and a status. The geometry
+/// comes with the pairs from `rectify` or `kitti.replay`, or from `calibration`.
+/// When tracking fails the pose holds, the status says why, and tracking
+/// starts afresh on the next frame.
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct StereoVo {
+    /// Calibration file (P1, P2) for pairs that do not carry their geometry; empty: from the pairs.
+    pub calibration: PathBuf,
+    /// FAST corner threshold, gray levels.
+    #[schemars(range(min = 1, max = 255))]
+    pub fast_threshold: i32,
+    /// Features wanted per frame; they are spread over a grid sized for this many, and
+    /// fresh corners are only looked for when fewer than 90% of them are still tracked.
+    #[schemars(range(min = 16, max = 100000))]
+    pub max_features: usize,
+    /// Features per grid cell.
+    #[schemars(range(min = 1, max = 64))]
+    pub per_bucket: usize,
+    /// Lucas-Kanade window side, px (odd).
+    #[schemars(range(min = 5, max = 61))]
+    pub window_px: i32,
+    /// Pyramid levels above the full image.
+    #[schemars(range(min = 0, max = 8))]
+    pub levels: i32,
+    /// Largest forward-backward disagreement of a track, px; 0 skips the check.
+    #[schemars(range(min = 0.0))]
+    pub check_px: f32,
+    /// Largest row difference of a left-right match, px.
+    #[schemars(range(min = 0.0))]
+    pub row_px: f32,
+    /// Largest disparity, px.
+    #[schemars(range(min = 1.0))]
+    pub max_disparity: f32,
+    /// RANSAC samples per frame.
+    #[schemars(range(min = 1, max = 10000))]
+    pub ransac_iterations: usize,
+    /// Inlier threshold on the reprojection error (both images), px.
+    #[schemars(range(min = 0.1, max = 100.0))]
+    pub inlier_px: f64,
+    /// Fewer inliers than this loses track.
+    #[schemars(range(min = 3))]
+    pub min_inliers: usize,
+    /// A frame's translation above this is implausible and loses track, m.
+    #[schemars(range(min = 0.0))]
+    pub max_step_m: f64,
+}
+
+impl Default for StereoVo {
+    fn default() -> Self {
+        Self {
+            calibration: PathBuf::new(),
+            fast_threshold: 12,
+            max_features: 800,
+            per_bucket: 2,
+            window_px: 11,
+            levels: 3,
+            check_px: 0.5,
+            row_px: 1.0,
+            max_disparity: 256.0,
+            ransac_iterations: 100,
+            inlier_px: 1.0,
+            min_inliers: 12,
+            max_step_m: 5.0,
+        }
+    }
+}
+
+const POSE: usize = 0;
+const MOTION: usize = 1;
+const STATUS: usize = 2;
+
+/// Schema name of the status messages.
+pub const STATUS_SCHEMA: &str = "flow.VoStatus";
+
+impl BuiltinOperator for StereoVo {
+    const NAME: &'static str = "vo.stereo";
+    const KIND: NodeKind = NodeKind::Transform;
+
+    fn inputs() -> Vec<PortSpec> {
+        vec![PortSpec::new("stereo", PortType::Stereo, "Rectified gray stereo pairs")]
+    }
+
+    fn outputs() -> Vec<PortSpec> {
+        vec![
+            PortSpec::new("pose", PortType::Pose, "The left camera's pose in the first frame's axes"),
+            PortSpec::new("motion", PortType::Pose, "This frame's motion: previous camera axes to current"),
+            PortSpec::new("status", PortType::Bytes, "flow.VoStatus JSON: ok or lost (why), tracks, inliers"),
+        ]
+    }
+
+    fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
+        if self.window_px % 2 == 0 {
+            return Err(BuildError::param("window_px", "`window_px` must be odd"));
+        }
+        self.geometry(ctx).map(|_| ())
+    }
+
+    fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        let fallback = self.geometry(ctx)?;
+        let tracker = TrackerConfig {
+            fast_threshold: self.fast_threshold,
+            max_features: self.max_features,
+            per_bucket: self.per_bucket,
+            window_px: self.window_px,
+            levels: self.levels,
+            check_px: self.check_px,
+            row_px: self.row_px,
+        };
+        let estimator = Estimator { iterations: self.ransac_iterations, inlier_px: self.inlier_px, seed: 0x5eed };
+        Ok(NodeImpl::Transform(Box::new(Odometry {
+            config: self,
+            tracker,
+            estimator,
+            fallback,
+            previous: None,
+            pose: Isometry3::identity(),
+            velocity: Isometry3::identity(),
+        })))
+    }
+}
+
+impl StereoVo {
+    fn geometry(&self, ctx: &BuildContext) -> Result<Option<StereoGeometry>, BuildError> {
+        if self.calibration.as_os_str().is_empty() {
+            return Ok(None);
+        }
+        let calibration = StereoCalibration::read(&ctx.resolve(&self.calibration))
+            .map_err(|e| BuildError::param("calibration", e.to_string()))?;
+        let (focal_px, cu, cv, baseline_m) = calibration.rectified();
+        Ok(Some(StereoGeometry { focal_px, cu, cv, baseline_m }))
+    }
+}
+
+/// A frame's tracks, ready to be followed into the next one.
+struct Previous {
+    left: Pyramid,
+    tracks: Vec<Observation>,
+}
+
+struct Odometry {
+    config: StereoVo,
+    tracker: TrackerConfig,
+    estimator: Estimator,
+    fallback: Option<StereoGeometry>,
+    previous: Option<Previous>,
+    /// The left camera's pose in the first frame's axes.
+    pose: Isometry3<f64>,
+    /// The last good motion, the prior for the next.
+    velocity: Isometry3<f64>,
+}
+
+/// What happened to one frame.
+struct Outcome {
+    motion: Option<Isometry3<f64>>,
+    lost: Option<&'static str>,
+    tracked: usize,
+    matched: usize,
+    inliers: usize,
+}
+
+impl Odometry {
+    /// Follows the previous frame's tracks into this one and estimates the motion.
+    fn step(
+        &mut self,
+        camera: &Camera,
+        left: &Pyramid,
+        right: &Pyramid,
+        left_mat: &opencv::core::Mat,
+    ) -> Result<(Outcome, Vec<Observation>), NodeError> {
+        let mut outcome = Outcome { motion: None, lost: None, tracked: 0, matched: 0, inliers: 0 };
+        let mut followed: Vec<(Observation, Point2f, f32)> = Vec::new();
+        if let Some(previous) = &self.previous {
+            let starts: Vec<Point2f> = previous.tracks.iter().map(|o| Point2f::new(o.ul as f32, o.v as f32)).collect();
+            // Constant velocity: where each point should be now.
+            let guesses: Vec<Point2f> = previous
+                .tracks
+                .iter()
+                .zip(&starts)
+                .map(|(o, s)| {
+                    camera
+                        .project(&(self.velocity * camera.triangulate(o)))
+                        .map_or(*s, |p| Point2f::new(p.ul as f32, p.v as f32))
+                })
+                .collect();
+            let tracked = self.tracker.track(&previous.left, left, &starts, &guesses, true)?;
+            followed = previous
+                .tracks
+                .iter()
+                .zip(tracked)
+                .filter_map(|(o, now)| now.map(|p| (*o, p, (o.ul - o.ur) as f32)))
+                .collect();
+            outcome.tracked = followed.len();
+        }
+        let existing: Vec<Point2f> = followed.iter().map(|(_, p, _)| *p).collect();
+        // Detection costs as much as tracking: only when the tracks have thinned.
+        let fresh = if existing.len() * 10 < self.config.max_features * 9 {
+            self.tracker.detect(left_mat, &existing)?
+        } else {
+            Vec::new()
+        };
+        // One left-right pass for the followed tracks and the fresh corners.
+        let points: Vec<Point2f> = existing.iter().chain(&fresh).copied().collect();
+        let guesses: Vec<f32> = followed.iter().map(|(_, _, d)| *d).chain(fresh.iter().map(|_| 0.0)).collect();
+        let matched = self.tracker.match_right(left, right, &points, &guesses, self.config.max_disparity)?;
+        let (followed_now, fresh_now) = matched.split_at(followed.len());
+        let pairs: Vec<(Observation, Observation)> =
+            followed.iter().zip(followed_now).filter_map(|((before, _, _), now)| now.map(|n| (*before, n))).collect();
+        outcome.matched = pairs.len();
+        let mut next: Vec<Observation> = fresh_now.iter().flatten().copied().collect();
+        if self.previous.is_some() {
+            let correspondences: Vec<Correspondence> =
+                pairs.iter().map(|(before, now)| Correspondence::new(camera, *before, *now)).collect();
+            match self.estimator.estimate(camera, &correspondences, self.velocity) {
+                None => outcome.lost = Some("too few matches to estimate the motion"),
+                Some(m) if m.inliers.len() < self.config.min_inliers => {
+                    outcome.inliers = m.inliers.len();
+                    outcome.lost = Some("too few inliers");
+                }
+                Some(m) if m.transform.translation.vector.norm() > self.config.max_step_m => {
+                    outcome.inliers = m.inliers.len();
+                    outcome.lost = Some("implausible motion (above max_step_m)");
+                }
+                Some(m) => {
+                    outcome.inliers = m.inliers.len();
+                    outcome.motion = Some(m.transform);
+                    // Inliers carry on; outliers are dropped, fresh corners take their place.
+                    next.extend(m.inliers.iter().map(|&i| pairs[i].1));
+                }
+            }
+        }
+        Ok((outcome, next))
+    }
+}
+
+impl Transform for Odometry {
+    fn process(&mut self, _input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
+        let Payload::Stereo(pair) = &msg.payload else { return Err("vo.stereo takes stereo pairs".into()) };
+        let geometry = pair.geometry.or(self.fallback).ok_or(
+            "the pairs carry no stereo geometry: wire vo.stereo after `rectify` (or `kitti.replay`), or set `calibration`",
+        )?;
+        let camera = Camera { f: geometry.focal_px, cu: geometry.cu, cv: geometry.cv, baseline: geometry.baseline_m };
+        let (left_mat, right_mat) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
+        let left = self.tracker.pyramid(&left_mat)?;
+        let right = self.tracker.pyramid(&right_mat)?;
+        let first = self.previous.is_none();
+        let (outcome, tracks) = self.step(&camera, &left, &right, &left_mat)?;
+        let motion = outcome.motion.unwrap_or_else(Isometry3::identity);
+        if let Some(m) = outcome.motion {
+            self.pose *= m.inverse();
+            self.velocity = m;
+        } else {
+            // Start afresh: this frame's corners become the tracks, with no motion assumed.
+            self.velocity = Isometry3::identity();
+        }
+        self.previous = Some(Previous { left, tracks });
+        let status = json!({
+            "frame": msg.header.seq,
+            "status": if outcome.lost.is_some() { "lost" } else { "ok" },
+            "reason": outcome.lost.or(first.then_some("first frame")),
+            "tracked": outcome.tracked,
+            "matched": outcome.matched,
+            "inliers": outcome.inliers,
+            "features": self.previous.as_ref().map_or(0, |p| p.tracks.len()),
+        });
+        out.send(POSE, Payload::Pose(Arc::new(Pose { transform: self.pose, frame: "vo".into() })))?;
+        out.send(MOTION, Payload::Pose(Arc::new(Pose { transform: motion, frame: "previous".into() })))?;
+        let blob = Blob { schema: STATUS_SCHEMA.into(), data: Bytes::from(status.to_string()) };
+        Ok(out.send(STATUS, Payload::Bytes(blob))?)
+    }
+}

@@ -1,0 +1,346 @@
+//! The frame-to-frame motion of a rectified stereo rig from points seen in
+//! both frames: Gauss-Newton on the stereo reprojection error inside a
+//! 3-point RANSAC (the estimator of Geiger, Ziegler and Stiller's StereoScan,
+//! written from the paper).
+
+use nalgebra::{Isometry3, Matrix3, Matrix3x6, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Rectified stereo geometry in pixels and metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Camera {
+    /// Focal length, px.
+    pub f: f64,
+    /// Principal point, px.
+    pub cu: f64,
+    /// Principal point, px.
+    pub cv: f64,
+    /// Baseline, m.
+    pub baseline: f64,
+}
+
+/// Where a point is seen in a rectified pair: left column, row, right column.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    /// Left image column, px.
+    pub ul: f64,
+    /// Row (the same in both images), px.
+    pub v: f64,
+    /// Right image column, px.
+    pub ur: f64,
+}
+
+impl Camera {
+    /// The point a stereo observation triangulates to, in the left camera's axes.
+    pub fn triangulate(&self, o: &Observation) -> Point3<f64> {
+        let d = (o.ul - o.ur).max(1e-3);
+        let z = self.f * self.baseline / d;
+        Point3::new((o.ul - self.cu) * z / self.f, (o.v - self.cv) * z / self.f, z)
+    }
+
+    /// Projects a point (left camera axes) into both images; `None` behind the camera.
+    pub fn project(&self, p: &Point3<f64>) -> Option<Observation> {
+        (p.z > 1e-6).then(|| Observation {
+            ul: self.f * p.x / p.z + self.cu,
+            v: self.f * p.y / p.z + self.cv,
+            ur: self.f * (p.x - self.baseline) / p.z + self.cu,
+        })
+    }
+}
+
+/// A point seen in the previous frame and in the current one.
+#[derive(Debug, Clone, Copy)]
+pub struct Correspondence {
+    /// Triangulated in the previous frame (its left camera's axes).
+    pub point: Point3<f64>,
+    /// Observed in the previous frame.
+    pub before: Observation,
+    /// Observed in the current frame.
+    pub now: Observation,
+}
+
+impl Correspondence {
+    /// A point seen `before` and `now`, placed where the previous frame saw it.
+    pub fn new(camera: &Camera, before: Observation, now: Observation) -> Self {
+        Self { point: camera.triangulate(&before), before, now }
+    }
+}
+
+/// How the motion is estimated.
+#[derive(Debug, Clone, Copy)]
+pub struct Estimator {
+    /// RANSAC samples of 3 points.
+    pub iterations: usize,
+    /// A correspondence is an inlier when its reprojection error (both images) is below this, px.
+    pub inlier_px: f64,
+    /// Seed of the sampling, for reproducible runs.
+    pub seed: u64,
+}
+
+/// The motion found and the correspondences that agree with it.
+#[derive(Debug, Clone)]
+pub struct Motion {
+    /// Takes points from the previous camera's axes to the current camera's.
+    pub transform: Isometry3<f64>,
+    /// Indices of the inliers.
+    pub inliers: Vec<usize>,
+}
+
+/// Squared reprojection error of one correspondence under `t`.
+fn error2(camera: &Camera, t: &Isometry3<f64>, c: &Correspondence) -> f64 {
+    match camera.project(&(t * c.point)) {
+        Some(p) => (p.ul - c.now.ul).powi(2) + (p.v - c.now.v).powi(2) + (p.ur - c.now.ur).powi(2),
+        None => f64::INFINITY,
+    }
+}
+
+/// The derivative of a point's projection (ul, v, ur) with respect to the point.
+fn projection_jacobian(camera: &Camera, p: &Point3<f64>) -> Matrix3<f64> {
+    let (x, y, z) = (p.x, p.y, p.z);
+    let fz = camera.f / z;
+    Matrix3::new(fz, 0.0, -fz * x / z, 0.0, fz, -fz * y / z, fz, 0.0, -fz * (x - camera.baseline) / z)
+}
+
+/// Residual (observed minus projected), `None` behind the camera.
+fn residual(camera: &Camera, p: &Point3<f64>, o: &Observation) -> Option<Vector3<f64>> {
+    let q = camera.project(p)?;
+    Some(Vector3::new(o.ul - q.ul, o.v - q.v, o.ur - q.ur))
+}
+
+/// Huber weight of a residual.
+fn huber(r: &Vector3<f64>, huber_px: f64) -> f64 {
+    let norm = r.norm();
+    if huber_px > 0.0 && norm > huber_px { huber_px / norm } else { 1.0 }
+}
+
+/// A point's part of the normal equations: its 3x3 block inverted, its coupling to the motion, its gradient.
+type PointBlock = (Matrix3<f64>, Matrix3x6<f64>, Vector3<f64>);
+
+/// Two-frame bundle adjustment: the motion and every chosen point together,
+/// so both frames' observations count alike (holding the points where the
+/// previous frame triangulated them biases the motion by that frame's
+/// disparity noise, which is largest for far points). The points' blocks are
+/// eliminated (Schur complement), so a step costs O(points).
+pub fn refine_jointly(
+    camera: &Camera,
+    all: &[Correspondence],
+    chosen: &[usize],
+    start: Isometry3<f64>,
+    steps: usize,
+    huber_px: f64,
+) -> Option<Isometry3<f64>> {
+    let mut t = start;
+    let mut points: Vec<Point3<f64>> = chosen.iter().map(|&i| all[i].point).collect();
+    for _ in 0..steps {
+        let mut s = Matrix6::<f64>::zeros();
+        let mut b = Vector6::<f64>::zeros();
+        let mut blocks: Vec<Option<PointBlock>> = Vec::with_capacity(points.len());
+        for (k, &i) in chosen.iter().enumerate() {
+            let (x, c) = (points[k], &all[i]);
+            let p = t * x;
+            let (Some(r0), Some(r1)) = (residual(camera, &x, &c.before), residual(camera, &p, &c.now)) else {
+                blocks.push(None);
+                continue;
+            };
+            let (w0, w1) = (huber(&r0, huber_px), huber(&r1, huber_px));
+            let j0 = projection_jacobian(camera, &x);
+            let jp1 = projection_jacobian(camera, &p);
+            let j1 = jp1 * t.rotation.to_rotation_matrix().matrix();
+            let mut dp = Matrix3x6::<f64>::zeros();
+            dp.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-p.coords.cross_matrix()));
+            dp.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
+            let jt = jp1 * dp;
+            let hpp = w0 * j0.transpose() * j0 + w1 * j1.transpose() * j1;
+            let hpt = w1 * j1.transpose() * jt;
+            let gp = w0 * j0.transpose() * r0 + w1 * j1.transpose() * r1;
+            s += w1 * jt.transpose() * jt;
+            b += w1 * jt.transpose() * r1;
+            let inverse = hpp.try_inverse()?;
+            s -= hpt.transpose() * inverse * hpt;
+            b -= hpt.transpose() * inverse * gp;
+            blocks.push(Some((inverse, hpt, gp)));
+        }
+        let delta = s.cholesky()?.solve(&b);
+        if !delta.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        for (x, block) in points.iter_mut().zip(&blocks) {
+            if let Some((inverse, hpt, gp)) = block {
+                *x += inverse * (gp - hpt * delta);
+            }
+        }
+        let step = Isometry3::from_parts(
+            Translation3::new(delta[3], delta[4], delta[5]),
+            UnitQuaternion::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2])),
+        );
+        t = step * t;
+        if delta.norm() < 1e-10 {
+            break;
+        }
+    }
+    Some(t)
+}
+
+/// Gauss-Newton from `start` over the chosen correspondences; each step
+/// perturbs the transform on the left. `huber_px` > 0 down-weights large
+/// residuals. `None` when the system is degenerate or diverges.
+pub fn refine(
+    camera: &Camera,
+    all: &[Correspondence],
+    chosen: &[usize],
+    start: Isometry3<f64>,
+    steps: usize,
+    huber_px: f64,
+) -> Option<Isometry3<f64>> {
+    let mut t = start;
+    for _ in 0..steps {
+        let mut h = Matrix6::<f64>::zeros();
+        let mut g = Vector6::<f64>::zeros();
+        for &i in chosen {
+            let c = &all[i];
+            let p = t * c.point;
+            if p.z < 1e-3 {
+                continue;
+            }
+            let (x, y, z) = (p.x, p.y, p.z);
+            let fz = camera.f / z;
+            // d(ul, v, ur)/dP.
+            let jp = Matrix3::new(fz, 0.0, -fz * x / z, 0.0, fz, -fz * y / z, fz, 0.0, -fz * (x - camera.baseline) / z);
+            // dP/d(ω, τ) for P' = exp(ω, τ) P: [-[P]×  I].
+            let mut dp = Matrix3x6::<f64>::zeros();
+            dp.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-p.coords.cross_matrix()));
+            dp.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
+            let j = jp * dp;
+            let projected = camera.project(&p)?;
+            let r = Vector3::new(c.now.ul - projected.ul, c.now.v - projected.v, c.now.ur - projected.ur);
+            let norm = r.norm();
+            let w = if huber_px > 0.0 && norm > huber_px { huber_px / norm } else { 1.0 };
+            h += w * j.transpose() * j;
+            g += w * j.transpose() * r;
+        }
+        let delta = h.cholesky()?.solve(&g);
+        if !delta.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let step = Isometry3::from_parts(
+            Translation3::new(delta[3], delta[4], delta[5]),
+            UnitQuaternion::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2])),
+        );
+        t = step * t;
+        if delta.norm() < 1e-10 {
+            break;
+        }
+    }
+    Some(t)
+}
+
+impl Estimator {
+    /// The motion that most correspondences agree with, refined on all of
+    /// them; `prior` (e.g. the last frame's motion) seeds every sample.
+    pub fn estimate(&self, camera: &Camera, all: &[Correspondence], prior: Isometry3<f64>) -> Option<Motion> {
+        if all.len() < 3 {
+            return None;
+        }
+        let threshold2 = self.inlier_px * self.inlier_px;
+        let inliers_of = |t: &Isometry3<f64>| -> Vec<usize> {
+            (0..all.len()).filter(|&i| error2(camera, t, &all[i]) < threshold2).collect()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
+        let mut best: Vec<usize> = inliers_of(&prior);
+        let mut best_t = prior;
+        let mut needed = self.iterations;
+        let mut done = 0;
+        while done < needed {
+            done += 1;
+            let sample = loop {
+                let s = [0; 3].map(|_| rng.random_range(0..all.len()));
+                if s[0] != s[1] && s[1] != s[2] && s[0] != s[2] {
+                    break s;
+                }
+            };
+            let Some(t) = refine(camera, all, &sample, prior, 12, 0.0) else { continue };
+            let inliers = inliers_of(&t);
+            if inliers.len() > best.len() {
+                (best, best_t) = (inliers, t);
+                // Stop once an all-inlier sample would have been drawn with 99.9% probability.
+                let ratio = best.len() as f64 / all.len() as f64;
+                let all_inlier = ratio.powi(3).clamp(1e-9, 1.0 - 1e-12);
+                needed = needed.min(((0.001f64).ln() / (1.0 - all_inlier).ln()).ceil().max(8.0) as usize);
+            }
+        }
+        if best.len() < 3 {
+            return None;
+        }
+        // Refine on every inlier, then adjust motion and points together on the inliers of that.
+        let mut t = refine(camera, all, &best, best_t, 10, self.inlier_px)?;
+        let mut inliers = inliers_of(&t);
+        if inliers.len() >= 3 {
+            t = refine_jointly(camera, all, &inliers, t, 6, self.inlier_px)?;
+            inliers = inliers_of(&t);
+        }
+        Some(Motion { transform: t, inliers })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CAMERA: Camera = Camera { f: 700.0, cu: 600.0, cv: 180.0, baseline: 0.54 };
+
+    fn scene(motion: &Isometry3<f64>, outliers: usize) -> Vec<Correspondence> {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        (0..200)
+            .map(|i| {
+                let point = Point3::new(
+                    rng.random_range(-10.0..10.0),
+                    rng.random_range(-2.0..2.0),
+                    rng.random_range(4.0..60.0),
+                );
+                let mut now = CAMERA.project(&(motion * point)).unwrap();
+                // Quarter-pixel noise, and some gross mismatches.
+                now.ul += rng.random_range(-0.25..0.25);
+                now.ur += rng.random_range(-0.25..0.25);
+                now.v += rng.random_range(-0.25..0.25);
+                if i < outliers {
+                    now.ul += rng.random_range(5.0..40.0);
+                    now.ur += rng.random_range(5.0..40.0);
+                }
+                let before = CAMERA.project(&point).unwrap();
+                Correspondence { point, before, now }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn triangulation_inverts_projection() {
+        let p = Point3::new(1.5, -0.4, 12.0);
+        let back = CAMERA.triangulate(&CAMERA.project(&p).unwrap());
+        assert!((back - p).norm() < 1e-9, "{back}");
+    }
+
+    #[test]
+    fn recovers_a_car_like_motion_despite_outliers() {
+        // 1 m forward and a 2° turn: the previous frame's points come 1 m closer.
+        let motion = Isometry3::from_parts(
+            Translation3::new(0.02, -0.01, -1.0),
+            UnitQuaternion::from_euler_angles(0.001, 2f64.to_radians(), 0.0),
+        );
+        let all = scene(&motion, 40);
+        let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1 };
+        let found = estimator.estimate(&CAMERA, &all, Isometry3::identity()).unwrap();
+        let error = found.transform * motion.inverse();
+        assert!(error.translation.vector.norm() < 0.01, "translation error {}", error.translation.vector.norm());
+        assert!(error.rotation.angle() < 1e-3, "rotation error {}", error.rotation.angle());
+        assert!(found.inliers.iter().all(|&i| i >= 40), "no outlier is an inlier");
+        assert!(found.inliers.len() > 150, "{} inliers", found.inliers.len());
+    }
+
+    #[test]
+    fn too_few_points_is_no_motion() {
+        let all = scene(&Isometry3::identity(), 0);
+        let estimator = Estimator { iterations: 10, inlier_px: 2.0, seed: 1 };
+        assert!(estimator.estimate(&CAMERA, &all[..2], Isometry3::identity()).is_none());
+    }
+}
