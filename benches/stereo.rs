@@ -42,7 +42,7 @@ fn median_ms(runs: u32, mut call: impl FnMut()) -> f64 {
 fn time_operator(op: &str, params: &str, output: PortType, pair: &StereoPair, runs: u32) -> f64 {
     let registry = flow_operators::builtin_registry();
     let params: toml::Table = toml::from_str(params).unwrap();
-    let ctx = BuildContext { node: "bench".into(), graph_dir: ".".into(), live: false };
+    let ctx = BuildContext::standalone("bench", std::path::Path::new("."));
     let NodeImpl::Transform(mut node) = registry.get(op).unwrap().factory.build(&params, &ctx).unwrap() else {
         panic!()
     };

@@ -7,7 +7,7 @@ use anyhow::{Context, bail};
 use clap::Args;
 use flow_operators::eval::filter::{SkewClasses, read_verdicts};
 use flow_operators::eval::report::{Inputs, Report};
-use flow_operators::eval::trajectory;
+use flow_operators::eval::trajectory::{self, Anchor};
 
 /// Options of `flow eval`.
 #[derive(Debug, Args)]
@@ -27,6 +27,10 @@ pub struct EvalArgs {
     /// A straight stretch, `START_S:END_S`, for the NRMSE against a line.
     #[arg(long, value_name = "START:END")]
     straight: Option<String>,
+    /// How estimates are laid onto the truth: `pose` (both from their first pose: raw VO),
+    /// `position` (first positions made to coincide), `none` (already in the truth's frame).
+    #[arg(long, default_value = "pose", value_parser = ["pose", "position", "none"])]
+    anchor: String,
     /// RPE stretch, m.
     #[arg(long, default_value_t = 10.0)]
     rpe_m: f64,
@@ -98,7 +102,12 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
             Ok((a.trim().parse().context("--straight START_S")?, b.trim().parse().context("--straight END_S")?))
         })
         .transpose()?;
-    let inputs = Inputs { verdicts, truth, estimates, metrics, straight, rpe_delta_m: args.rpe_m };
+    let anchor = match args.anchor.as_str() {
+        "position" => Anchor::Position,
+        "none" => Anchor::None,
+        _ => Anchor::Pose,
+    };
+    let inputs = Inputs { verdicts, truth, estimates, metrics, straight, rpe_delta_m: args.rpe_m, anchor };
     let classes = SkewClasses {
         desynced_frames: args.desynced_frames,
         synced_frames: args.synced_frames,

@@ -167,21 +167,60 @@ fn flow_sim_writes_every_stream_and_the_true_rig_into_mcap() {
 }
 
 #[test]
-fn the_main_graph_replays_a_simulated_sample() {
+fn the_main_graph_runs_the_whole_pipeline_on_a_simulated_sample() {
+    // The README's main command on 8 s of the parking loop: every fusion
+    // mode's trajectory, the verdicts and the map come out, and `flow eval` reads them.
     let dir = tempfile::tempdir().unwrap();
     std::fs::create_dir_all(dir.path().join("graphs")).unwrap();
     std::fs::copy(root().join("graphs/offline.toml"), dir.path().join("graphs/offline.toml")).unwrap();
     let sim = flow_in(
         dir.path(),
-        &["sim", "parking-loop", "--seconds", "1", "--width", "64", "--height", "48", "-o", "data/sample.mcap", "-q"],
+        &[
+            "sim",
+            "parking-loop",
+            "--seconds",
+            "8",
+            "--width",
+            "640",
+            "--height",
+            "360",
+            "--calibration",
+            "data/sample-rig.yaml",
+            "-o",
+            "data/sample.mcap",
+            "-q",
+        ],
     );
     assert!(sim.status.success(), "{}", stderr(&sim));
     let output = flow_in(dir.path(), &["run", "--quiet", "graphs/offline.toml"]);
     assert!(output.status.success(), "{}", stderr(&output));
-    let records: Vec<serde_json::Value> =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out/offline.json")).unwrap()).unwrap();
-    assert_eq!(of(&records, "in0").len(), 30);
-    assert_eq!(of(&records, "in1").len(), 30);
+    let out = dir.path().join("out/offline");
+    let lines = |name: &str| std::fs::read_to_string(out.join(name)).unwrap().lines().count();
+    assert_eq!(lines("truth.tum"), 240);
+    assert_eq!(lines("vo.tum"), 240, "unfiltered VO has a pose per frame");
+    assert_eq!(lines("verdicts.csv"), 241, "a verdict per frame, and the header");
+    let kept = lines("vo_filtered.tum");
+    assert!(kept > 20 && kept < 240 && lines("weighted.tum") == kept, "fusion has a pose per kept frame: {kept}");
+    assert_eq!(lines("gps.tum"), 8, "one GPS pose per fix");
+    let ply = std::fs::read(out.join("map.ply")).unwrap();
+    assert!(ply.starts_with(b"ply\nformat binary_little_endian 1.0\n"), "a binary PLY map");
+    let estimates: Vec<String> = ["vo", "vo_filtered", "vo_sensors", "weighted", "gps"]
+        .iter()
+        .flat_map(|m| ["--estimate".to_string(), format!("{m}=out/offline/{m}.tum")])
+        .collect();
+    let mut args = vec!["eval", "--truth", "out/offline/truth.tum", "--anchor", "none", "-o", "out/eval"];
+    args.extend(estimates.iter().map(String::as_str));
+    let eval = flow_in(dir.path(), &args);
+    assert!(eval.status.success(), "{}", stderr(&eval));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out/eval/report.json")).unwrap()).unwrap();
+    let ate = |name: &str| {
+        let t = report["trajectories"].as_array().unwrap().iter().find(|t| t[0] == name).unwrap();
+        t[1]["accuracy"]["ate_m"].as_f64().unwrap()
+    };
+    assert!(ate("weighted") < 1.0, "the weighted fusion stays within a metre: {}", ate("weighted"));
+    assert!(ate("gps") > ate("weighted"), "GPS alone is worse than the fusion");
+    assert!(std::fs::read_to_string(dir.path().join("out/eval/trajectories.svg")).unwrap().contains("polyline"));
 }
 
 #[test]

@@ -20,7 +20,7 @@ fn gray(path: &Path) -> Image {
 fn match_pair(op: &str, params: &str, left: &Image, right: &Image) -> (Vec<Option<f32>>, f32) {
     let registry = flow_operators::builtin_registry();
     let params: toml::Table = toml::from_str(params).unwrap();
-    let ctx = BuildContext { node: "test".into(), graph_dir: ".".into(), live: false };
+    let ctx = BuildContext::standalone("test", std::path::Path::new("."));
     let NodeImpl::Transform(mut node) =
         registry.get(op).unwrap().factory.build(&params, &ctx).unwrap_or_else(|e| panic!("{e}"))
     else {

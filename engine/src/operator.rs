@@ -77,9 +77,22 @@ pub struct BuildContext {
     /// Whether live data (cameras, sockets) reaches this node: sinks then
     /// prefer dropping to making a device wait.
     pub live: bool,
+    /// Which of the node's inputs (by port index) have an edge: operators
+    /// with optional inputs know what to wait for.
+    pub wired_inputs: Vec<bool>,
 }
 
 impl BuildContext {
+    /// A context for building an operator outside a graph (tests, benchmarks): every input wired.
+    pub fn standalone(node: &str, graph_dir: &Path) -> Self {
+        Self { node: node.into(), graph_dir: graph_dir.to_owned(), live: false, wired_inputs: vec![true; 16] }
+    }
+
+    /// Whether input `port` has an edge.
+    pub fn is_wired(&self, port: usize) -> bool {
+        self.wired_inputs.get(port).copied().unwrap_or(false)
+    }
+
     /// Resolves a path written in the graph file.
     pub fn resolve(&self, path: &Path) -> PathBuf {
         if path.is_absolute() { path.to_owned() } else { self.graph_dir.join(path) }

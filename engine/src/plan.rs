@@ -383,9 +383,15 @@ impl Plan {
     ) -> Result<Vec<T>, Diagnostics> {
         let mut errors = Vec::new();
         let mut built = Vec::new();
-        for (node, spec) in self.nodes.iter().zip(&self.spec.nodes) {
-            let ctx =
-                BuildContext { node: node.name.clone(), graph_dir: self.spec.file.dir().to_owned(), live: node.live };
+        for (index, (node, spec)) in self.nodes.iter().zip(&self.spec.nodes).enumerate() {
+            let wired_inputs =
+                (0..node.op.inputs.len()).map(|port| self.edges.iter().any(|e| e.to == (index, port))).collect();
+            let ctx = BuildContext {
+                node: node.name.clone(),
+                graph_dir: self.spec.file.dir().to_owned(),
+                live: node.live,
+                wired_inputs,
+            };
             match f(node, &ctx) {
                 Ok(value) => built.push(value),
                 Err(err) => errors.push(self.build_diagnostic(spec, &node.op.name, err)),

@@ -38,6 +38,15 @@ impl LocalFrame {
     }
 }
 
+/// A forward-looking camera's axes (x right, y down, z forward) in a device's
+/// (x right, y forward, z up: a phone lying face up, top forward), the
+/// camera tilted down by `pitch_deg`.
+pub fn camera_in_device(pitch_deg: f64) -> nalgebra::UnitQuaternion<f64> {
+    let axes = nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0);
+    let axes = nalgebra::UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(axes));
+    axes * nalgebra::UnitQuaternion::from_euler_angles(-pitch_deg.to_radians(), 0.0, 0.0)
+}
+
 /// Why the declination could not be computed.
 #[derive(Debug, thiserror::Error)]
 #[error("no magnetic declination for {latitude_deg}°, {longitude_deg}° on {date}: {reason}")]

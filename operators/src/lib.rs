@@ -9,6 +9,7 @@
 
 pub mod calib;
 pub mod eval;
+pub mod fusion;
 pub mod geo;
 pub mod mcap;
 mod output;
@@ -35,6 +36,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<stereo::sgbm::StereoSgbm>();
     registry.register::<transforms::density::DensityFilter>();
     registry.register::<vo::StereoVo>();
+    registry.register::<fusion::Fusion>();
     registry.register::<stereo::pointcloud::Pointcloud>();
     registry.register::<sinks::ply::PlyWrite>();
     registry.register::<sinks::verdicts::VerdictWrite>();

@@ -6,7 +6,7 @@ use plotters::prelude::*;
 
 use super::EvalError;
 use super::filter::{SkewClasses, Verdict};
-use super::trajectory::{Stamped, anchored, ground_plane};
+use super::trajectory::{Anchor, Stamped, anchored, ground_plane};
 
 /// One colour per series, distinguishable in print.
 const PALETTE: [RGBColor; 6] = [
@@ -92,10 +92,11 @@ pub fn trajectories(
     path: &Path,
     truth: Option<&[Stamped]>,
     estimates: &[(String, Vec<Stamped>)],
+    anchor: Anchor,
 ) -> Result<(), EvalError> {
     let placed: Vec<(String, Vec<Stamped>)> = estimates
         .iter()
-        .map(|(name, poses)| (name.clone(), truth.map_or_else(|| poses.clone(), |t| anchored(poses, t))))
+        .map(|(name, poses)| (name.clone(), truth.map_or_else(|| poses.clone(), |t| anchored(poses, t, anchor))))
         .collect();
     let all: Vec<nalgebra::Vector3<f64>> = truth
         .into_iter()

@@ -7,7 +7,7 @@ use serde::Serialize;
 
 use super::EvalError;
 use super::filter::{FilterReport, SkewClasses, Verdict};
-use super::trajectory::{Accuracy, Stamped, distance, loop_closure, straightness};
+use super::trajectory::{Accuracy, Anchor, Stamped, distance, loop_closure, straightness};
 
 /// What `flow eval` was given.
 #[derive(Debug, Default)]
@@ -24,6 +24,8 @@ pub struct Inputs {
     pub straight: Option<(f64, f64)>,
     /// RPE stretch, m.
     pub rpe_delta_m: f64,
+    /// How estimates are laid onto the truth.
+    pub anchor: Anchor,
 }
 
 /// One trajectory's measures.
@@ -84,7 +86,7 @@ fn number(value: Option<f64>, unit: &str) -> String {
 }
 
 impl TrajectoryReport {
-    fn new(poses: &[Stamped], truth: Option<&[Stamped]>, straight: Option<(f64, f64)>, rpe_delta_m: f64) -> Self {
+    fn new(poses: &[Stamped], truth: Option<&[Stamped]>, inputs: &Inputs) -> Self {
         let distance_m = distance(poses);
         let loop_closure_m = loop_closure(poses);
         Self {
@@ -92,9 +94,9 @@ impl TrajectoryReport {
             distance_m,
             loop_closure_m,
             loop_closure_percent: 100.0 * loop_closure_m / distance_m.max(1e-9),
-            nrmse_percent: straight.and_then(|(a, b)| straightness(poses, a, b)),
+            nrmse_percent: inputs.straight.and_then(|(a, b)| straightness(poses, a, b)),
             // Poses are matched to the truth within 20 ms.
-            accuracy: truth.and_then(|t| Accuracy::new(poses, t, 0.02, rpe_delta_m)),
+            accuracy: truth.and_then(|t| Accuracy::new(poses, t, 0.02, inputs.rpe_delta_m, inputs.anchor)),
         }
     }
 }
@@ -120,15 +122,14 @@ impl Report {
     pub fn new(inputs: Inputs, classes: SkewClasses) -> Self {
         let filters = inputs.verdicts.iter().map(|(name, v)| (name.clone(), FilterReport::new(v, &classes))).collect();
         let truth = inputs.truth.as_deref();
-        let (straight, delta) = (inputs.straight, inputs.rpe_delta_m);
         let trajectories = truth
-            .map(|t| ("truth".to_string(), TrajectoryReport::new(t, None, straight, delta)))
+            .map(|t| ("truth".to_string(), TrajectoryReport::new(t, None, &inputs)))
             .into_iter()
             .chain(
                 inputs
                     .estimates
                     .iter()
-                    .map(|(name, poses)| (name.clone(), TrajectoryReport::new(poses, truth, straight, delta))),
+                    .map(|(name, poses)| (name.clone(), TrajectoryReport::new(poses, truth, &inputs))),
             )
             .collect();
         let stages = inputs.metrics.as_ref().map(stages).unwrap_or_default();
@@ -257,7 +258,7 @@ impl Report {
         if !self.trajectories.is_empty() {
             let path = dir.join("trajectories.svg");
             let truth = self.inputs.truth.as_deref();
-            super::plot::trajectories(&path, truth, &self.inputs.estimates)?;
+            super::plot::trajectories(&path, truth, &self.inputs.estimates, self.inputs.anchor)?;
             written.push(path);
         }
         Ok(written)

@@ -40,6 +40,18 @@ impl Format {
     }
 }
 
+/// How an estimate is laid onto the truth before comparing.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub enum Anchor {
+    /// Both from their first compared pose (estimates in their own frame, e.g. raw VO).
+    #[default]
+    Pose,
+    /// Shifted so the first positions coincide, not turned (dead reckoning in the truth's axes).
+    Position,
+    /// As they are (estimates already in the truth's frame, e.g. georeferenced fusion).
+    None,
+}
+
 /// A pose at a time.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Stamped {
@@ -207,15 +219,21 @@ pub struct Accuracy {
 }
 
 impl Accuracy {
-    /// Compares an estimate with the truth; both are first expressed relative to their first compared pose.
-    pub fn new(estimate: &[Stamped], truth: &[Stamped], tolerance_s: f64, rpe_delta_m: f64) -> Option<Self> {
+    /// Compares an estimate with the truth, laid onto it by `anchor`.
+    pub fn new(
+        estimate: &[Stamped],
+        truth: &[Stamped],
+        tolerance_s: f64,
+        rpe_delta_m: f64,
+        anchor: Anchor,
+    ) -> Option<Self> {
         let pairs = associate(estimate, truth, tolerance_s);
         if pairs.len() < 2 {
             return None;
         }
-        let (e0, t0) = (pairs[0].0.pose.inverse(), pairs[0].1.pose.inverse());
-        let est: Vec<Isometry3<f64>> = pairs.iter().map(|(e, _)| e0 * e.pose).collect();
-        let tru: Vec<Isometry3<f64>> = pairs.iter().map(|(_, t)| t0 * t.pose).collect();
+        let shift = anchor_transform(pairs[0].0.pose, pairs[0].1.pose, anchor);
+        let est: Vec<Isometry3<f64>> = pairs.iter().map(|(e, _)| shift * e.pose).collect();
+        let tru: Vec<Isometry3<f64>> = pairs.iter().map(|(_, t)| t.pose).collect();
         let position = |p: &Isometry3<f64>| Point3::from(p.translation.vector);
         let (pe, pt): (Vec<Point3<f64>>, Vec<Point3<f64>>) =
             (est.iter().map(position).collect(), tru.iter().map(position).collect());
@@ -256,12 +274,23 @@ impl Accuracy {
     }
 }
 
-/// The estimate moved so its first pose lies on the truth's pose at the same time (for plotting together).
-pub fn anchored(estimate: &[Stamped], truth: &[Stamped]) -> Vec<Stamped> {
+/// What moves an estimate whose first pose is `e0` onto a truth at `t0`.
+fn anchor_transform(e0: Isometry3<f64>, t0: Isometry3<f64>, anchor: Anchor) -> Isometry3<f64> {
+    match anchor {
+        Anchor::Pose => t0 * e0.inverse(),
+        Anchor::Position => {
+            Isometry3::translation(0.0, 0.0, 0.0) * Translation3::from(t0.translation.vector - e0.translation.vector)
+        }
+        Anchor::None => Isometry3::identity(),
+    }
+}
+
+/// The estimate laid onto the truth by `anchor` (for plotting together).
+pub fn anchored(estimate: &[Stamped], truth: &[Stamped], anchor: Anchor) -> Vec<Stamped> {
     let Some((e0, t0)) = associate(estimate, truth, f64::INFINITY).first().map(|(e, t)| (e.pose, t.pose)) else {
         return estimate.to_vec();
     };
-    let shift = t0 * e0.inverse();
+    let shift = anchor_transform(e0, t0, anchor);
     estimate.iter().map(|s| Stamped { stamp_s: s.stamp_s, pose: shift * s.pose }).collect()
 }
 
@@ -337,11 +366,11 @@ mod tests {
     #[test]
     fn a_perfect_estimate_has_no_error_and_a_scaled_one_drifts_by_its_scale() {
         let truth = straight(51, 1.2, 0.0);
-        let perfect = Accuracy::new(&truth, &truth, 0.01, 10.0).unwrap();
+        let perfect = Accuracy::new(&truth, &truth, 0.01, 10.0, Anchor::Pose).unwrap();
         assert!(perfect.ate_m < 1e-9 && perfect.end_error_m < 1e-9 && perfect.rpe_percent.unwrap() < 1e-9);
         assert!((perfect.distance_m - 60.0).abs() < 1e-9);
         let long = straight(51, 1.2 * 1.01, 0.0);
-        let drifted = Accuracy::new(&long, &truth, 0.01, 10.0).unwrap();
+        let drifted = Accuracy::new(&long, &truth, 0.01, 10.0, Anchor::Pose).unwrap();
         assert!((drifted.end_error_percent - 1.0).abs() < 1e-6, "{}", drifted.end_error_percent);
         assert!((drifted.rpe_percent.unwrap() - 1.0).abs() < 0.05, "{:?}", drifted.rpe_percent);
     }

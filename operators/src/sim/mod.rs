@@ -26,7 +26,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::geo::{LocalFrame, declination_deg};
-use motion::{BoardMotion, Trajectory, acceleration, body_to_camera_rotation};
+use motion::{BoardMotion, Trajectory, acceleration};
 use phone::PhoneModel;
 use render::{BoardSurface, Camera, Exposure, Scene, SceneBox, render};
 use scenario::{Scenario, SkewMode};
@@ -207,7 +207,7 @@ fn cameras(scenario: &Scenario) -> RigCameras {
     );
     let body_to_left = Isometry3::from_parts(
         Translation3::new(-rig.baseline_m / 2.0, 0.0, 0.0),
-        body_to_camera_rotation(rig.pitch_deg),
+        crate::geo::camera_in_device(rig.pitch_deg),
     );
     RigCameras { left, right, body_to_left, left_to_right }
 }

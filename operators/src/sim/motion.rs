@@ -1,6 +1,6 @@
 //! Where the rig (and, for calibration, the board) is at any time.
 
-use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -97,12 +97,6 @@ impl Trajectory {
             * UnitQuaternion::from_euler_angles(pitch, roll, 0.0);
         Isometry3::from_parts(Translation3::new(ground.x, ground.y, up), rotation)
     }
-}
-
-/// Camera axes (x right, y down, z forward) in the rig body's (x right, y forward, z up), tilted down by `pitch_deg`.
-pub fn body_to_camera_rotation(pitch_deg: f64) -> UnitQuaternion<f64> {
-    let axes = Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0));
-    UnitQuaternion::from_rotation_matrix(&axes) * UnitQuaternion::from_euler_angles(-pitch_deg.to_radians(), 0.0, 0.0)
 }
 
 /// How the calibration board moves: still poses joined by smooth moves.

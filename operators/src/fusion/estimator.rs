@@ -1,0 +1,200 @@
+//! The fusion modes as a state machine over frames, independent of the
+//! engine: VO motions in, the phone's rotation and GPS positions as they
+//! apply to each frame, a camera pose in the local ENU frame out.
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+/// How the rig's pose is made (the dissertation's four modes, and ours).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// 1: visual odometry alone (started in the phone's orientation, when there is one).
+    Vo,
+    /// 2: the GPS fixes alone.
+    Gps,
+    /// 3 (eq. 4.2): the phone's rotation replaces the pose's, VO's translation is applied in it.
+    VoRotation,
+    /// 4: mode 3, the position reset to each new GPS fix (horizontally).
+    Full,
+    /// Ours: VO's rotation corrected toward the phone's unless they disagree (a disturbed
+    /// magnetometer), and GPS fixes weighted by their accuracy against VO's growing uncertainty.
+    #[default]
+    Weighted,
+}
+
+/// Tuning of the `weighted` mode.
+#[derive(Debug, Clone, Copy)]
+pub struct Weights {
+    /// Share of the way toward the phone's orientation per frame.
+    pub rotation_gain: f64,
+    /// Disagreement beyond which the phone's orientation is not trusted, radians.
+    pub rotation_gate_rad: f64,
+    /// VO's position uncertainty grows by this share of each step (1 sigma).
+    pub vo_drift: f64,
+    /// Accuracy assumed for fixes that report none, m.
+    pub default_accuracy_m: f64,
+}
+
+/// What one frame brings.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameInput {
+    /// VO's motion: previous camera axes to current.
+    pub motion: Isometry3<f64>,
+    /// The camera's orientation in ENU from the phone at this frame, if known.
+    pub phone: Option<UnitQuaternion<f64>>,
+    /// A GPS fix that arrived since the previous frame: ENU position and accuracy, m.
+    pub fix: Option<(Vector3<f64>, Option<f64>)>,
+}
+
+/// The running estimate.
+#[derive(Debug, Clone)]
+pub struct Estimator {
+    mode: Mode,
+    weights: Weights,
+    pose: Option<Isometry3<f64>>,
+    /// Horizontal position variance of the weighted mode, m².
+    variance: f64,
+    start: Option<Vector3<f64>>,
+    /// Phone orientations the weighted mode refused.
+    pub rejected_rotations: u64,
+}
+
+impl Estimator {
+    /// An estimator that starts at `start` (ENU, m) when it is known; else
+    /// the GPS modes start at the first fix and the others at the origin.
+    pub fn new(mode: Mode, weights: Weights, start: Option<Vector3<f64>>) -> Self {
+        Self { mode, weights, pose: None, variance: 0.0, start, rejected_rotations: 0 }
+    }
+
+    /// The camera's pose after this frame.
+    pub fn frame(&mut self, input: &FrameInput) -> Isometry3<f64> {
+        let step = input.motion.inverse();
+        let pose = match self.pose {
+            None => {
+                // The first frame: placed at the start (or the first fix) in the phone's orientation.
+                let position = match (self.start, self.mode, input.fix) {
+                    (Some(start), _, _) => start,
+                    (None, Mode::Gps | Mode::Full | Mode::Weighted, Some((fix, accuracy))) => {
+                        self.variance = self.accuracy(accuracy).powi(2);
+                        Vector3::new(fix.x, fix.y, 0.0)
+                    }
+                    (None, _, _) => Vector3::zeros(),
+                };
+                Isometry3::from_parts(
+                    Translation3::from(position),
+                    input.phone.unwrap_or_else(UnitQuaternion::identity),
+                )
+            }
+            Some(previous) => match self.mode {
+                Mode::Vo | Mode::Gps => previous * step,
+                Mode::VoRotation | Mode::Full => {
+                    // Eq. 4.2: the previous pose with the phone's rotation, then VO's motion.
+                    let rotation = input.phone.unwrap_or(previous.rotation);
+                    let moved = Isometry3::from_parts(previous.translation, rotation) * step;
+                    let mut pose = Isometry3::from_parts(moved.translation, rotation);
+                    if let (Mode::Full, Some((fix, _))) = (self.mode, input.fix) {
+                        pose.translation.vector.x = fix.x;
+                        pose.translation.vector.y = fix.y;
+                    }
+                    pose
+                }
+                Mode::Weighted => self.weighted(previous, &step, input),
+            },
+        };
+        self.pose = Some(pose);
+        pose
+    }
+
+    fn accuracy(&self, reported: Option<f64>) -> f64 {
+        reported.filter(|a| *a > 0.0).unwrap_or(self.weights.default_accuracy_m)
+    }
+
+    fn weighted(&mut self, previous: Isometry3<f64>, step: &Isometry3<f64>, input: &FrameInput) -> Isometry3<f64> {
+        let mut pose = previous * step;
+        if let Some(phone) = input.phone {
+            let disagreement = pose.rotation.angle_to(&phone);
+            if disagreement < self.weights.rotation_gate_rad {
+                pose.rotation = pose.rotation.slerp(&phone, self.weights.rotation_gain);
+            } else {
+                self.rejected_rotations += 1;
+            }
+        }
+        self.variance += (self.weights.vo_drift * step.translation.vector.norm()).powi(2);
+        if let Some((fix, accuracy)) = input.fix {
+            // A scalar Kalman update of the horizontal position.
+            let measurement = self.accuracy(accuracy).powi(2);
+            let gain = self.variance / (self.variance + measurement);
+            let horizontal = Vector2::new(pose.translation.vector.x, pose.translation.vector.y);
+            let corrected = horizontal + gain * (Vector2::new(fix.x, fix.y) - horizontal);
+            pose.translation.vector.x = corrected.x;
+            pose.translation.vector.y = corrected.y;
+            self.variance *= 1.0 - gain;
+        }
+        pose
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const WEIGHTS: Weights =
+        Weights { rotation_gain: 0.05, rotation_gate_rad: 0.2, vo_drift: 0.05, default_accuracy_m: 5.0 };
+
+    fn forward(m: f64) -> Isometry3<f64> {
+        // The previous frame's points come `m` closer: the camera moved `m` along its z.
+        Isometry3::translation(0.0, 0.0, -m)
+    }
+
+    fn run(mode: Mode, inputs: &[FrameInput]) -> Vec<Isometry3<f64>> {
+        let mut estimator = Estimator::new(mode, WEIGHTS, Some(Vector3::zeros()));
+        inputs.iter().map(|i| estimator.frame(i)).collect()
+    }
+
+    #[test]
+    fn eq_4_2_applies_vo_translation_in_the_phones_rotation() {
+        // The camera looks east (z → east) according to the phone; VO drives 1 m forward per frame.
+        let east = crate::geo::camera_in_device(0.0) * UnitQuaternion::identity();
+        let east = UnitQuaternion::from_euler_angles(0.0, 0.0, -std::f64::consts::FRAC_PI_2) * east;
+        let inputs: Vec<FrameInput> =
+            (0..4).map(|_| FrameInput { motion: forward(1.0), phone: Some(east), fix: None }).collect();
+        let poses = run(Mode::VoRotation, &inputs);
+        let end = poses[3].translation.vector;
+        assert!((end - Vector3::new(3.0, 0.0, 0.0)).norm() < 1e-9, "{end}");
+    }
+
+    #[test]
+    fn full_mode_resets_to_fixes_and_weighted_mode_averages_them() {
+        let north = crate::geo::camera_in_device(0.0);
+        let mut inputs: Vec<FrameInput> =
+            (0..11).map(|_| FrameInput { motion: forward(1.0), phone: Some(north), fix: None }).collect();
+        inputs[10].fix = Some((Vector3::new(4.0, 10.0, 0.0), Some(3.0)));
+        let full = run(Mode::Full, &inputs)[10].translation.vector;
+        assert!((full.x - 4.0).abs() < 1e-9 && (full.y - 10.0).abs() < 1e-9, "reset: {full}");
+        let weighted = run(Mode::Weighted, &inputs)[10].translation.vector;
+        // VO says (0, 10); after 10 m its sigma is 0.05·√10 m against the fix's 3 m: it barely moves.
+        assert!(weighted.x > 0.0 && weighted.x < 0.1 && (weighted.y - 10.0).abs() < 1e-6, "weighted: {weighted}");
+        let vo = run(Mode::Vo, &inputs)[10].translation.vector;
+        assert!((vo - Vector3::new(0.0, 10.0, 0.0)).norm() < 1e-9, "{vo}");
+    }
+
+    #[test]
+    fn a_disturbed_phone_is_not_followed() {
+        let north = crate::geo::camera_in_device(0.0);
+        // The magnetometer swings 30° away while VO says the rig drives straight.
+        let pulled = UnitQuaternion::from_euler_angles(0.0, 0.0, 30f64.to_radians()) * north;
+        let mut inputs: Vec<FrameInput> =
+            (0..20).map(|_| FrameInput { motion: forward(1.0), phone: Some(north), fix: None }).collect();
+        for input in &mut inputs[5..] {
+            input.phone = Some(pulled);
+        }
+        let mut estimator = Estimator::new(Mode::Weighted, WEIGHTS, Some(Vector3::zeros()));
+        let end = inputs.iter().map(|i| estimator.frame(i)).last().unwrap();
+        assert!(end.rotation.angle_to(&north) < 1e-6, "kept heading north");
+        assert_eq!(estimator.rejected_rotations, 15);
+        let rotation_mode = run(Mode::VoRotation, &inputs)[19];
+        assert!(rotation_mode.rotation.angle_to(&pulled) < 1e-9, "eq. 4.2 follows the phone");
+    }
+}

@@ -1,0 +1,304 @@
+//! `fusion`: visual odometry with the phone's rotation vector and GPS (eq. 4.2).
+//!
+//! The phone's samples are stamped on its own clock; each is moved onto the
+//! camera clock by `phone_clock_offset_ms`. A frame waits until the phone's
+//! orientation has passed its time (the engine delivers every input in
+//! timestamp order), so it sees every sample up to its own moment and the
+//! orientation interpolated at it.
+
+pub mod estimator;
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+use flow_engine::payload::Pose;
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
+    PortType, Timestamp, Transform,
+};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use self::estimator::{Estimator, FrameInput, Mode, Weights};
+use crate::geo::{LocalFrame, camera_in_device, declination_deg};
+
+/// Fuses `vo.stereo`'s motions with a phone's rotation vector and GPS into
+/// the camera's pose in a local east-north-up frame, in one of the
+/// dissertation's modes (`vo`, `gps`, `vo_rotation` = eq. 4.2, `full` = eq.
+/// 4.2 with GPS resets) or `weighted` (VO's rotation pulled toward the
+/// phone's unless they disagree, GPS weighted by its reported accuracy). The
+/// ENU frame is centred on `origin` or the first fix; the phone's heading
+/// (magnetic) is turned to true north by the World Magnetic Model's
+/// declination there, unless `declination_deg` is given.
+#[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct Fusion {
+    /// How the pose is made.
+    pub mode: Mode,
+    /// The phone's clock minus the camera's, ms: phone stamps minus this are camera time.
+    pub phone_clock_offset_ms: f64,
+    /// How far the camera is tilted down from the phone's plane (phone face up, top forward), degrees.
+    pub mount_pitch_deg: f64,
+    /// The local frame's origin [latitude °, longitude °, altitude m]; empty: the first fix.
+    pub origin: Option<[f64; 3]>,
+    /// Where the camera starts in the local frame [east, north, up] m; empty: the origin
+    /// (in the GPS modes, the first fix horizontally).
+    pub start_enu_m: Option<[f64; 3]>,
+    /// Magnetic declination, degrees east; empty: the World Magnetic Model at the origin on `date`.
+    pub declination_deg: Option<f64>,
+    /// Date for the magnetic model, YYYY-MM-DD; empty: today.
+    pub date: String,
+    /// `weighted`: share of the way toward the phone's orientation per frame.
+    #[schemars(range(min = 0.0, max = 1.0))]
+    pub rotation_gain: f64,
+    /// `weighted`: the phone's orientation is ignored when it disagrees with VO's by more, degrees.
+    #[schemars(range(min = 0.0, max = 180.0))]
+    pub rotation_gate_deg: f64,
+    /// `weighted`: VO's position uncertainty grows by this share of each step.
+    #[schemars(range(min = 0.0, max = 1.0))]
+    pub vo_drift: f64,
+    /// `weighted`: accuracy of fixes that report none, m.
+    #[schemars(range(min = 0.1))]
+    pub default_accuracy_m: f64,
+}
+
+impl Default for Fusion {
+    fn default() -> Self {
+        Self {
+            mode: Mode::default(),
+            phone_clock_offset_ms: 0.0,
+            mount_pitch_deg: 0.0,
+            origin: None,
+            start_enu_m: None,
+            declination_deg: None,
+            date: String::new(),
+            rotation_gain: 0.02,
+            rotation_gate_deg: 5.0,
+            vo_drift: 0.02,
+            default_accuracy_m: 5.0,
+        }
+    }
+}
+
+const MOTION: usize = 0;
+const ORIENTATION: usize = 1;
+const GPS: usize = 2;
+
+impl BuiltinOperator for Fusion {
+    const NAME: &'static str = "fusion";
+    const KIND: NodeKind = NodeKind::Transform;
+
+    fn inputs() -> Vec<PortSpec> {
+        vec![
+            PortSpec::new("motion", PortType::Pose, "vo.stereo's per-frame motion").optional(),
+            PortSpec::new("orientation", PortType::Orientation, "The phone's rotation vector (magnetic north)")
+                .optional(),
+            PortSpec::new("gps", PortType::Gps, "The phone's GPS fixes").optional(),
+        ]
+    }
+
+    fn outputs() -> Vec<PortSpec> {
+        vec![PortSpec::new(
+            "pose",
+            PortType::Pose,
+            "The camera's pose in the local ENU frame (per frame; per fix in `gps` mode)",
+        )]
+    }
+
+    fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
+        let needs = |port: usize, name: &str, why: &str| {
+            if ctx.is_wired(port) {
+                Ok(())
+            } else {
+                Err(BuildError::new(format!("mode `{why}` needs the `{name}` input wired")))
+            }
+        };
+        match self.mode {
+            Mode::Gps => needs(GPS, "gps", "gps"),
+            Mode::Vo => needs(MOTION, "motion", "vo"),
+            Mode::VoRotation => {
+                needs(MOTION, "motion", "vo_rotation").and(needs(ORIENTATION, "orientation", "vo_rotation"))
+            }
+            Mode::Full | Mode::Weighted => needs(MOTION, "motion", "full/weighted")
+                .and(needs(ORIENTATION, "orientation", "full/weighted"))
+                .and(needs(GPS, "gps", "full/weighted")),
+        }?;
+        if !self.date.is_empty() {
+            declination_deg(0.0, 0.0, 0.0, &self.date).map_err(|e| BuildError::param("date", e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        self.check(ctx)?;
+        let weights = Weights {
+            rotation_gain: self.rotation_gain,
+            rotation_gate_rad: self.rotation_gate_deg.to_radians(),
+            vo_drift: self.vo_drift,
+            default_accuracy_m: self.default_accuracy_m,
+        };
+        let start = self.start_enu_m.map(Vector3::from);
+        let frame = self.origin.map(|[latitude_deg, longitude_deg, altitude_m]| LocalFrame {
+            latitude_deg,
+            longitude_deg,
+            altitude_m,
+        });
+        let date = if self.date.is_empty() { today() } else { self.date.clone() };
+        // With a configured origin the declination is known before any fix.
+        let declination = match (self.declination_deg, frame) {
+            (Some(d), _) => Some(d.to_radians()),
+            (None, Some(f)) => Some(
+                declination_deg(f.latitude_deg, f.longitude_deg, f.altitude_m, &date)
+                    .map_err(|e| BuildError::param("origin", e.to_string()))?
+                    .to_radians(),
+            ),
+            (None, None) => None,
+        };
+        Ok(NodeImpl::Transform(Box::new(Fuser {
+            estimator: Estimator::new(self.mode, weights, start),
+            waits_for_orientation: ctx.is_wired(ORIENTATION),
+            waits_for_fix: ctx.is_wired(GPS),
+            mount: camera_in_device(self.mount_pitch_deg),
+            offset_ns: (self.phone_clock_offset_ms * 1e6) as i64,
+            frame,
+            declination,
+            config: self,
+            frames: VecDeque::new(),
+            orientations: VecDeque::new(),
+            fix: None,
+        })))
+    }
+}
+
+struct Fuser {
+    config: Fusion,
+    estimator: Estimator,
+    waits_for_orientation: bool,
+    waits_for_fix: bool,
+    /// The camera's axes in the phone's.
+    mount: UnitQuaternion<f64>,
+    offset_ns: i64,
+    /// The local ENU frame, once known.
+    frame: Option<LocalFrame>,
+    /// Declination, radians east, once known.
+    declination: Option<f64>,
+    /// Frames waiting for the phone to catch up: stamp and VO motion.
+    frames: VecDeque<(Timestamp, Isometry3<f64>)>,
+    /// Recent phone orientations on the camera clock (magnetic north).
+    orientations: VecDeque<(i64, UnitQuaternion<f64>)>,
+    /// The newest fix not yet applied to a frame: camera-clock stamp, ENU, accuracy.
+    fix: Option<(i64, Vector3<f64>, Option<f64>)>,
+}
+
+impl Fuser {
+    /// The camera's orientation in true ENU at camera time `t`, from the phone.
+    fn phone_at(&self, t: i64) -> Option<UnitQuaternion<f64>> {
+        let declination = self.declination?;
+        let after = self.orientations.iter().position(|(s, _)| *s >= t);
+        let device = match after {
+            Some(0) => self.orientations[0].1,
+            Some(i) => {
+                let ((s0, q0), (s1, q1)) = (self.orientations[i - 1], self.orientations[i]);
+                q0.slerp(&q1, (t - s0) as f64 / (s1 - s0).max(1) as f64)
+            }
+            None => self.orientations.back()?.1,
+        };
+        // The phone's north is magnetic: turn it back by the declination.
+        Some(UnitQuaternion::from_euler_angles(0.0, 0.0, -declination) * device * self.mount)
+    }
+
+    /// The local frame and declination, from the first fix if not configured.
+    fn georeference(&mut self, fix: &flow_engine::payload::GpsFix) -> Result<LocalFrame, NodeError> {
+        let altitude = fix.altitude_m.unwrap_or(0.0);
+        let frame = *self.frame.get_or_insert(LocalFrame {
+            latitude_deg: fix.latitude_deg,
+            longitude_deg: fix.longitude_deg,
+            altitude_m: altitude,
+        });
+        if self.declination.is_none() {
+            let date = if self.config.date.is_empty() { today() } else { self.config.date.clone() };
+            let degrees = declination_deg(frame.latitude_deg, frame.longitude_deg, frame.altitude_m, &date)
+                .map_err(|e| e.to_string())?;
+            tracing::info!(declination_deg = degrees, "magnetic declination from the World Magnetic Model");
+            self.declination = Some(degrees.to_radians());
+        }
+        Ok(frame)
+    }
+
+    /// Emits every waiting frame the phone has caught up with (all of them when `flush`).
+    fn drain(&mut self, out: &mut Outputs, flush: bool) -> Result<(), NodeError> {
+        while let Some(&(stamp, motion)) = self.frames.front() {
+            let caught_up = self.orientations.back().is_some_and(|(s, _)| *s >= stamp.nanos);
+            // Without a declination the phone's heading is magnetic: wait for the first fix.
+            let georeferenced = self.declination.is_some() || !self.waits_for_fix;
+            if (self.waits_for_orientation && !caught_up || !georeferenced) && !flush {
+                break;
+            }
+            self.frames.pop_front();
+            let fix = self.fix.filter(|(s, _, _)| *s <= stamp.nanos).map(|(_, p, a)| (p, a));
+            if fix.is_some() {
+                self.fix = None;
+            }
+            let input = FrameInput { motion, phone: self.phone_at(stamp.nanos), fix };
+            let pose = self.estimator.frame(&input);
+            out.send_at(0, stamp, Payload::Pose(Arc::new(Pose { transform: pose, frame: "enu".into() })))?;
+            // Orientations older than this frame's neighbours are no longer needed.
+            while self.orientations.len() > 2 && self.orientations[1].0 <= stamp.nanos {
+                self.orientations.pop_front();
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Today's date (UTC), YYYY-MM-DD.
+fn today() -> String {
+    let seconds = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs() as i64);
+    let now = world_magnetic_model::time::OffsetDateTime::from_unix_timestamp(seconds)
+        .unwrap_or(world_magnetic_model::time::OffsetDateTime::UNIX_EPOCH);
+    format!("{:04}-{:02}-{:02}", now.year(), u8::from(now.month()), now.day())
+}
+
+impl Transform for Fuser {
+    fn process(&mut self, input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
+        match (&msg.payload, input) {
+            (Payload::Pose(motion), MOTION) => self.frames.push_back((msg.header.stamp, motion.transform)),
+            (Payload::Orientation(o), ORIENTATION) => {
+                self.orientations.push_back((msg.header.stamp.nanos - self.offset_ns, o.rotation));
+            }
+            (Payload::Gps(fix), GPS) => {
+                let frame = self.georeference(fix)?;
+                let (e, n, u) =
+                    frame.to_local(fix.latitude_deg, fix.longitude_deg, fix.altitude_m.unwrap_or(frame.altitude_m));
+                let t = msg.header.stamp.nanos - self.offset_ns;
+                let position = Vector3::new(e, n, u);
+                if self.config.mode == Mode::Gps {
+                    let rotation = self.phone_at(t).unwrap_or_else(UnitQuaternion::identity);
+                    let pose = Isometry3::from_parts(Translation3::from(position), rotation);
+                    let stamp = Timestamp { nanos: t, ..msg.header.stamp };
+                    out.send_at(0, stamp, Payload::Pose(Arc::new(Pose { transform: pose, frame: "enu".into() })))?;
+                }
+                self.fix = Some((t, position, fix.accuracy_m));
+            }
+            _ => return Err(format!("fusion: unexpected message on input {input}").into()),
+        }
+        if self.config.mode != Mode::Gps {
+            self.drain(out, false)?;
+        }
+        Ok(())
+    }
+
+    fn finish(&mut self, out: &mut Outputs) -> Result<(), NodeError> {
+        if self.config.mode != Mode::Gps {
+            self.drain(out, true)?;
+        }
+        if self.estimator.rejected_rotations > 0 {
+            tracing::info!(
+                rejected = self.estimator.rejected_rotations,
+                "phone orientations that disagreed with VO were ignored"
+            );
+        }
+        Ok(())
+    }
+}

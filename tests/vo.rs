@@ -1,0 +1,95 @@
+//! Visual odometry against ground truth: KITTI 06's first 51 frames (real,
+//! in ../shared/data; skipped with a message when absent) and a simulated
+//! walk without skew. Prints the measures (`cargo test --test vo -- --nocapture`).
+
+mod common;
+
+use std::path::Path;
+
+use common::{flow_in, root, stderr, stdout};
+
+/// Runs `graph` in `dir`, then `flow eval` of vo.tum against truth.tum; returns the VO's accuracy.
+fn vo_accuracy(dir: &Path, graph: &str) -> serde_json::Value {
+    std::fs::write(dir.join("vo.toml"), graph).unwrap();
+    let run = flow_in(dir, &["run", "--quiet", "vo.toml"]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let eval = flow_in(dir, &["eval", "--truth", "truth.tum", "--estimate", "vo=vo.tum", "-o", "eval"]);
+    assert!(eval.status.success(), "{}", stderr(&eval));
+    println!("{}", stdout(&eval));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("eval/report.json")).unwrap()).unwrap();
+    report["trajectories"].as_array().unwrap().iter().find(|t| t[0] == "vo").unwrap()[1]["accuracy"].clone()
+}
+
+const SINKS: &str = "[nodes.vo]\nop = \"vo.stereo\"\ninputs.stereo = \"STEREO\"\n[nodes.est]\nop = \"trajectory.write\"\npath = \"vo.tum\"\ninputs.pose = \"vo.pose\"\n[nodes.gt]\nop = \"trajectory.write\"\npath = \"truth.tum\"\ninputs.pose = \"TRUTH\"\n[nodes.kitti_format]\nop = \"trajectory.write\"\npath = \"vo.kitti\"\nformat = \"kitti\"\ninputs.pose = \"vo.pose\"\n";
+
+#[test]
+fn kitti_06_frames_0_to_50() {
+    let kitti = root().join("../shared/data/kitti06_0-50");
+    if !kitti.is_dir() {
+        eprintln!("skipped: {} not found (see ../shared/data/README.md)", kitti.display());
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let graph = format!(
+        "[nodes.kitti]\nop = \"kitti.replay\"\npath = {:?}\n{}",
+        kitti.to_str().unwrap(),
+        SINKS.replace("STEREO", "kitti.stereo").replace("TRUTH", "kitti.truth")
+    );
+    let accuracy = vo_accuracy(dir.path(), &graph);
+    let (ate, end) = (accuracy["ate_m"].as_f64().unwrap(), accuracy["end_error_percent"].as_f64().unwrap());
+    // LIBVISO2 with its defaults: ATE 0.39 m, end-point 1.06% on these frames.
+    assert!(ate < 0.2, "ATE {ate:.3} m");
+    assert!(end < 1.2, "end-point error {end:.2}% of 59.9 m");
+    // The KITTI file has a 3x4 matrix per frame, as the benchmark's tools read it.
+    let kitti_lines = std::fs::read_to_string(dir.path().join("vo.kitti")).unwrap();
+    assert_eq!(kitti_lines.lines().count(), 51);
+    assert!(kitti_lines.lines().all(|l| l.split_whitespace().count() == 12));
+    evo_reads(dir.path());
+}
+
+/// evo (the public trajectory evaluation tool), when installed, reads our TUM files.
+fn evo_reads(dir: &Path) {
+    let Ok(output) =
+        std::process::Command::new("evo_ape").args(["tum", "truth.tum", "vo.tum", "--align"]).current_dir(dir).output()
+    else {
+        eprintln!("skipped the evo check: `evo_ape` is not installed (pip install evo)");
+        return;
+    };
+    let text = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "evo_ape failed: {text}{}", String::from_utf8_lossy(&output.stderr));
+    assert!(text.contains("rmse"), "{text}");
+}
+
+#[test]
+fn a_simulated_walk_without_skew_drifts_little() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = flow_in(
+        dir.path(),
+        &[
+            "sim",
+            "parking-loop",
+            "--seconds",
+            "20",
+            "--width",
+            "640",
+            "--height",
+            "360",
+            "--sync",
+            "hardware",
+            "--calibration",
+            "rig.yaml",
+            "-o",
+            "walk.mcap",
+            "-q",
+        ],
+    );
+    assert!(sim.status.success(), "{}", stderr(&sim));
+    let graph = format!(
+        "[nodes.replay]\nop = \"mcap.replay\"\npath = \"walk.mcap\"\n[nodes.rectify]\nop = \"rectify\"\ncalibration = \"rig.yaml\"\ninputs.stereo = \"replay.stereo\"\n{}",
+        SINKS.replace("STEREO", "rectify.stereo").replace("TRUTH", "replay.truth")
+    );
+    let accuracy = vo_accuracy(dir.path(), &graph);
+    let end = accuracy["end_error_percent"].as_f64().unwrap();
+    assert!(end < 0.5, "end-point error {end:.2}% over {:.1} m", accuracy["distance_m"]);
+}
