@@ -204,7 +204,7 @@ fn the_main_graph_runs_the_whole_pipeline_on_a_simulated_sample() {
     assert_eq!(lines("gps.tum"), 8, "one GPS pose per fix");
     let ply = std::fs::read(out.join("map.ply")).unwrap();
     assert!(ply.starts_with(b"ply\nformat binary_little_endian 1.0\n"), "a binary PLY map");
-    let estimates: Vec<String> = ["vo", "vo_filtered", "vo_sensors", "weighted", "gps"]
+    let estimates: Vec<String> = ["vo", "vo_filtered", "vo_rotation", "vo_sensors", "weighted", "gps"]
         .iter()
         .flat_map(|m| ["--estimate".to_string(), format!("{m}=out/offline/{m}.tum")])
         .collect();

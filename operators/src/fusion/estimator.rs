@@ -2,6 +2,8 @@
 //! engine: VO motions in, the phone's rotation and GPS positions as they
 //! apply to each frame, a camera pose in the local ENU frame out.
 
+use std::collections::VecDeque;
+
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -18,8 +20,9 @@ pub enum Mode {
     VoRotation,
     /// 4: mode 3, the position reset to each new GPS fix (horizontally).
     Full,
-    /// Ours: VO's rotation corrected toward the phone's unless they disagree (a disturbed
-    /// magnetometer), and GPS fixes weighted by their accuracy against VO's growing uncertainty.
+    /// Ours: the phone's rotation, unless it turns differently from VO over the last frames
+    /// (a disturbed magnetometer), then VO's; GPS fixes weighted by their accuracy against
+    /// VO's growing uncertainty instead of hard resets.
     #[default]
     Weighted,
 }
@@ -29,8 +32,10 @@ pub enum Mode {
 pub struct Weights {
     /// Share of the way toward the phone's orientation per frame.
     pub rotation_gain: f64,
-    /// Disagreement beyond which the phone's orientation is not trusted, radians.
+    /// The phone is not trusted while its rotation over the window differs from VO's by more, radians.
     pub rotation_gate_rad: f64,
+    /// Frames over which the phone's and VO's rotations are compared.
+    pub rotation_window: usize,
     /// VO's position uncertainty grows by this share of each step (1 sigma).
     pub vo_drift: f64,
     /// Accuracy assumed for fixes that report none, m.
@@ -57,6 +62,10 @@ pub struct Estimator {
     /// Horizontal position variance of the weighted mode, m².
     variance: f64,
     start: Option<Vector3<f64>>,
+    /// Recent (phone, VO-propagated) orientations of the weighted mode, oldest first.
+    recent: VecDeque<(UnitQuaternion<f64>, UnitQuaternion<f64>)>,
+    /// Frames the phone stays distrusted unless it comes back to the estimate.
+    distrust: usize,
     /// Phone orientations the weighted mode refused.
     pub rejected_rotations: u64,
 }
@@ -65,7 +74,16 @@ impl Estimator {
     /// An estimator that starts at `start` (ENU, m) when it is known; else
     /// the GPS modes start at the first fix and the others at the origin.
     pub fn new(mode: Mode, weights: Weights, start: Option<Vector3<f64>>) -> Self {
-        Self { mode, weights, pose: None, variance: 0.0, start, rejected_rotations: 0 }
+        Self {
+            mode,
+            weights,
+            pose: None,
+            variance: 0.0,
+            start,
+            recent: VecDeque::new(),
+            distrust: 0,
+            rejected_rotations: 0,
+        }
     }
 
     /// The camera's pose after this frame.
@@ -112,13 +130,30 @@ impl Estimator {
     }
 
     fn weighted(&mut self, previous: Isometry3<f64>, step: &Isometry3<f64>, input: &FrameInput) -> Isometry3<f64> {
+        // VO's translation in the previous orientation (eq. 4.2), VO's rotation propagated.
         let mut pose = previous * step;
         if let Some(phone) = input.phone {
-            let disagreement = pose.rotation.angle_to(&phone);
-            if disagreement < self.weights.rotation_gate_rad {
-                pose.rotation = pose.rotation.slerp(&phone, self.weights.rotation_gain);
-            } else {
+            // A disturbed magnetometer turns the phone where VO does not; the phone is
+            // then distrusted until it agrees with the estimate again, or for ten windows.
+            let gate = self.weights.rotation_gate_rad;
+            let turned_alone = self.recent.front().is_some_and(|(phone_then, vo_then)| {
+                (phone_then.inverse() * phone).angle_to(&(vo_then.inverse() * pose.rotation)) > gate
+            });
+            if turned_alone {
+                self.distrust = 10 * self.weights.rotation_window;
+            } else if self.distrust > 0 && phone.angle_to(&pose.rotation) < gate {
+                self.distrust = 0;
+            }
+            let propagated = pose.rotation;
+            if self.distrust > 0 {
+                self.distrust -= 1;
                 self.rejected_rotations += 1;
+            } else {
+                pose.rotation = pose.rotation.slerp(&phone, self.weights.rotation_gain);
+            }
+            self.recent.push_back((phone, propagated));
+            if self.recent.len() > self.weights.rotation_window {
+                self.recent.pop_front();
             }
         }
         self.variance += (self.weights.vo_drift * step.translation.vector.norm()).powi(2);
@@ -140,8 +175,13 @@ impl Estimator {
 mod tests {
     use super::*;
 
-    const WEIGHTS: Weights =
-        Weights { rotation_gain: 0.05, rotation_gate_rad: 0.2, vo_drift: 0.05, default_accuracy_m: 5.0 };
+    const WEIGHTS: Weights = Weights {
+        rotation_gain: 0.3,
+        rotation_gate_rad: 0.05,
+        rotation_window: 10,
+        vo_drift: 0.05,
+        default_accuracy_m: 5.0,
+    };
 
     fn forward(m: f64) -> Isometry3<f64> {
         // The previous frame's points come `m` closer: the camera moved `m` along its z.

@@ -52,9 +52,13 @@ pub struct Fusion {
     /// `weighted`: share of the way toward the phone's orientation per frame.
     #[schemars(range(min = 0.0, max = 1.0))]
     pub rotation_gain: f64,
-    /// `weighted`: the phone's orientation is ignored when it disagrees with VO's by more, degrees.
+    /// `weighted`: the phone is ignored while it turned differently from VO by more than this
+    /// over `rotation_window` frames, degrees.
     #[schemars(range(min = 0.0, max = 180.0))]
     pub rotation_gate_deg: f64,
+    /// `weighted`: frames over which the phone's and VO's turns are compared.
+    #[schemars(range(min = 1, max = 10000))]
+    pub rotation_window: usize,
     /// `weighted`: VO's position uncertainty grows by this share of each step.
     #[schemars(range(min = 0.0, max = 1.0))]
     pub vo_drift: f64,
@@ -73,8 +77,9 @@ impl Default for Fusion {
             start_enu_m: None,
             declination_deg: None,
             date: String::new(),
-            rotation_gain: 0.02,
-            rotation_gate_deg: 5.0,
+            rotation_gain: 0.3,
+            rotation_gate_deg: 3.0,
+            rotation_window: 30,
             vo_drift: 0.02,
             default_accuracy_m: 5.0,
         }
@@ -135,6 +140,7 @@ impl BuiltinOperator for Fusion {
         let weights = Weights {
             rotation_gain: self.rotation_gain,
             rotation_gate_rad: self.rotation_gate_deg.to_radians(),
+            rotation_window: self.rotation_window,
             vo_drift: self.vo_drift,
             default_accuracy_m: self.default_accuracy_m,
         };

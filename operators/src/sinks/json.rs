@@ -97,7 +97,11 @@ fn summary(payload: &Payload) -> Value {
             "skew_ms": v.skew_ns.map(|s| s as f64 / 1e6),
         }),
         Payload::Bytes(blob) => {
-            json!({ "schema": &*blob.schema, "len": blob.data.len(), "digest": digest(&blob.data) })
+            // JSON payloads (e.g. flow.VoStatus) are shown as they are; others by digest.
+            match serde_json::from_slice::<Value>(&blob.data) {
+                Ok(value) if value.is_object() => json!({ "schema": &*blob.schema, "json": value }),
+                _ => json!({ "schema": &*blob.schema, "len": blob.data.len(), "digest": digest(&blob.data) }),
+            }
         }
         Payload::Pose(p) => {
             let (t, q) = (p.transform.translation.vector, p.transform.rotation);

@@ -18,7 +18,7 @@ use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
     PortType, Transform,
 };
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use opencv::core::Point2f;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -81,6 +81,10 @@ pub struct StereoVo {
     /// A frame's translation above this is implausible and loses track, m.
     #[schemars(range(min = 0.0))]
     pub max_step_m: f64,
+    /// Lost frames in a row over which the last good velocity is carried on (the rig keeps
+    /// moving while tracking fails); beyond, a lost frame adds no motion. 0: never.
+    #[schemars(range(min = 0, max = 1000))]
+    pub coast_frames: u32,
 }
 
 impl Default for StereoVo {
@@ -99,6 +103,7 @@ impl Default for StereoVo {
             inlier_px: 1.0,
             min_inliers: 12,
             max_step_m: 5.0,
+            coast_frames: 5,
         }
     }
 }
@@ -152,7 +157,9 @@ impl BuiltinOperator for StereoVo {
             fallback,
             previous: None,
             pose: Isometry3::identity(),
-            velocity: Isometry3::identity(),
+            velocity: None,
+            last_stamp_ns: None,
+            lost_streak: 0,
         })))
     }
 }
@@ -183,8 +190,19 @@ struct Odometry {
     previous: Option<Previous>,
     /// The left camera's pose in the first frame's axes.
     pose: Isometry3<f64>,
-    /// The last good motion, the prior for the next.
-    velocity: Isometry3<f64>,
+    /// The last good motion and the time it took, ns: the prior for the next.
+    velocity: Option<(Isometry3<f64>, i64)>,
+    last_stamp_ns: Option<i64>,
+    /// Lost frames in a row.
+    lost_streak: u32,
+}
+
+/// `motion` scaled to `ratio` of itself (translation and rotation angle; for short steps).
+fn scaled(motion: &Isometry3<f64>, ratio: f64) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::from(motion.translation.vector * ratio),
+        UnitQuaternion::from_scaled_axis(motion.rotation.scaled_axis() * ratio),
+    )
 }
 
 /// What happened to one frame.
@@ -200,6 +218,7 @@ impl Odometry {
     /// Follows the previous frame's tracks into this one and estimates the motion.
     fn step(
         &mut self,
+        prior: Isometry3<f64>,
         camera: &Camera,
         left: &Pyramid,
         right: &Pyramid,
@@ -216,7 +235,7 @@ impl Odometry {
                 .zip(&starts)
                 .map(|(o, s)| {
                     camera
-                        .project(&(self.velocity * camera.triangulate(o)))
+                        .project(&(prior * camera.triangulate(o)))
                         .map_or(*s, |p| Point2f::new(p.ul as f32, p.v as f32))
                 })
                 .collect();
@@ -248,7 +267,7 @@ impl Odometry {
         if self.previous.is_some() {
             let correspondences: Vec<Correspondence> =
                 pairs.iter().map(|(before, now)| Correspondence::new(camera, *before, *now)).collect();
-            match self.estimator.estimate(camera, &correspondences, self.velocity) {
+            match self.estimator.estimate(camera, &correspondences, prior) {
                 None => outcome.lost = Some("too few matches to estimate the motion"),
                 Some(m) if m.inliers.len() < self.config.min_inliers => {
                     outcome.inliers = m.inliers.len();
@@ -281,20 +300,39 @@ impl Transform for Odometry {
         let left = self.tracker.pyramid(&left_mat)?;
         let right = self.tracker.pyramid(&right_mat)?;
         let first = self.previous.is_none();
-        let (outcome, tracks) = self.step(&camera, &left, &right, &left_mat)?;
-        let motion = outcome.motion.unwrap_or_else(Isometry3::identity);
-        if let Some(m) = outcome.motion {
-            self.pose *= m.inverse();
-            self.velocity = m;
-        } else {
-            // Start afresh: this frame's corners become the tracks, with no motion assumed.
-            self.velocity = Isometry3::identity();
-        }
+        let stamp = msg.header.stamp.nanos;
+        let dt = self.last_stamp_ns.map_or(0, |last| stamp - last);
+        self.last_stamp_ns = Some(stamp);
+        // Constant velocity over this frame's time: the prior, and the motion of a lost frame.
+        let predicted = self
+            .velocity
+            .filter(|(_, took)| *took > 0)
+            .map(|(v, took)| scaled(&v, dt as f64 / took as f64))
+            .unwrap_or_else(Isometry3::identity);
+        let (outcome, tracks) = self.step(predicted, &camera, &left, &right, &left_mat)?;
+        let coasting = outcome.motion.is_none()
+            && !first
+            && self.velocity.is_some()
+            && self.lost_streak < self.config.coast_frames;
+        let motion = match outcome.motion {
+            Some(m) => {
+                self.velocity = Some((m, dt));
+                self.lost_streak = 0;
+                m
+            }
+            None => {
+                // Start afresh from this frame's corners; the rig is assumed to keep moving for a while.
+                self.lost_streak += u32::from(!first);
+                if coasting { predicted } else { Isometry3::identity() }
+            }
+        };
+        self.pose *= motion.inverse();
         self.previous = Some(Previous { left, tracks });
         let status = json!({
             "frame": msg.header.seq,
             "status": if outcome.lost.is_some() { "lost" } else { "ok" },
             "reason": outcome.lost.or(first.then_some("first frame")),
+            "coasting": coasting,
             "tracked": outcome.tracked,
             "matched": outcome.matched,
             "inliers": outcome.inliers,
