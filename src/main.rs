@@ -2,6 +2,7 @@
 
 mod describe;
 mod eval;
+mod phone_replay;
 mod run;
 mod sim;
 
@@ -32,6 +33,8 @@ enum Command {
     Sim(sim::SimArgs),
     /// Evaluate a run: the density filter against the true skew (and trajectories), as Markdown, JSON and SVG.
     Eval(eval::EvalArgs),
+    /// Play a recording's phone samples into a `phone.tcp` server, as a phone would.
+    PhoneReplay(phone_replay::PhoneReplayArgs),
     /// Validate a graph without running it; reports every problem at once.
     Check {
         /// The graph file.
@@ -90,6 +93,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Run(args) => run::run(&registry, &args),
         Command::Sim(args) => sim::sim(&registry, &args),
         Command::Eval(args) => eval::eval(&args),
+        Command::PhoneReplay(args) => phone_replay::phone_replay(&registry, &args),
         Command::Check { graph } => {
             let plan = load_plan(&graph, &registry)?;
             plan.check_context()?;

@@ -13,6 +13,7 @@ pub mod fusion;
 pub mod geo;
 pub mod mcap;
 mod output;
+pub mod phone;
 pub mod sim;
 pub mod sinks;
 pub mod sources;
@@ -30,6 +31,8 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sources::kitti::KittiReplay>();
     registry.register::<sources::euroc::EurocReplay>();
     registry.register::<sources::images::ImagesReplay>();
+    registry.register::<phone::server::PhoneTcp>();
+    registry.register::<phone::send::PhoneSend>();
     registry.register::<sim::SimRig>();
     registry.register::<stereo::rectify::Rectify>();
     registry.register::<stereo::bm::StereoBm>();

@@ -1,0 +1,5 @@
+//! Phone sensors over TCP: the line protocol ([`protocol`]) and the `phone.tcp` server.
+
+pub mod protocol;
+pub mod send;
+pub mod server;

@@ -1,0 +1,311 @@
+//! The phone protocol (docs/phone.md): one sample per line, JSON or NMEA 0183.
+//! Pure parsing, no I/O: the server and the fuzz target share it.
+
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use serde::Deserialize;
+
+/// One decoded line.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Sample {
+    /// The device names itself (first line of a connection, optional).
+    Hello {
+        /// Device name.
+        device: String,
+    },
+    /// A 3-axis or rotation reading on the device's clock.
+    Sensor {
+        /// What was measured.
+        kind: SensorKind,
+        /// Device time, ns (Android's SensorEvent.timestamp).
+        device_ns: i64,
+        /// The values (x, y, z).
+        values: Vector3<f64>,
+        /// Rotation vector only: the unit quaternion.
+        rotation: Option<UnitQuaternion<f64>>,
+        /// Reported accuracy (radians for the rotation vector), where given.
+        accuracy: Option<f64>,
+    },
+    /// A position fix.
+    Fix {
+        /// Device time, ns, where the line carries it (JSON); NMEA has only time of day.
+        device_ns: Option<i64>,
+        /// Latitude, degrees.
+        latitude_deg: f64,
+        /// Longitude, degrees.
+        longitude_deg: f64,
+        /// Altitude, m.
+        altitude_m: Option<f64>,
+        /// Horizontal accuracy (1 sigma), m.
+        accuracy_m: Option<f64>,
+        /// Ground speed, m/s.
+        speed_mps: Option<f64>,
+        /// Bearing from true north, degrees.
+        bearing_deg: Option<f64>,
+    },
+}
+
+/// The sensors the protocol carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SensorKind {
+    /// Android's TYPE_ROTATION_VECTOR.
+    RotationVector,
+    /// TYPE_LINEAR_ACCELERATION (gravity removed), m/s².
+    LinearAcceleration,
+    /// TYPE_ACCELEROMETER, m/s².
+    Accelerometer,
+    /// TYPE_GYROSCOPE, rad/s.
+    Gyroscope,
+    /// TYPE_MAGNETIC_FIELD, µT.
+    Magnetometer,
+}
+
+/// Why a line was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ParseError {
+    /// Not JSON or NMEA at all, or a JSON line of the wrong shape.
+    #[error("not a sample: {0}")]
+    Malformed(String),
+    /// An NMEA sentence whose checksum does not match.
+    #[error("NMEA checksum mismatch")]
+    Checksum,
+    /// A sentence type the protocol does not use (not GGA or RMC).
+    #[error("unsupported NMEA sentence `{0}`")]
+    Unsupported(String),
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct HelloLine {
+    #[serde(rename = "type")]
+    _type: String,
+    device: String,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct GpsLine {
+    #[serde(rename = "type")]
+    _type: String,
+    t: Option<i64>,
+    lat: f64,
+    lon: f64,
+    alt: Option<f64>,
+    accuracy: Option<f64>,
+    speed: Option<f64>,
+    bearing: Option<f64>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SensorLine {
+    #[serde(rename = "type")]
+    kind: SensorKind,
+    t: i64,
+    values: Vec<f64>,
+    accuracy: Option<f64>,
+}
+
+fn malformed(message: impl Into<String>) -> ParseError {
+    ParseError::Malformed(message.into())
+}
+
+/// Parses one line (without its newline).
+pub fn parse_line(line: &str) -> Result<Sample, ParseError> {
+    let line = line.trim();
+    if line.starts_with('$') {
+        return parse_nmea(line);
+    }
+    let value: serde_json::Value = serde_json::from_str(line).map_err(|e| malformed(e.to_string()))?;
+    let kind = value
+        .get("type")
+        .and_then(|t| t.as_str())
+        .map(str::to_owned)
+        .ok_or_else(|| malformed("a JSON line needs a \"type\""))?;
+    let decode = |e: serde_json::Error| malformed(format!("`{kind}`: {e}"));
+    let finite =
+        |v: f64, what: &str| if v.is_finite() { Ok(v) } else { Err(malformed(format!("{what} is not finite"))) };
+    match kind.as_str() {
+        "hello" => {
+            let HelloLine { device, .. } = serde_json::from_value(value).map_err(decode)?;
+            if device.is_empty() || device.len() > 64 {
+                return Err(malformed("a device name has 1 to 64 characters"));
+            }
+            Ok(Sample::Hello { device })
+        }
+        "gps" => {
+            let GpsLine { t, lat, lon, alt, accuracy, speed, bearing, .. } =
+                serde_json::from_value(value).map_err(decode)?;
+            if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
+                return Err(malformed("lat must be within ±90° and lon within ±180°"));
+            }
+            Ok(Sample::Fix {
+                device_ns: t,
+                latitude_deg: lat,
+                longitude_deg: lon,
+                altitude_m: alt.map(|a| finite(a, "alt")).transpose()?,
+                accuracy_m: accuracy.map(|a| finite(a, "accuracy")).transpose()?,
+                speed_mps: speed.map(|s| finite(s, "speed")).transpose()?,
+                bearing_deg: bearing.map(|b| finite(b, "bearing")).transpose()?,
+            })
+        }
+        _ => {
+            let SensorLine { kind, t, values, accuracy } = serde_json::from_value(value).map_err(decode)?;
+            if values.iter().any(|v| !v.is_finite()) {
+                return Err(malformed("values must be finite numbers"));
+            }
+            let rotation = match (kind, values.as_slice()) {
+                // Android gives x, y, z and optionally w (= cos θ/2).
+                (SensorKind::RotationVector, [x, y, z, rest @ ..]) if rest.len() <= 1 => {
+                    let w = rest.first().copied().unwrap_or_else(|| (1.0 - x * x - y * y - z * z).max(0.0).sqrt());
+                    let q = Quaternion::new(w, *x, *y, *z);
+                    if (q.norm() - 1.0).abs() > 0.05 {
+                        return Err(malformed("a rotation vector must be (nearly) a unit quaternion"));
+                    }
+                    Some(UnitQuaternion::from_quaternion(q))
+                }
+                (SensorKind::RotationVector, _) => return Err(malformed("a rotation vector has 3 or 4 values")),
+                (_, [_, _, _]) => None,
+                _ => return Err(malformed("a 3-axis sensor has 3 values")),
+            };
+            Ok(Sample::Sensor {
+                kind,
+                device_ns: t,
+                values: Vector3::new(values[0], values[1], values[2]),
+                rotation,
+                accuracy: accuracy.filter(|a| a.is_finite()),
+            })
+        }
+    }
+}
+
+/// `ddmm.mmmm` + hemisphere to signed degrees.
+fn nmea_angle(value: &str, hemisphere: &str, degree_digits: usize) -> Result<f64, ParseError> {
+    if value.len() < degree_digits + 2 || !value.is_char_boundary(degree_digits) {
+        return Err(malformed("bad NMEA coordinate"));
+    }
+    let degrees: f64 = value[..degree_digits].parse().map_err(|_| malformed("bad NMEA degrees"))?;
+    let minutes: f64 = value[degree_digits..].parse().map_err(|_| malformed("bad NMEA minutes"))?;
+    if !(0.0..60.0).contains(&minutes) {
+        return Err(malformed("NMEA minutes out of range"));
+    }
+    let angle = degrees + minutes / 60.0;
+    match hemisphere {
+        "N" | "E" => Ok(angle),
+        "S" | "W" => Ok(-angle),
+        _ => Err(malformed("bad NMEA hemisphere")),
+    }
+}
+
+/// GGA and RMC sentences (any talker: GP, GN, GL, ...), checksum verified when present.
+fn parse_nmea(line: &str) -> Result<Sample, ParseError> {
+    let body = &line[1..];
+    let body = match body.rsplit_once('*') {
+        Some((body, checksum)) => {
+            let expected = u8::from_str_radix(checksum.trim(), 16).map_err(|_| ParseError::Checksum)?;
+            if body.bytes().fold(0u8, |x, b| x ^ b) != expected {
+                return Err(ParseError::Checksum);
+            }
+            body
+        }
+        None => body,
+    };
+    let fields: Vec<&str> = body.split(',').collect();
+    let name = fields[0];
+    let kind = name.get(2..).unwrap_or_default();
+    let number = |i: usize| fields.get(i).filter(|f| !f.is_empty()).and_then(|f| f.parse::<f64>().ok());
+    let field = |i: usize| fields.get(i).copied().unwrap_or_default();
+    match kind {
+        "GGA" => {
+            if field(6) == "0" || field(6).is_empty() {
+                return Err(malformed("GGA without a fix"));
+            }
+            Ok(Sample::Fix {
+                device_ns: None,
+                latitude_deg: nmea_angle(field(2), field(3), 2)?,
+                longitude_deg: nmea_angle(field(4), field(5), 3)?,
+                altitude_m: number(9),
+                // HDOP times a typical 5 m user range error: a rough 1-sigma.
+                accuracy_m: number(8).map(|hdop| hdop * 5.0),
+                speed_mps: None,
+                bearing_deg: None,
+            })
+        }
+        "RMC" => {
+            if field(2) != "A" {
+                return Err(malformed("RMC without a valid fix"));
+            }
+            Ok(Sample::Fix {
+                device_ns: None,
+                latitude_deg: nmea_angle(field(3), field(4), 2)?,
+                longitude_deg: nmea_angle(field(5), field(6), 3)?,
+                altitude_m: None,
+                accuracy_m: None,
+                speed_mps: number(7).map(|knots| knots * 0.514_444),
+                bearing_deg: number(8),
+            })
+        }
+        _ => Err(ParseError::Unsupported(name.chars().take(8).collect())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn json_samples_of_every_kind() {
+        let rv = parse_line(r#"{"type":"rotation_vector","t":1000,"values":[0,0,0.7071068,0.7071068],"accuracy":0.1}"#);
+        let Ok(Sample::Sensor { kind: SensorKind::RotationVector, device_ns: 1000, rotation: Some(q), .. }) = rv else {
+            panic!("{rv:?}")
+        };
+        assert!((q.angle() - std::f64::consts::FRAC_PI_2).abs() < 1e-6);
+        // Without w, it is derived.
+        assert!(matches!(
+            parse_line(r#"{"type":"rotation_vector","t":1,"values":[0,0,0]}"#),
+            Ok(Sample::Sensor { .. })
+        ));
+        for kind in ["linear_acceleration", "accelerometer", "gyroscope", "magnetometer"] {
+            let line = format!(r#"{{"type":"{kind}","t":5,"values":[0.1,-9.8,0.3]}}"#);
+            assert!(matches!(parse_line(&line), Ok(Sample::Sensor { device_ns: 5, .. })), "{kind}");
+        }
+        let fix = parse_line(r#"{"type":"gps","t":7,"lat":-29.7,"lon":-53.7,"alt":95,"accuracy":4.5,"speed":1.2}"#);
+        assert!(matches!(fix, Ok(Sample::Fix { device_ns: Some(7), accuracy_m: Some(4.5), .. })), "{fix:?}");
+        assert_eq!(parse_line(r#"{"type":"hello","device":"pixel"}"#), Ok(Sample::Hello { device: "pixel".into() }));
+    }
+
+    #[test]
+    fn nmea_gga_and_rmc() {
+        let gga = parse_line("$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47").unwrap();
+        let Sample::Fix { latitude_deg, longitude_deg, altitude_m, .. } = gga else { panic!() };
+        assert!((latitude_deg - 48.1173).abs() < 1e-4 && (longitude_deg - 11.516_667).abs() < 1e-4);
+        assert_eq!(altitude_m, Some(545.4));
+        let rmc = parse_line("$GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,230394,003.1,W*6A").unwrap();
+        assert!(matches!(rmc, Sample::Fix { bearing_deg: Some(b), .. } if (b - 84.4).abs() < 1e-9));
+        assert_eq!(
+            parse_line("$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*48"),
+            Err(ParseError::Checksum)
+        );
+        assert!(matches!(parse_line("$GPGSV,3,1,11*00"), Err(ParseError::Checksum | ParseError::Unsupported(_))));
+    }
+
+    #[test]
+    fn malformed_lines_are_refused_not_panicked_on() {
+        for line in [
+            "",
+            "{",
+            "null",
+            r#"{"type":"rotation_vector","t":1,"values":[1,2]}"#,
+            r#"{"type":"rotation_vector","t":1,"values":[3,3,3,3]}"#,
+            r#"{"type":"gyroscope","t":"soon","values":[1,2,3]}"#,
+            r#"{"type":"gps","lat":91,"lon":0}"#,
+            r#"{"type":"teleport","t":1,"values":[1,2,3]}"#,
+            "$GPGGA,1,99,N",
+            "$GPGGA,123519,48é7.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,",
+            "$",
+            "$*",
+        ] {
+            assert!(parse_line(line).is_err(), "{line:?} was accepted");
+        }
+    }
+}

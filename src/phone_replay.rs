@@ -1,0 +1,47 @@
+//! `flow phone-replay`: plays a recording's phone samples into a `phone.tcp` server.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, bail};
+use clap::Args;
+use flow_engine::{GraphSpec, Registry, RunOptions, SourceFile, compile};
+
+/// Options of `flow phone-replay`.
+#[derive(Debug, Args)]
+pub struct PhoneReplayArgs {
+    /// A recording with phone samples (flow's MCAP, e.g. from `flow sim`).
+    recording: PathBuf,
+    /// The server, `HOST:PORT`.
+    #[arg(long, default_value = "127.0.0.1:5555")]
+    to: String,
+    /// Replay at this multiple of real time.
+    #[arg(long, default_value_t = 1.0, conflicts_with = "fast")]
+    speed: f64,
+    /// As fast as the server takes them.
+    #[arg(long)]
+    fast: bool,
+    /// No progress bar and no summary table.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+/// Builds `mcap.replay → phone.send` and runs it.
+pub fn phone_replay(registry: &Registry, args: &PhoneReplayArgs) -> anyhow::Result<ExitCode> {
+    if !(args.speed > 0.0 && args.speed.is_finite()) {
+        bail!("--speed must be a positive number, got {}", args.speed);
+    }
+    let recording =
+        std::path::absolute(&args.recording).with_context(|| format!("resolving {}", args.recording.display()))?;
+    let graph = format!(
+        "[graph]\nname = \"phone-replay\"\n[nodes.replay]\nop = \"mcap.replay\"\npath = {path}\n[nodes.phone]\nop = \"phone.send\"\nto = {to}\ninputs.orientation = \"replay.orientation\"\ninputs.acceleration = \"replay.acceleration\"\ninputs.gps = \"replay.gps\"\n",
+        path = toml::Value::from(recording.display().to_string()),
+        to = toml::Value::from(args.to.clone()),
+    );
+    let spec =
+        GraphSpec::parse(SourceFile { path: "<flow phone-replay>".into(), text: graph }).map_err(anyhow::Error::new)?;
+    let plan = compile(spec, registry).map_err(anyhow::Error::new)?;
+    let speed = (!args.fast).then_some(args.speed);
+    let how = super::run::How { options: RunOptions { speed, workers: None }, quiet: args.quiet, metrics: None };
+    super::run::execute(&plan, &how)
+}

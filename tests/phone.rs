@@ -1,0 +1,134 @@
+//! `phone.tcp` over real loopback sockets: valid, malformed, oversize and
+//! random lines, a disconnect and a reconnect; what was recorded stays valid.
+
+mod common;
+
+use std::io::Write;
+use std::net::TcpStream;
+use std::time::{Duration, Instant};
+
+use common::stderr;
+
+fn connect(port: u16) -> TcpStream {
+    let started = Instant::now();
+    loop {
+        match TcpStream::connect(("127.0.0.1", port)) {
+            Ok(stream) => return stream,
+            Err(_) if started.elapsed() < Duration::from_secs(20) => std::thread::sleep(Duration::from_millis(50)),
+            Err(e) => panic!("the server never listened on {port}: {e}"),
+        }
+    }
+}
+
+#[test]
+fn a_phone_streams_disconnects_and_reconnects_and_bad_lines_change_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = 20000 + (std::process::id() % 20000) as u16;
+    let graph = format!(
+        "[nodes.phone]\nop = \"phone.tcp\"\nport = {port}\nmax_line_bytes = 512\nidle_exit_s = 1.0\n[nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"phone.orientation\"\ninputs.in1 = \"phone.gps\"\ninputs.in2 = {{ from = \"phone.status\", capacity = 64 }}\ninputs.in3 = \"phone.acceleration\"\n"
+    );
+    std::fs::write(dir.path().join("phone.toml"), graph).unwrap();
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_flow"))
+        .args(["run", "--quiet", "phone.toml"])
+        .current_dir(dir.path())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The phone's clock starts at 1 s; samples 10 ms apart.
+    let mut phone = connect(port);
+    writeln!(phone, r#"{{"type":"hello","device":"pixel"}}"#).unwrap();
+    for i in 0..50 {
+        let t = 1_000_000_000 + i * 10_000_000;
+        writeln!(phone, r#"{{"type":"rotation_vector","t":{t},"values":[0,0,0.3826834,0.9238795],"accuracy":0.05}}"#)
+            .unwrap();
+        writeln!(phone, r#"{{"type":"linear_acceleration","t":{t},"values":[0.1,0.0,-0.2]}}"#).unwrap();
+        // Sent as a phone sends them, as they are measured.
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // Malformed, oversize and random bytes: counted, nothing else.
+    writeln!(phone, "{{\"type\":\"rotation_vector\",\"t\":1,\"values\":[9,9]}}").unwrap();
+    writeln!(phone, "not json at all").unwrap();
+    writeln!(phone, "{}", "x".repeat(10_000)).unwrap();
+    let mut noise = 12345u64;
+    let garbage: Vec<u8> = (0..4000)
+        .map(|_| {
+            noise = noise.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (noise >> 56) as u8
+        })
+        .collect();
+    phone.write_all(&garbage).unwrap();
+    writeln!(phone).unwrap();
+    writeln!(phone, "$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47").unwrap();
+    drop(phone);
+    // Reconnect: the same phone goes on.
+    std::thread::sleep(Duration::from_millis(200));
+    let mut phone = connect(port);
+    writeln!(phone, r#"{{"type":"gps","t":2000000000,"lat":-29.72,"lon":-53.71,"alt":95.0,"accuracy":4.0}}"#).unwrap();
+    drop(phone);
+    let output = child.wait_with_output().unwrap();
+    assert!(output.status.success(), "{}", stderr(&output));
+    let records: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out.json")).unwrap()).unwrap();
+    let on = |input: &str| records.iter().filter(|r| r["input"] == input).collect::<Vec<_>>();
+    assert_eq!(on("in0").len(), 50, "every rotation vector");
+    assert_eq!(on("in3").len(), 50, "every linear acceleration");
+    assert_eq!(on("in1").len(), 2, "the NMEA fix and the JSON fix");
+    let events: Vec<&serde_json::Value> = on("in2").iter().map(|r| &r["value"]["json"]).collect();
+    let kinds: Vec<&str> = events.iter().map(|e| e["event"].as_str().unwrap()).collect();
+    assert_eq!(kinds.iter().filter(|k| **k == "connected").count(), 2, "{kinds:?}");
+    assert_eq!(kinds.iter().filter(|k| **k == "disconnected").count(), 2, "{kinds:?}");
+    assert!(kinds.contains(&"hello") && kinds.contains(&"clock"), "{kinds:?}");
+    let end = events.iter().find(|e| e["event"] == "end").expect("an end status");
+    // The 10 kB line, and any stretch of the random bytes longer than 512 between newlines.
+    assert!(end["counts"]["oversize"].as_u64().unwrap() >= 1, "{end}");
+    assert!(end["counts"]["malformed"].as_u64().unwrap() >= 2, "{end}");
+    // Stamped on the host clock: consecutive samples keep their 10 ms spacing.
+    let stamps: Vec<i64> = on("in0").iter().map(|r| r["stamp_ns"].as_i64().unwrap()).collect();
+    let spacing: Vec<i64> = stamps.windows(2).map(|w| w[1] - w[0]).collect();
+    assert!(spacing.iter().filter(|s| (**s - 10_000_000).abs() < 1_000_000).count() > 40, "{spacing:?}");
+    assert!(on("in0").iter().all(|r| r["clock"] == "host"), "host clock");
+}
+
+#[test]
+fn a_bad_bind_address_is_explained() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("bad.toml"),
+        "[nodes.phone]\nop = \"phone.tcp\"\nbind = \"not-an-address\"\n[nodes.sink]\nop = \"null\"\ninputs.in = \"phone.gps\"\n",
+    )
+    .unwrap();
+    let output = common::flow_in(dir.path(), &["check", "bad.toml"]);
+    assert!(!output.status.success());
+    assert!(stderr(&output).contains("`not-an-address:5555` is not an address"), "{}", stderr(&output));
+}
+
+#[test]
+fn phone_replay_plays_a_recording_into_the_server() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = common::flow_in(
+        dir.path(),
+        &["sim", "parking-loop", "--seconds", "2", "--width", "32", "--height", "24", "-o", "rec.mcap", "-q"],
+    );
+    assert!(sim.status.success(), "{}", stderr(&sim));
+    let port = 20000 + ((std::process::id() + 7919) % 20000) as u16;
+    let graph = format!(
+        "[nodes.phone]\nop = \"phone.tcp\"\nport = {port}\nidle_exit_s = 1.0\n[nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = {{ from = \"phone.orientation\", capacity = 1024 }}\ninputs.in1 = {{ from = \"phone.gps\", capacity = 64 }}\ninputs.in2 = {{ from = \"phone.acceleration\", capacity = 1024 }}\n"
+    );
+    std::fs::write(dir.path().join("server.toml"), graph).unwrap();
+    let server = std::process::Command::new(env!("CARGO_BIN_EXE_flow"))
+        .args(["run", "--quiet", "server.toml"])
+        .current_dir(dir.path())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let to = format!("127.0.0.1:{port}");
+    let replay = common::flow_in(dir.path(), &["phone-replay", "rec.mcap", "--to", &to, "--speed", "4", "-q"]);
+    assert!(replay.status.success(), "{}", stderr(&replay));
+    let output = server.wait_with_output().unwrap();
+    assert!(output.status.success(), "{}", stderr(&output));
+    let records: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out.json")).unwrap()).unwrap();
+    let count = |input: &str| records.iter().filter(|r| r["input"] == input).count();
+    assert_eq!((count("in0"), count("in1"), count("in2")), (200, 2, 200), "100 Hz for 2 s and two fixes");
+}
