@@ -290,6 +290,34 @@ mod tests {
     }
 
     #[test]
+    fn random_bytes_never_panic() {
+        use rand::{RngExt, SeedableRng};
+        // Valid lines with random bytes flipped, cut or spliced in, and pure noise.
+        let seeds = [
+            r#"{"type":"rotation_vector","t":1000,"values":[0,0,0.7071068,0.7071068],"accuracy":0.1}"#,
+            r#"{"type":"gps","t":7,"lat":-29.7,"lon":-53.7,"alt":95,"accuracy":4.5}"#,
+            "$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47",
+            "$GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,230394,003.1,W*6A",
+        ];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(42);
+        for i in 0..20_000 {
+            let mut bytes: Vec<u8> = seeds[i % seeds.len()].as_bytes().to_vec();
+            for _ in 0..rng.random_range(1..6) {
+                let at = rng.random_range(0..bytes.len().max(1));
+                match rng.random_range(0..3) {
+                    0 if !bytes.is_empty() => bytes[at] = rng.random(),
+                    1 => bytes.truncate(at),
+                    _ => bytes.insert(at.min(bytes.len()), rng.random()),
+                }
+            }
+            if i % 10 == 0 {
+                bytes = (0..rng.random_range(0..200)).map(|_| rng.random()).collect();
+            }
+            let _ = parse_line(&String::from_utf8_lossy(&bytes));
+        }
+    }
+
+    #[test]
     fn malformed_lines_are_refused_not_panicked_on() {
         for line in [
             "",
