@@ -40,6 +40,10 @@ pub struct Fusion {
     pub phone_clock_offset_ms: f64,
     /// How far the camera is tilted down from the phone's plane (phone face up, top forward), degrees.
     pub mount_pitch_deg: f64,
+    /// How far the camera is turned right of the phone's top, about the phone's up axis, degrees.
+    pub mount_yaw_deg: f64,
+    /// How far the camera is rolled clockwise about its own optical axis, degrees.
+    pub mount_roll_deg: f64,
     /// The local frame's origin [latitude °, longitude °, altitude m]; empty: the first fix.
     pub origin: Option<[f64; 3]>,
     /// Where the camera starts in the local frame [east, north, up] m; empty: the origin
@@ -73,6 +77,8 @@ impl Default for Fusion {
             mode: Mode::default(),
             phone_clock_offset_ms: 0.0,
             mount_pitch_deg: 0.0,
+            mount_yaw_deg: 0.0,
+            mount_roll_deg: 0.0,
             origin: None,
             start_enu_m: None,
             declination_deg: None,
@@ -165,7 +171,7 @@ impl BuiltinOperator for Fusion {
             estimator: Estimator::new(self.mode, weights, start),
             waits_for_orientation: ctx.is_wired(ORIENTATION),
             waits_for_fix: ctx.is_wired(GPS),
-            mount: camera_in_device(self.mount_pitch_deg),
+            mount: mount(self.mount_pitch_deg, self.mount_yaw_deg, self.mount_roll_deg),
             offset_ns: (self.phone_clock_offset_ms * 1e6) as i64,
             frame,
             declination,
@@ -258,6 +264,14 @@ impl Fuser {
     }
 }
 
+/// The camera's axes in the phone's: yaw about the phone's up (turning right is
+/// negative about z), the forward-looking camera tilted down, then roll about its optical axis.
+fn mount(pitch_deg: f64, yaw_deg: f64, roll_deg: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_euler_angles(0.0, 0.0, -yaw_deg.to_radians())
+        * camera_in_device(pitch_deg)
+        * UnitQuaternion::from_euler_angles(0.0, 0.0, roll_deg.to_radians())
+}
+
 /// Today's date (UTC), YYYY-MM-DD.
 fn today() -> String {
     let seconds = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs() as i64);
@@ -306,5 +320,28 @@ impl Transform for Fuser {
             );
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::Vector3;
+
+    use super::mount;
+
+    #[test]
+    fn the_mounting_turns_the_camera_as_named() {
+        // The phone lies face up, top north (identity): where does the camera look?
+        let look = |pitch, yaw, roll| mount(pitch, yaw, roll) * Vector3::z();
+        assert!((look(0.0, 0.0, 0.0) - Vector3::y()).norm() < 1e-12, "forward: north");
+        assert!((look(0.0, 90.0, 0.0) - Vector3::x()).norm() < 1e-12, "turned right: east");
+        let down = look(10.0, 0.0, 0.0);
+        assert!((down.z + 10f64.to_radians().sin()).abs() < 1e-12, "tilted down: {down}");
+        // Roll keeps the optical axis; rolled clockwise (seen from behind), the image x points down.
+        let right = mount(0.0, 0.0, 90.0) * Vector3::x();
+        assert!(
+            (look(0.0, 0.0, 90.0) - Vector3::y()).norm() < 1e-12 && (right + Vector3::z()).norm() < 1e-12,
+            "{right}"
+        );
     }
 }
