@@ -28,16 +28,6 @@ impl Format {
     pub fn header(&self) -> Option<&'static str> {
         matches!(self, Format::Csv).then_some("stamp_s,x,y,z,qx,qy,qz,qw")
     }
-
-    /// The format a file's extension names (`.tum`, `.txt` → TUM unless 12 numbers a line, `.csv`, `.kitti`).
-    pub fn of(path: &Path) -> Option<Self> {
-        match path.extension()?.to_str()?.to_ascii_lowercase().as_str() {
-            "csv" => Some(Format::Csv),
-            "kitti" => Some(Format::Kitti),
-            "tum" => Some(Format::Tum),
-            _ => None,
-        }
-    }
 }
 
 /// How an estimate is laid onto the truth before comparing.
