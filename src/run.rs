@@ -13,6 +13,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 /// Exit code after an interrupted run, as shells expect for SIGINT.
 const INTERRUPTED: u8 = 130;
+/// How long nothing may move, by default, before `flow run` says what the graph waits for.
+pub const STALL_S: u64 = 30;
 
 /// Options of `flow run`.
 #[derive(Debug, Args)]
@@ -34,6 +36,9 @@ pub struct RunArgs {
     /// No progress bar and no summary table.
     #[arg(long, short)]
     quiet: bool,
+    /// When nothing has moved for this long, say what the graph waits for (s).
+    #[arg(long, default_value_t = STALL_S, value_name = "SECONDS")]
+    stall_s: u64,
 }
 
 /// Runs the graph; the exit code says how it ended.
@@ -43,8 +48,12 @@ pub fn run(registry: &Registry, args: &RunArgs) -> anyhow::Result<ExitCode> {
         bail!("--speed must be a positive number, got {speed}");
     }
     let plan = super::load_plan(&args.graph, registry)?;
-    let how =
-        How { options: RunOptions { speed, workers: args.workers }, quiet: args.quiet, metrics: args.metrics.clone() };
+    let how = How {
+        options: RunOptions { speed, workers: args.workers },
+        quiet: args.quiet,
+        metrics: args.metrics.clone(),
+        stall: Duration::from_secs(args.stall_s),
+    };
     execute(&plan, &how)
 }
 
@@ -54,6 +63,8 @@ pub struct How {
     pub options: RunOptions,
     /// No progress bar, no table.
     pub quiet: bool,
+    /// How long nothing may move before the run says what it waits for.
+    pub stall: Duration,
     /// Where to write the metrics JSON.
     pub metrics: Option<PathBuf>,
 }
@@ -76,9 +87,26 @@ pub fn execute(plan: &flow_engine::Plan, how: &How) -> anyhow::Result<ExitCode> 
     .context("installing the Ctrl-C handler")?;
 
     let bar = progress_bar(how.quiet, running.progress().expected);
+    let (mut activity, mut since, mut warned) = (running.activity(), std::time::Instant::now(), false);
     while !running.is_finished() {
         bar.set_position(running.progress().sent);
         std::thread::sleep(Duration::from_millis(50));
+        let now = running.activity();
+        if now != activity {
+            (activity, since, warned) = (now, std::time::Instant::now(), false);
+        } else if !warned && since.elapsed() > how.stall {
+            // Slow operators move nothing for a while too, so this warns and does not stop.
+            warned = true;
+            bar.suspend(|| {
+                eprintln!(
+                    "warning: no message has moved for {} s. {}. If a merge waits on an input whose producer \
+                     holds messages back or drops them (e.g. after filter.density or fusion), give the merge's \
+                     other inputs more `capacity` (ARCHITECTURE.md, Scheduling).",
+                    how.stall.as_secs(),
+                    running.stall_report()
+                )
+            });
+        }
     }
     bar.finish_and_clear();
     let report = running.wait();

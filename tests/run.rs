@@ -126,3 +126,19 @@ fn realtime_paces_replay_by_timestamps() {
     assert!(output.status.success(), "{}", stderr(&output));
     assert!(started.elapsed() >= Duration::from_millis(190));
 }
+
+#[test]
+fn a_run_in_which_nothing_moves_says_what_it_waits_for() {
+    // A sink slower than the stall window behind a one-message queue.
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("slow.toml"),
+        "[nodes.c]\nop = \"test.counter\"\ncount = 3\n[nodes.slow]\nop = \"debug.slow\"\ndelay_ms = 1500\ninputs.in = { from = \"c.out\", capacity = 1 }\n",
+    )
+    .unwrap();
+    let output = common::flow_in(dir.path(), &["run", "--quiet", "--stall-s", "1", "slow.toml"]);
+    assert!(output.status.success(), "a slow graph is warned about, not stopped: {}", common::stderr(&output));
+    let stderr = common::stderr(&output);
+    assert!(stderr.contains("no message has moved for 1 s"), "{stderr}");
+    assert!(stderr.contains("full queues: c.out → slow.in (1 of 1)"), "{stderr}");
+}

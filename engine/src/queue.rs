@@ -274,6 +274,16 @@ impl Edge {
         }
     }
 
+    /// Whether the queue is at its capacity.
+    pub(crate) fn is_full(&self) -> bool {
+        self.full()
+    }
+
+    /// Whether the consumer's merge waits for this edge's producer watermark.
+    pub(crate) fn waits_for_watermark(&self) -> bool {
+        self.wants_watermark.load(Ordering::SeqCst)
+    }
+
     /// What the edge has seen so far.
     pub(crate) fn counters(&self) -> EdgeCounters {
         self.lock().counters

@@ -62,6 +62,8 @@ pub struct Running {
     graph: String,
     node_names: Vec<(String, String)>,
     edge_reports: Vec<EdgeReport>,
+    /// The queues themselves, by edge id, for [`Running::activity`] and [`Running::stall_report`].
+    queues: Vec<Arc<Edge>>,
 }
 
 /// Builds every node of `plan` and starts them.
@@ -94,11 +96,13 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
         })
         .collect();
     let mut inputs: Vec<Vec<MergeInput>> = plan.nodes.iter().map(|_| Vec::new()).collect();
+    let mut queues = Vec::new();
     for (id, e) in plan.edges.iter().enumerate() {
         let consumer = pool.waker(task_of[e.to.0].expect("sources have no inputs"));
         let producer = task_of[e.from.0].map(|task| pool.waker(task));
         let edge = Arc::new(Edge::new(e.capacity, e.policy, consumer, producer));
         outputs[e.from.0][e.from.1].edges.push((id, edge.clone()));
+        queues.push(edge.clone());
         inputs[e.to.0].push(MergeInput::new(e.to.1, edge, watermarks[e.from.0].clone(), e.lateness));
     }
 
@@ -170,6 +174,7 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
         graph: plan.spec.settings.name.clone(),
         node_names: plan.nodes.iter().map(|n| (n.name.clone(), n.op.name.clone())).collect(),
         edge_reports,
+        queues,
     })
 }
 
@@ -187,6 +192,32 @@ impl Running {
     /// How far the sources have got.
     pub fn progress(&self) -> Progress {
         Progress { sent: self.sent.iter().map(|c| c.load(Ordering::Relaxed)).sum(), expected: self.expected }
+    }
+
+    /// Messages offered to all edges so far: unchanged over a long time, nothing moves.
+    pub fn activity(&self) -> u64 {
+        self.queues.iter().map(|q| q.counters().offered).sum()
+    }
+
+    /// What a graph in which nothing moves is waiting for: the full queues, and the
+    /// merges waiting for an input's producer to pass a timestamp.
+    pub fn stall_report(&self) -> String {
+        let full: Vec<String> = self
+            .queues
+            .iter()
+            .zip(&self.edge_reports)
+            .filter(|(q, _)| q.is_full())
+            .map(|(_, r)| format!("{} → {} ({} of {})", r.from, r.to, r.capacity, r.capacity))
+            .collect();
+        let waiting: Vec<String> = self
+            .queues
+            .iter()
+            .zip(&self.edge_reports)
+            .filter(|(q, _)| q.waits_for_watermark())
+            .map(|(_, r)| format!("{} waits for {} to pass its next timestamp", r.to, r.from))
+            .collect();
+        let list = |items: &[String]| if items.is_empty() { "none".to_string() } else { items.join("; ") };
+        format!("full queues: {}; merges waiting: {}", list(&full), list(&waiting))
     }
 
     /// Whether every node has finished.
