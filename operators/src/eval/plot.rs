@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 use super::EvalError;
@@ -25,6 +26,14 @@ pub fn color(i: usize) -> RGBColor {
 
 fn plot_error(path: &Path, e: impl std::fmt::Display) -> EvalError {
     EvalError::file(path, format!("drawing the plot: {e}"))
+}
+
+/// A chart in metres, percent or frames on both axes.
+type Chart<'a, 'b> = ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// The series' names in a framed box.
+fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>, path: &Path) -> Result<(), EvalError> {
+    chart.configure_series_labels().border_style(BLACK).background_style(WHITE).draw().map_err(|e| plot_error(path, e))
 }
 
 /// Density per frame for each named run, dropped frames marked with a cross;
@@ -55,12 +64,7 @@ pub fn density(path: &Path, runs: &[(String, Vec<Verdict>)], classes: &SkewClass
             .draw_series(dropped.map(|(k, v)| Cross::new((k as f64, v.density), 3, c.stroke_width(1))))
             .map_err(|e| plot_error(path, e))?;
     }
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE)
-        .draw()
-        .map_err(|e| plot_error(path, e))?;
+    legend(&mut chart, path)?;
     if skews {
         let skew_frames = |v: &Verdict| v.skew_ms.map(|s| s.abs() / classes.frame_ms);
         let top_skew = runs.iter().flat_map(|(_, v)| v.iter().filter_map(skew_frames)).fold(0.5, f64::max);
@@ -158,11 +162,6 @@ pub fn trajectories(
                 .map_err(|e| plot_error(path, e))?;
         }
     }
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE)
-        .draw()
-        .map_err(|e| plot_error(path, e))?;
+    legend(&mut chart, path)?;
     root.present().map_err(|e| plot_error(path, e))
 }

@@ -268,9 +268,7 @@ impl Accuracy {
 fn anchor_transform(e0: Isometry3<f64>, t0: Isometry3<f64>, anchor: Anchor) -> Isometry3<f64> {
     match anchor {
         Anchor::Pose => t0 * e0.inverse(),
-        Anchor::Position => {
-            Isometry3::translation(0.0, 0.0, 0.0) * Translation3::from(t0.translation.vector - e0.translation.vector)
-        }
+        Anchor::Position => Translation3::from(t0.translation.vector - e0.translation.vector).into(),
         Anchor::None => Isometry3::identity(),
     }
 }

@@ -102,6 +102,28 @@ fn projection_jacobian(camera: &Camera, p: &Point3<f64>) -> Matrix3<f64> {
     Matrix3::new(fz, 0.0, -fz * x / z, 0.0, fz, -fz * y / z, fz, 0.0, -fz * (x - camera.baseline) / z)
 }
 
+/// The derivative of the projection of `p` with respect to a left
+/// perturbation (ω, τ) of the motion that put it there: `P' = exp(ω, τ) P`
+/// moves it by `[-[P]×  I]`.
+fn motion_jacobian(camera: &Camera, p: &Point3<f64>) -> Matrix3x6<f64> {
+    let mut dp = Matrix3x6::<f64>::zeros();
+    dp.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-p.coords.cross_matrix()));
+    dp.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
+    projection_jacobian(camera, p) * dp
+}
+
+/// `t` after a Gauss-Newton step `delta` = (ω, τ) applied on the left; `None` when the step is not finite.
+fn stepped(t: Isometry3<f64>, delta: &Vector6<f64>) -> Option<Isometry3<f64>> {
+    if !delta.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let step = Isometry3::from_parts(
+        Translation3::new(delta[3], delta[4], delta[5]),
+        UnitQuaternion::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2])),
+    );
+    Some(step * t)
+}
+
 /// Residual (observed minus projected), `None` behind the camera.
 fn residual(camera: &Camera, p: &Point3<f64>, o: &Observation) -> Option<Vector3<f64>> {
     let q = camera.project(p)?;
@@ -145,12 +167,8 @@ pub fn refine_jointly(
             };
             let (w0, w1) = (huber(&r0, huber_px), huber(&r1, huber_px));
             let j0 = projection_jacobian(camera, &x);
-            let jp1 = projection_jacobian(camera, &p);
-            let j1 = jp1 * t.rotation.to_rotation_matrix().matrix();
-            let mut dp = Matrix3x6::<f64>::zeros();
-            dp.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-p.coords.cross_matrix()));
-            dp.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
-            let jt = jp1 * dp;
+            let j1 = projection_jacobian(camera, &p) * t.rotation.to_rotation_matrix().matrix();
+            let jt = motion_jacobian(camera, &p);
             let hpp = w0 * j0.transpose() * j0 + w1 * j1.transpose() * j1;
             let hpt = w1 * j1.transpose() * jt;
             let gp = w0 * j0.transpose() * r0 + w1 * j1.transpose() * r1;
@@ -162,19 +180,12 @@ pub fn refine_jointly(
             blocks.push(Some((inverse, hpt, gp)));
         }
         let delta = s.cholesky()?.solve(&b);
-        if !delta.iter().all(|v| v.is_finite()) {
-            return None;
-        }
+        t = stepped(t, &delta)?;
         for (x, block) in points.iter_mut().zip(&blocks) {
             if let Some((inverse, hpt, gp)) = block {
                 *x += inverse * (gp - hpt * delta);
             }
         }
-        let step = Isometry3::from_parts(
-            Translation3::new(delta[3], delta[4], delta[5]),
-            UnitQuaternion::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2])),
-        );
-        t = step * t;
         if delta.norm() < 1e-10 {
             break;
         }
@@ -203,31 +214,14 @@ pub fn refine(
             if p.z < 1e-3 {
                 continue;
             }
-            let (x, y, z) = (p.x, p.y, p.z);
-            let fz = camera.f / z;
-            // d(ul, v, ur)/dP.
-            let jp = Matrix3::new(fz, 0.0, -fz * x / z, 0.0, fz, -fz * y / z, fz, 0.0, -fz * (x - camera.baseline) / z);
-            // dP/d(ω, τ) for P' = exp(ω, τ) P: [-[P]×  I].
-            let mut dp = Matrix3x6::<f64>::zeros();
-            dp.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-p.coords.cross_matrix()));
-            dp.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
-            let j = jp * dp;
-            let projected = camera.project(&p)?;
-            let r = Vector3::new(c.now.ul - projected.ul, c.now.v - projected.v, c.now.ur - projected.ur);
-            let norm = r.norm();
-            let w = if huber_px > 0.0 && norm > huber_px { huber_px / norm } else { 1.0 };
+            let j = motion_jacobian(camera, &p);
+            let r = residual(camera, &p, &c.now)?;
+            let w = huber(&r, huber_px);
             h += w * j.transpose() * j;
             g += w * j.transpose() * r;
         }
         let delta = h.cholesky()?.solve(&g);
-        if !delta.iter().all(|v| v.is_finite()) {
-            return None;
-        }
-        let step = Isometry3::from_parts(
-            Translation3::new(delta[3], delta[4], delta[5]),
-            UnitQuaternion::from_scaled_axis(Vector3::new(delta[0], delta[1], delta[2])),
-        );
-        t = step * t;
+        t = stepped(t, &delta)?;
         if delta.norm() < 1e-10 {
             break;
         }
