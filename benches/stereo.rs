@@ -6,8 +6,11 @@
 //! `compute` on the same images in the same run (the operator's overhead is
 //! the difference).
 
+mod common;
+
 use std::sync::Arc;
-use std::time::Instant;
+
+use common::median_ms;
 
 use flow_engine::payload::{Image, PixelFormat, StereoPair};
 use flow_engine::{BuildContext, Header, Message, NodeImpl, Outputs, Payload, PortType, Timestamp};
@@ -23,20 +26,6 @@ fn pair(width: u32, height: u32) -> StereoPair {
         skew_ns: Some(0),
         geometry: None,
     }
-}
-
-/// Median milliseconds of `runs` calls (the median resists this VM's noisy neighbours).
-fn median_ms(runs: u32, mut call: impl FnMut()) -> f64 {
-    call();
-    let mut times: Vec<f64> = (0..runs)
-        .map(|_| {
-            let started = Instant::now();
-            call();
-            started.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
 }
 
 fn time_operator(op: &str, params: &str, output: PortType, pair: &StereoPair, runs: u32) -> f64 {

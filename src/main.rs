@@ -61,6 +61,8 @@ enum Command {
         /// The MCAP file.
         file: PathBuf,
     },
+    /// List the V4L2 cameras with their stable names, formats, frame rates and controls.
+    Devices,
 }
 
 fn main() -> ExitCode {
@@ -111,6 +113,10 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::McapInfo { file } => {
             let info = flow_operators::mcap::info::info(&file)?;
             print!("{}", info.render(&file));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Devices => {
+            print!("{}", flow_operators::capture::v4l2::describe_devices());
             Ok(ExitCode::SUCCESS)
         }
         Command::Inspect { op } => match registry.get(&op) {

@@ -191,17 +191,21 @@ fn a_simulated_calibration_recording_recovers_the_true_rig() {
             "--calibration",
             "truth.yaml",
             "-o",
-            "cal.mcap",
+            "recordings/calibration.mcap",
             "-q",
         ],
     );
     assert!(sim.status.success(), "{}", stderr(&sim));
-    let graph = "[nodes.replay]\nop = \"mcap.replay\"\npath = \"cal.mcap\"\n[nodes.calib]\nop = \"calibrate.stereo\"\npath = \"stereo.yaml\"\nsquare_m = 0.05\ninputs.stereo = \"replay.stereo\"\n";
-    std::fs::write(dir.path().join("cal.toml"), graph).unwrap();
-    let run = flow_in(dir.path(), &["run", "--quiet", "cal.toml"]);
+    // The shipped graph, with the simulated board's 5 cm squares.
+    let graph = std::fs::read_to_string(root().join("graphs/calibrate.toml")).unwrap();
+    assert!(graph.contains("square_m = 0.025"), "graphs/calibrate.toml changed its board");
+    std::fs::create_dir_all(dir.path().join("graphs")).unwrap();
+    std::fs::write(dir.path().join("graphs/calibrate.toml"), graph.replace("square_m = 0.025", "square_m = 0.05"))
+        .unwrap();
+    let run = flow_in(dir.path(), &["run", "--quiet", "graphs/calibrate.toml"]);
     assert!(run.status.success(), "{}", stderr(&run));
     let read = |name: &str| flow_operators::calib::StereoCalibration::read(&dir.path().join(name)).unwrap();
-    let (estimate, truth) = (read("stereo.yaml"), read("truth.yaml"));
+    let (estimate, truth) = (read("data/rig.yaml"), read("truth.yaml"));
     let report: std::collections::HashMap<&str, f64> = estimate.report.iter().map(|(k, v)| (k.as_str(), *v)).collect();
     assert!(report["rms"] < 0.5, "rms {}", report["rms"]);
     assert!(report["views_rejected_moving"] > 0.0, "moving frames are rejected: {report:?}");

@@ -8,6 +8,7 @@
 #![warn(missing_docs)]
 
 pub mod calib;
+pub mod capture;
 pub mod eval;
 pub mod fusion;
 pub mod geo;
@@ -31,6 +32,8 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sources::kitti::KittiReplay>();
     registry.register::<sources::euroc::EurocReplay>();
     registry.register::<sources::images::ImagesReplay>();
+    registry.register::<capture::v4l2::V4l2Stereo>();
+    registry.register::<capture::fake::TestCameras>();
     registry.register::<phone::server::PhoneTcp>();
     registry.register::<phone::send::PhoneSend>();
     registry.register::<sim::SimRig>();
