@@ -76,22 +76,24 @@ fn time_opencv_remap(pair: &StereoPair, calibration: &std::path::Path, runs: u32
     use opencv::{calib3d, imgproc};
     let c = flow_operators::calib::StereoCalibration::read(calibration).unwrap();
     let m = |values: &[f64], rows: i32| Mat::from_slice(values).unwrap().reshape(1, rows).unwrap().try_clone().unwrap();
-    let size = Size::new(c.image_size.0 as i32, c.image_size.1 as i32);
-    let maps = [(&c.m1, &c.d1, &c.r1, &c.p1), (&c.m2, &c.d2, &c.r2, &c.p2)].map(|(k, d, r, p)| {
-        let (mut map1, mut map2) = (Mat::default(), Mat::default());
-        calib3d::init_undistort_rectify_map(
-            &m(k, 3),
-            &m(d, 1),
-            &m(r, 3),
-            &m(p, 3),
-            size,
-            CV_16SC2,
-            &mut map1,
-            &mut map2,
-        )
-        .unwrap();
-        (map1, map2)
-    });
+    let cameras = &c.cameras;
+    let size = Size::new(cameras.image_size.0 as i32, cameras.image_size.1 as i32);
+    let maps =
+        [(&cameras.m1, &cameras.d1, &c.r1, &c.p1), (&cameras.m2, &cameras.d2, &c.r2, &c.p2)].map(|(k, d, r, p)| {
+            let (mut map1, mut map2) = (Mat::default(), Mat::default());
+            calib3d::init_undistort_rectify_map(
+                &m(k, 3),
+                &m(d, 1),
+                &m(r, 3),
+                &m(p, 3),
+                size,
+                CV_16SC2,
+                &mut map1,
+                &mut map2,
+            )
+            .unwrap();
+            (map1, map2)
+        });
     let images = [mat(&pair.left), mat(&pair.right)];
     let mut outputs = [Mat::default(), Mat::default()];
     median_ms(runs, || {
@@ -104,7 +106,7 @@ fn time_opencv_remap(pair: &StereoPair, calibration: &std::path::Path, runs: u32
 
 /// A plausible 1280x720 calibration (70° field of view, mild distortion, 12 cm baseline).
 fn calibration(dir: &std::path::Path) -> std::path::PathBuf {
-    use flow_operators::calib::StereoCalibration;
+    use flow_operators::calib::{Cameras, StereoCalibration};
     let f = 914.0;
     let m = vec![f, 0.0, 640.0, 0.0, f, 360.0, 0.0, 0.0, 1.0];
     let identity = vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
@@ -112,13 +114,15 @@ fn calibration(dir: &std::path::Path) -> std::path::PathBuf {
     let mut p2 = p1.clone();
     p2[3] = -f * 0.12;
     let calibration = StereoCalibration {
-        image_size: (1280, 720),
-        m1: m.clone(),
-        d1: vec![-0.18, 0.05, 0.0008, -0.0005, 0.0],
-        m2: m,
-        d2: vec![-0.18, 0.05, 0.0008, -0.0005, 0.0],
-        r: identity.clone(),
-        t: vec![-0.12, 0.0, 0.0],
+        cameras: Cameras {
+            image_size: (1280, 720),
+            m1: m.clone(),
+            d1: vec![-0.18, 0.05, 0.0008, -0.0005, 0.0],
+            m2: m,
+            d2: vec![-0.18, 0.05, 0.0008, -0.0005, 0.0],
+            r: identity.clone(),
+            t: vec![-0.12, 0.0, 0.0],
+        },
         r1: identity.clone(),
         r2: identity,
         p1,

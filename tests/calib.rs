@@ -209,7 +209,9 @@ fn a_simulated_calibration_recording_recovers_the_true_rig() {
     let report: std::collections::HashMap<&str, f64> = estimate.report.iter().map(|(k, v)| (k.as_str(), *v)).collect();
     assert!(report["rms"] < 0.5, "rms {}", report["rms"]);
     assert!(report["views_rejected_moving"] > 0.0, "moving frames are rejected: {report:?}");
-    for (name, e, t) in [("fx", estimate.m1[0], truth.m1[0]), ("right fx", estimate.m2[0], truth.m2[0])] {
+    for (name, e, t) in
+        [("fx", estimate.cameras.m1[0], truth.cameras.m1[0]), ("right fx", estimate.cameras.m2[0], truth.cameras.m2[0])]
+    {
         assert!((e / t - 1.0).abs() < 0.02, "{name}: {e:.1} vs the true {t:.1}");
     }
     let baseline = report["baseline"];

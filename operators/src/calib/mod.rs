@@ -23,23 +23,12 @@ fn error(path: &Path, message: impl std::fmt::Display) -> CalibrationError {
     CalibrationError { path: path.display().to_string(), message: message.to_string() }
 }
 
-/// A stereo calibration, as OpenCV's stereo sample stores it.
+/// A stereo calibration, as OpenCV's stereo sample stores it: the two
+/// cameras, and how `stereoRectify` rectifies them.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StereoCalibration {
-    /// Image size the calibration is for (width, height).
-    pub image_size: (u32, u32),
-    /// Left camera matrix (3x3, row-major).
-    pub m1: Vec<f64>,
-    /// Left distortion coefficients.
-    pub d1: Vec<f64>,
-    /// Right camera matrix.
-    pub m2: Vec<f64>,
-    /// Right distortion coefficients.
-    pub d2: Vec<f64>,
-    /// Rotation from the left to the right camera (3x3).
-    pub r: Vec<f64>,
-    /// Translation from the left to the right camera (3).
-    pub t: Vec<f64>,
+    /// The cameras (intrinsics, distortion, left-to-right transform).
+    pub cameras: Cameras,
     /// Left rectification rotation (3x3).
     pub r1: Vec<f64>,
     /// Right rectification rotation.
@@ -169,15 +158,8 @@ impl StereoCalibration {
             None,
             None,
         )?;
-        let Cameras { image_size, m1, d1, m2, d2, r, t } = cameras;
         Ok(Self {
-            image_size,
-            m1,
-            d1,
-            m2,
-            d2,
-            r,
-            t,
+            cameras,
             r1: values(&r1)?,
             r2: values(&r2)?,
             p1: values(&p1)?,
@@ -210,13 +192,15 @@ impl StereoCalibration {
         let (f, cx, cy, cx2) = (l.p[0], l.p[2], l.p[6], r.p[2]);
         let q = vec![1.0, 0.0, 0.0, -cx, 0.0, 1.0, 0.0, -cy, 0.0, 0.0, 0.0, f, 0.0, 0.0, -1.0 / tx, (cx - cx2) / tx];
         Ok(Self {
-            image_size: l.size,
-            m1: l.k,
-            d1: l.d,
-            m2: r.k,
-            d2: r.d,
-            r: rotation.transpose().iter().copied().collect(),
-            t: translation.iter().copied().collect(),
+            cameras: Cameras {
+                image_size: l.size,
+                m1: l.k,
+                d1: l.d,
+                m2: r.k,
+                d2: r.d,
+                r: rotation.transpose().iter().copied().collect(),
+                t: translation.iter().copied().collect(),
+            },
             r1: l.r,
             r2: r.r,
             p1: l.p,
@@ -269,13 +253,15 @@ impl StereoCalibration {
             .and_then(|n| n.mat().ok())
             .and_then(|m| values(&m).ok());
         let calibration = Self {
-            image_size: (width as u32, height as u32),
-            m1: mat("M1")?,
-            d1: mat("D1")?,
-            m2: mat("M2")?,
-            d2: mat("D2")?,
-            r: mat("R")?,
-            t: mat("T")?,
+            cameras: Cameras {
+                image_size: (width as u32, height as u32),
+                m1: mat("M1")?,
+                d1: mat("D1")?,
+                m2: mat("M2")?,
+                d2: mat("D2")?,
+                r: mat("R")?,
+                t: mat("T")?,
+            },
             r1: mat("R1")?,
             r2: mat("R2")?,
             p1: mat("P1")?,
@@ -291,8 +277,8 @@ impl StereoCalibration {
                 .collect(),
         };
         for (key, values, len) in [
-            ("M1", &calibration.m1, 9),
-            ("M2", &calibration.m2, 9),
+            ("M1", &calibration.cameras.m1, 9),
+            ("M2", &calibration.cameras.m2, 9),
             ("P1", &calibration.p1, 12),
             ("P2", &calibration.p2, 12),
             ("R1", &calibration.r1, 9),
@@ -319,15 +305,16 @@ impl StereoCalibration {
         std::fs::File::create(path).map_err(|e| error(path, format!("cannot create it: {e}")))?;
         let run = || -> opencv::Result<()> {
             let mut fs = FileStorage::new(path, opencv::core::FileStorage_WRITE, "")?;
-            fs.write_i32("image_width", self.image_size.0 as i32)?;
-            fs.write_i32("image_height", self.image_size.1 as i32)?;
+            let cameras = &self.cameras;
+            fs.write_i32("image_width", cameras.image_size.0 as i32)?;
+            fs.write_i32("image_height", cameras.image_size.1 as i32)?;
             for (key, values, rows) in [
-                ("M1", &self.m1, 3),
-                ("D1", &self.d1, 1),
-                ("M2", &self.m2, 3),
-                ("D2", &self.d2, 1),
-                ("R", &self.r, 3),
-                ("T", &self.t, 3),
+                ("M1", &cameras.m1, 3),
+                ("D1", &cameras.d1, 1),
+                ("M2", &cameras.m2, 3),
+                ("D2", &cameras.d2, 1),
+                ("R", &cameras.r, 3),
+                ("T", &cameras.t, 3),
                 ("R1", &self.r1, 3),
                 ("R2", &self.r2, 3),
                 ("P1", &self.p1, 3),
@@ -364,17 +351,17 @@ mod tests {
         std::fs::write(dir.join("left.yaml"), LEFT).unwrap();
         std::fs::write(dir.join("right.yaml"), right).unwrap();
         let c = StereoCalibration::load(&dir.join("left.yaml"), Some(&dir.join("right.yaml"))).unwrap();
-        assert_eq!(c.image_size, (640, 360));
+        assert_eq!(c.cameras.image_size, (640, 360));
         let (f, cu, cv, baseline) = c.rectified();
         assert_eq!((f, cu, cv), (480.0, 318.0, 181.0));
         assert!((baseline - 0.12).abs() < 1e-12, "baseline {baseline}");
-        assert!((c.t[0] + 0.12).abs() < 1e-12 && c.t[1].abs() < 1e-12, "T {:?}", c.t);
+        assert!((c.cameras.t[0] + 0.12).abs() < 1e-12 && c.cameras.t[1].abs() < 1e-12, "T {:?}", c.cameras.t);
         assert_eq!(c.q[11], 480.0);
         assert!((c.q[14] - 1.0 / 0.12).abs() < 1e-9, "Q {:?}", c.q);
         // It survives a round trip through OpenCV's format.
         c.write(&dir.join("stereo.yaml"), &[]).unwrap();
         let again = StereoCalibration::read(&dir.join("stereo.yaml")).unwrap();
-        assert!((again.t[0] - c.t[0]).abs() < 1e-12 && again.p2 == c.p2);
+        assert!((again.cameras.t[0] - c.cameras.t[0]).abs() < 1e-12 && again.p2 == c.p2);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

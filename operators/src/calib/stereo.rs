@@ -228,7 +228,7 @@ impl Calibrator {
             t: values(&t)?,
         };
         let calibration = StereoCalibration::rectify(cameras, self.config.alpha)?;
-        let baseline = calibration.t.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let baseline = calibration.cameras.t.iter().map(|v| v * v).sum::<f64>().sqrt();
         let report = Report {
             rms,
             epipolar_error,

@@ -86,7 +86,7 @@ impl BuiltinOperator for Rectify {
         Ok(NodeImpl::Transform(Box::new(Rectifier {
             maps,
             interpolation,
-            input_size: calibration.image_size,
+            input_size: calibration.cameras.image_size,
             geometry,
         })))
     }
@@ -109,8 +109,10 @@ struct Maps {
 
 impl Maps {
     fn new(c: &StereoCalibration, scale: f64) -> opencv::Result<Self> {
-        let size =
-            Size::new((c.image_size.0 as f64 * scale).round() as i32, (c.image_size.1 as f64 * scale).round() as i32);
+        let size = Size::new(
+            (c.cameras.image_size.0 as f64 * scale).round() as i32,
+            (c.cameras.image_size.1 as f64 * scale).round() as i32,
+        );
         let scaled =
             |p: &[f64]| -> Vec<f64> { p.iter().enumerate().map(|(i, v)| if i < 8 { v * scale } else { *v }).collect() };
         let map = |m: &[f64], d: &[f64], r: &[f64], p: &[f64]| -> opencv::Result<(Mat, Mat)> {
@@ -128,7 +130,11 @@ impl Maps {
             )?;
             Ok((map1, map2))
         };
-        Ok(Self { left: map(&c.m1, &c.d1, &c.r1, &c.p1)?, right: map(&c.m2, &c.d2, &c.r2, &c.p2)?, size })
+        Ok(Self {
+            left: map(&c.cameras.m1, &c.cameras.d1, &c.r1, &c.p1)?,
+            right: map(&c.cameras.m2, &c.cameras.d2, &c.r2, &c.p2)?,
+            size,
+        })
     }
 }
 
