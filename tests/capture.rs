@@ -7,12 +7,11 @@
 mod common;
 
 use std::io::Write;
-use std::net::TcpStream;
 use std::path::Path;
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-use common::{flow_in, root, stderr, stdout};
+use common::{connect, flow_in, root, stderr, stdout, test_port};
 use serde_json::Value;
 
 fn run(dir: &Path, graph: &str, args: &[&str]) -> Output {
@@ -208,14 +207,7 @@ inputs.in1 = { from = "b.status", capacity = 64 }
 /// A phone that streams a still orientation at 50 Hz and a fix a second for `seconds`.
 fn phone(port: u16, seconds: f64) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
-        let started = Instant::now();
-        let mut stream = loop {
-            match TcpStream::connect(("127.0.0.1", port)) {
-                Ok(stream) => break stream,
-                Err(_) if started.elapsed() < Duration::from_secs(30) => std::thread::sleep(Duration::from_millis(50)),
-                Err(e) => panic!("the graph never listened on {port}: {e}"),
-            }
-        };
+        let mut stream = connect(port);
         let t0 = Instant::now();
         let mut i = 0u64;
         while t0.elapsed().as_secs_f64() < seconds {
@@ -247,7 +239,7 @@ fn with_fake_rig(graph: &str, port: u16, seconds: f64) -> String {
 fn the_recording_graph_records_cameras_and_phone() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::create_dir_all(dir.path().join("graphs")).unwrap();
-    let port = 20000 + (std::process::id() % 20000) as u16 + 7;
+    let port = test_port(2);
     std::fs::write(dir.path().join("graphs/record.toml"), with_fake_rig("record.toml", port, 3.0)).unwrap();
     let sender = phone(port, 3.0);
     let output = flow_in(dir.path(), &["run", "--quiet", "graphs/record.toml"]);
@@ -293,7 +285,7 @@ fn the_live_graph_runs_the_pipeline_and_reports_latency() {
         ],
     );
     assert!(sim.status.success(), "{}", stderr(&sim));
-    let port = 20000 + (std::process::id() % 20000) as u16 + 11;
+    let port = test_port(3);
     std::fs::write(dir.path().join("graphs/live.toml"), with_fake_rig("live.toml", port, 4.0)).unwrap();
     let sender = phone(port, 4.0);
     let output = flow_in(dir.path(), &["run", "--quiet", "--metrics", "metrics.json", "graphs/live.toml"]);

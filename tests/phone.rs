@@ -4,26 +4,14 @@
 mod common;
 
 use std::io::Write;
-use std::net::TcpStream;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use common::stderr;
-
-fn connect(port: u16) -> TcpStream {
-    let started = Instant::now();
-    loop {
-        match TcpStream::connect(("127.0.0.1", port)) {
-            Ok(stream) => return stream,
-            Err(_) if started.elapsed() < Duration::from_secs(20) => std::thread::sleep(Duration::from_millis(50)),
-            Err(e) => panic!("the server never listened on {port}: {e}"),
-        }
-    }
-}
+use common::{connect, stderr, test_port};
 
 #[test]
 fn a_phone_streams_disconnects_and_reconnects_and_bad_lines_change_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let port = 20000 + (std::process::id() % 20000) as u16;
+    let port = test_port(0);
     let graph = format!(
         "[nodes.phone]\nop = \"phone.tcp\"\nport = {port}\nmax_line_bytes = 512\nidle_exit_s = 1.0\n[nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"phone.orientation\"\ninputs.in1 = \"phone.gps\"\ninputs.in2 = {{ from = \"phone.status\", capacity = 64 }}\ninputs.in3 = \"phone.acceleration\"\n"
     );
@@ -111,7 +99,7 @@ fn phone_replay_plays_a_recording_into_the_server() {
         &["sim", "parking-loop", "--seconds", "2", "--width", "32", "--height", "24", "-o", "rec.mcap", "-q"],
     );
     assert!(sim.status.success(), "{}", stderr(&sim));
-    let port = 20000 + ((std::process::id() + 7919) % 20000) as u16;
+    let port = test_port(1);
     let graph = format!(
         "[nodes.phone]\nop = \"phone.tcp\"\nport = {port}\nidle_exit_s = 1.0\n[nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = {{ from = \"phone.orientation\", capacity = 1024 }}\ninputs.in1 = {{ from = \"phone.gps\", capacity = 64 }}\ninputs.in2 = {{ from = \"phone.acceleration\", capacity = 1024 }}\n"
     );

@@ -43,3 +43,20 @@ pub fn stderr(output: &Output) -> String {
 pub fn stdout(output: &Output) -> String {
     String::from_utf8_lossy(&output.stdout).into_owned()
 }
+
+/// A loopback port for test `n` of this process (processes differ by pid, so parallel runs do not collide).
+pub fn test_port(n: u32) -> u16 {
+    20000 + ((std::process::id() + n * 7919) % 20000) as u16
+}
+
+/// Connects to a server the test started on loopback `port`, retrying while it starts up (up to 30 s).
+pub fn connect(port: u16) -> std::net::TcpStream {
+    let started = std::time::Instant::now();
+    loop {
+        match std::net::TcpStream::connect(("127.0.0.1", port)) {
+            Ok(stream) => return stream,
+            Err(_) if started.elapsed().as_secs() < 30 => std::thread::sleep(std::time::Duration::from_millis(50)),
+            Err(e) => panic!("the server never listened on {port}: {e}"),
+        }
+    }
+}

@@ -5,7 +5,7 @@ use std::ffi::c_void;
 
 use bytes::Bytes;
 use flow_engine::payload::{Image, PixelFormat};
-use opencv::core::{CV_8UC1, CV_8UC2, CV_8UC3, Mat, Vector};
+use opencv::core::{CV_8UC1, CV_8UC2, CV_8UC3, Mat};
 use opencv::imgcodecs::{IMREAD_COLOR, IMREAD_GRAYSCALE, imdecode};
 use opencv::imgproc::{COLOR_GRAY2BGR, COLOR_YUV2BGR_YUYV, COLOR_YUV2GRAY_YUYV, cvt_color_def};
 use opencv::prelude::*;
@@ -102,7 +102,8 @@ fn convert(frame: &RawFrame, input_type: i32, code: i32, channels: usize) -> Res
 }
 
 fn decode_jpeg(frame: &RawFrame, color: bool) -> Result<Mat, String> {
-    let buffer = Vector::<u8>::from_slice(&frame.data);
+    // A header over the frame's bytes: the JPEG is not copied.
+    let buffer = Mat::from_slice(&frame.data).map_err(|e| e.to_string())?;
     let decoded = imdecode(&buffer, if color { IMREAD_COLOR } else { IMREAD_GRAYSCALE }).map_err(|e| e.to_string())?;
     if decoded.empty() {
         return Err("not a JPEG image".into());
@@ -112,6 +113,7 @@ fn decode_jpeg(frame: &RawFrame, color: bool) -> Result<Mat, String> {
 
 #[cfg(test)]
 mod tests {
+    use opencv::core::Vector;
     use opencv::imgcodecs::imencode_def;
 
     use super::*;

@@ -228,9 +228,6 @@ impl CaptureRig {
                 }
             }
         }
-        if self.window.since.elapsed() >= Duration::from_secs(1) {
-            self.send_status(out, "running")?;
-        }
         Ok(SourceStatus::Continue)
     }
 }
@@ -253,16 +250,15 @@ impl Source for CaptureRig {
 
     fn produce(&mut self, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
         let received = self.events.as_ref().expect("started").recv_timeout(Duration::from_millis(100));
-        match received {
-            Ok(event) => self.handle(event, out),
-            Err(RecvTimeoutError::Timeout) => {
-                if self.window.since.elapsed() >= Duration::from_secs(1) {
-                    self.send_status(out, "running")?;
-                }
-                Ok(SourceStatus::Continue)
-            }
-            Err(RecvTimeoutError::Disconnected) => Err("the capture threads ended without a word".into()),
+        let status = match received {
+            Ok(event) => self.handle(event, out)?,
+            Err(RecvTimeoutError::Timeout) => SourceStatus::Continue,
+            Err(RecvTimeoutError::Disconnected) => return Err("the capture threads ended without a word".into()),
+        };
+        if status == SourceStatus::Continue && self.window.since.elapsed() >= Duration::from_secs(1) {
+            self.send_status(out, "running")?;
         }
+        Ok(status)
     }
 
     fn stop(&mut self) -> Result<(), NodeError> {
