@@ -31,6 +31,10 @@ pub struct EvalArgs {
     /// `position` (first positions made to coincide), `none` (already in the truth's frame).
     #[arg(long, default_value = "pose", value_parser = ["pose", "position", "none"])]
     anchor: String,
+    /// Evaluate from this time on, s: every trajectory's earlier poses are left out, so the
+    /// estimates are laid onto the truth there (e.g. past a stretch where the truth is unreliable).
+    #[arg(long, value_name = "SECONDS")]
+    from: Option<f64>,
     /// RPE stretch, m.
     #[arg(long, default_value_t = 10.0)]
     rpe_m: f64,
@@ -76,15 +80,21 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
             Ok((name, read_verdicts(&path)?))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    let from = args.from.unwrap_or(f64::NEG_INFINITY);
+    let read = |path: &std::path::Path| -> anyhow::Result<Vec<trajectory::Stamped>> {
+        let mut poses = trajectory::read(path)?;
+        poses.retain(|p| p.stamp_s >= from);
+        Ok(poses)
+    };
     let estimates = args
         .estimates
         .iter()
         .map(|arg| {
             let (name, path) = named(arg);
-            Ok((name, trajectory::read(&path)?))
+            Ok((name, read(&path)?))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let truth = args.truth.as_deref().map(trajectory::read).transpose()?;
+    let truth = args.truth.as_deref().map(read).transpose()?;
     let metrics = args
         .metrics
         .as_ref()

@@ -39,8 +39,24 @@ fn kitti_06_frames_0_to_50() {
     let accuracy = vo_accuracy(dir.path(), &graph);
     let (ate, end) = (accuracy["ate_m"].as_f64().unwrap(), accuracy["end_error_percent"].as_f64().unwrap());
     // LIBVISO2 with its defaults: ATE 0.39 m, end-point 1.06% on these frames.
-    assert!(ate < 0.2, "ATE {ate:.3} m");
-    assert!(end < 1.2, "end-point error {end:.2}% of 59.9 m");
+    assert!(ate < 0.06, "ATE {ate:.3} m");
+    assert!(end < 0.9, "end-point error {end:.2}% of 59.9 m");
+    // The online disparity-offset calibration takes out the scale error (0.7% without it).
+    let (estimated, truth) =
+        (accuracy["estimated_distance_m"].as_f64().unwrap(), accuracy["distance_m"].as_f64().unwrap());
+    assert!((estimated / truth - 1.0).abs() < 0.002, "travelled {estimated:.2} m of {truth:.2} m");
+    // From frame 12 on, where the truth's rotation stops being interpolated (docs/odometry.md).
+    let eval = flow_in(
+        dir.path(),
+        &["eval", "--truth", "truth.tum", "--estimate", "vo=vo.tum", "--from", "1.2", "-o", "from12"],
+    );
+    assert!(eval.status.success(), "{}", stderr(&eval));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("from12/report.json")).unwrap()).unwrap();
+    let from_12 = &report["trajectories"][1][1];
+    assert_eq!(from_12["poses"], 39, "frames 12-50");
+    let end = from_12["accuracy"]["end_error_percent"].as_f64().unwrap();
+    assert!(end < 0.7, "end-point error {end:.2}% from frame 12");
     // The KITTI file has a 3x4 matrix per frame, as the benchmark's tools read it.
     let kitti_lines = std::fs::read_to_string(dir.path().join("vo.kitti")).unwrap();
     assert_eq!(kitti_lines.lines().count(), 51);

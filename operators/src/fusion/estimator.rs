@@ -2,9 +2,9 @@
 //! engine: VO motions in, the phone's rotation and GPS positions as they
 //! apply to each frame, a camera pose in the local ENU frame out.
 
-use std::collections::VecDeque;
-
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector2, Vector3};
+
+use super::heading::{HeadingCheck, with_heading};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -20,9 +20,10 @@ pub enum Mode {
     VoRotation,
     /// 4: mode 3, the position reset to each new GPS fix (horizontally).
     Full,
-    /// Ours: the phone's rotation, unless it turns differently from VO over the last frames
-    /// (a disturbed magnetometer), then VO's; GPS fixes weighted by their accuracy against
-    /// VO's growing uncertainty instead of hard resets.
+    /// Ours: the phone's rotation, but its heading only while it turns as VO does over the
+    /// last frames (a disturbed magnetometer turns it alone), within what the two usually
+    /// disagree by; GPS fixes weighted by their accuracy against VO's growing uncertainty
+    /// instead of hard resets.
     #[default]
     Weighted,
 }
@@ -32,9 +33,10 @@ pub enum Mode {
 pub struct Weights {
     /// Share of the way toward the phone's orientation per frame.
     pub rotation_gain: f64,
-    /// The phone is not trusted while its rotation over the window differs from VO's by more, radians.
+    /// The phone's heading is trusted while its turn over the window differs from VO's by
+    /// less than this, radians, or less than several times their usual difference.
     pub rotation_gate_rad: f64,
-    /// Frames over which the phone's and VO's rotations are compared.
+    /// Frames over which the phone's and VO's turns are compared.
     pub rotation_window: usize,
     /// VO's position uncertainty grows by this share of each step (1 sigma).
     pub vo_drift: f64,
@@ -62,11 +64,10 @@ pub struct Estimator {
     /// Horizontal position variance of the weighted mode, m².
     variance: f64,
     start: Option<Vector3<f64>>,
-    /// Recent (phone, VO-propagated) orientations of the weighted mode, oldest first.
-    recent: VecDeque<(UnitQuaternion<f64>, UnitQuaternion<f64>)>,
-    /// Frames the phone stays distrusted unless it comes back to the estimate.
-    distrust: usize,
-    /// Phone orientations the weighted mode refused.
+    /// VO's motions alone, chained from the start: what the phone's turns are checked against.
+    vo_orientation: Option<UnitQuaternion<f64>>,
+    heading_check: HeadingCheck,
+    /// Frames where the weighted mode refused the phone's heading.
     pub rejected_rotations: u64,
 }
 
@@ -80,8 +81,8 @@ impl Estimator {
             pose: None,
             variance: 0.0,
             start,
-            recent: VecDeque::new(),
-            distrust: 0,
+            vo_orientation: None,
+            heading_check: HeadingCheck::new(weights.rotation_gate_rad, weights.rotation_window),
             rejected_rotations: 0,
         }
     }
@@ -132,29 +133,16 @@ impl Estimator {
     fn weighted(&mut self, previous: Isometry3<f64>, step: &Isometry3<f64>, input: &FrameInput) -> Isometry3<f64> {
         // VO's translation in the previous orientation (eq. 4.2), VO's rotation propagated.
         let mut pose = previous * step;
+        let vo = *self.vo_orientation.insert(self.vo_orientation.unwrap_or(previous.rotation) * step.rotation);
         if let Some(phone) = input.phone {
-            // A disturbed magnetometer turns the phone where VO does not; the phone is
-            // then distrusted until it agrees with the estimate again, or for ten windows.
-            let gate = self.weights.rotation_gate_rad;
-            let turned_alone = self.recent.front().is_some_and(|(phone_then, vo_then)| {
-                (phone_then.inverse() * phone).angle_to(&(vo_then.inverse() * pose.rotation)) > gate
-            });
-            if turned_alone {
-                self.distrust = 10 * self.weights.rotation_window;
-            } else if self.distrust > 0 && phone.angle_to(&pose.rotation) < gate {
-                self.distrust = 0;
-            }
-            let propagated = pose.rotation;
-            if self.distrust > 0 {
-                self.distrust -= 1;
-                self.rejected_rotations += 1;
+            // The phone's tilt always (gravity); its heading unless the magnetometer is disturbed.
+            let target = if self.heading_check.trusts(&phone, &vo, &pose.rotation) {
+                phone
             } else {
-                pose.rotation = pose.rotation.slerp(&phone, self.weights.rotation_gain);
-            }
-            self.recent.push_back((phone, propagated));
-            if self.recent.len() > self.weights.rotation_window {
-                self.recent.pop_front();
-            }
+                self.rejected_rotations += 1;
+                with_heading(&phone, &pose.rotation)
+            };
+            pose.rotation = pose.rotation.slerp(&target, self.weights.rotation_gain);
         }
         self.variance += (self.weights.vo_drift * step.translation.vector.norm()).powi(2);
         if let Some((fix, accuracy)) = input.fix {
@@ -232,7 +220,11 @@ mod tests {
         }
         let mut estimator = Estimator::new(Mode::Weighted, WEIGHTS, Some(Vector3::zeros()));
         let end = inputs.iter().map(|i| estimator.frame(i)).last().unwrap();
-        assert!(end.rotation.angle_to(&north) < 1e-6, "kept heading north");
+        assert!(
+            end.rotation.angle_to(&north) < 1e-6,
+            "kept heading north: {}",
+            end.rotation.angle_to(&north).to_degrees()
+        );
         assert_eq!(estimator.rejected_rotations, 15);
         let rotation_mode = run(Mode::VoRotation, &inputs)[19];
         assert!(rotation_mode.rotation.angle_to(&pulled) < 1e-9, "eq. 4.2 follows the phone");

@@ -7,6 +7,7 @@
 //! orientation interpolated at it.
 
 pub mod estimator;
+pub mod heading;
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -56,8 +57,9 @@ pub struct Fusion {
     /// `weighted`: share of the way toward the phone's orientation per frame.
     #[schemars(range(min = 0.0, max = 1.0))]
     pub rotation_gain: f64,
-    /// `weighted`: the phone is ignored while it turned differently from VO by more than this
-    /// over `rotation_window` frames, degrees.
+    /// `weighted`: the phone's heading is ignored (its tilt still used) while it turned about the
+    /// vertical differently from VO by more than this over `rotation_window` frames, or by more
+    /// than 4.5 times their usual difference where VO drifts more, degrees.
     #[schemars(range(min = 0.0, max = 180.0))]
     pub rotation_gate_deg: f64,
     /// `weighted`: frames over which the phone's and VO's turns are compared.
@@ -316,7 +318,7 @@ impl Transform for Fuser {
         if self.estimator.rejected_rotations > 0 {
             tracing::info!(
                 rejected = self.estimator.rejected_rotations,
-                "phone orientations that disagreed with VO were ignored"
+                "phone headings that turned alone (a disturbed magnetometer) were ignored"
             );
         }
         Ok(())

@@ -7,6 +7,7 @@
 //! tracks up with fresh corners where the grid has room ([`tracker`]).
 
 pub mod motion;
+pub mod offset;
 pub mod tracker;
 
 use std::path::PathBuf;
@@ -25,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use self::motion::{Camera, Correspondence, Estimator, Observation};
+use self::offset::OffsetEstimate;
 use self::tracker::{Pyramid, TrackerConfig};
 use crate::calib::StereoCalibration;
 use crate::stereo::gray_mat;
@@ -85,6 +87,13 @@ pub struct StereoVo {
     /// moving while tracking fails); beyond, a lost frame adds no motion. 0: never.
     #[schemars(range(min = 0, max = 1000))]
     pub coast_frames: u32,
+    /// What every measured disparity lacks, px (the right principal point's error along the
+    /// rows): the start of the online calibration, or the value used when it is off.
+    pub disparity_offset_px: f64,
+    /// Calibrate the disparity offset online from the motion (near and far points agree only
+    /// under the right one), on pairs taken at the same instant (hardware sync). A tenth of a
+    /// pixel is a scale error of about 1% on KITTI.
+    pub calibrate_offset: bool,
 }
 
 impl Default for StereoVo {
@@ -104,9 +113,16 @@ impl Default for StereoVo {
             min_inliers: 12,
             max_step_m: 5.0,
             coast_frames: 5,
+            disparity_offset_px: 0.0,
+            calibrate_offset: true,
         }
     }
 }
+
+/// Pairs further apart than this, ns, do not calibrate the offset: the rig's motion
+/// during the skew shifts the right image, which would be taken for an offset (at 20°/s
+/// and 460 px focal length, 0.1 ms is 0.02 px).
+const SYNCHRONISED_NS: i64 = 100_000;
 
 const POSE: usize = 0;
 const MOTION: usize = 1;
@@ -149,8 +165,14 @@ impl BuiltinOperator for StereoVo {
             check_px: self.check_px,
             row_px: self.row_px,
         };
-        let estimator = Estimator { iterations: self.ransac_iterations, inlier_px: self.inlier_px, seed: 0x5eed };
+        let estimator = Estimator {
+            iterations: self.ransac_iterations,
+            inlier_px: self.inlier_px,
+            seed: 0x5eed,
+            measure_offset: self.calibrate_offset,
+        };
         Ok(NodeImpl::Transform(Box::new(Odometry {
+            offset: OffsetEstimate::new(self.disparity_offset_px),
             config: self,
             tracker,
             estimator,
@@ -159,6 +181,7 @@ impl BuiltinOperator for StereoVo {
             pose: Isometry3::identity(),
             velocity: None,
             last_stamp_ns: None,
+            last_synchronised: false,
             lost_streak: 0,
         })))
     }
@@ -187,12 +210,15 @@ struct Odometry {
     tracker: TrackerConfig,
     estimator: Estimator,
     fallback: Option<StereoGeometry>,
+    offset: OffsetEstimate,
     previous: Option<Previous>,
     /// The left camera's pose in the first frame's axes.
     pose: Isometry3<f64>,
     /// The last good motion and the time it took, ns: the prior for the next.
     velocity: Option<(Isometry3<f64>, i64)>,
     last_stamp_ns: Option<i64>,
+    /// Whether the previous pair was taken at one instant.
+    last_synchronised: bool,
     /// Lost frames in a row.
     lost_streak: u32,
 }
@@ -218,6 +244,7 @@ impl Odometry {
     /// Follows the previous frame's tracks into this one and estimates the motion.
     fn step(
         &mut self,
+        synchronised: bool,
         prior: Isometry3<f64>,
         camera: &Camera,
         left: &Pyramid,
@@ -267,7 +294,9 @@ impl Odometry {
         if self.previous.is_some() {
             let correspondences: Vec<Correspondence> =
                 pairs.iter().map(|(before, now)| Correspondence::new(camera, *before, *now)).collect();
-            match self.estimator.estimate(camera, &correspondences, prior) {
+            let estimator =
+                Estimator { measure_offset: self.estimator.measure_offset && synchronised, ..self.estimator };
+            match estimator.estimate(camera, &correspondences, prior) {
                 None => outcome.lost = Some("too few matches to estimate the motion"),
                 Some(m) if m.inliers.len() < self.config.min_inliers => {
                     outcome.inliers = m.inliers.len();
@@ -280,6 +309,9 @@ impl Odometry {
                 Some(m) => {
                     outcome.inliers = m.inliers.len();
                     outcome.motion = Some(m.transform);
+                    if let Some((measured, variance)) = m.disparity_offset {
+                        self.offset.update(measured, variance);
+                    }
                     // Inliers carry on; outliers are dropped, fresh corners take their place.
                     next.extend(m.inliers.iter().map(|&i| pairs[i].1));
                 }
@@ -295,7 +327,13 @@ impl Transform for Odometry {
         let geometry = pair.geometry.or(self.fallback).ok_or(
             "the pairs carry no stereo geometry: wire vo.stereo after `rectify` (or `kitti.replay`), or set `calibration`",
         )?;
-        let camera = Camera { f: geometry.focal_px, cu: geometry.cu, cv: geometry.cv, baseline: geometry.baseline_m };
+        let camera = Camera {
+            f: geometry.focal_px,
+            cu: geometry.cu,
+            cv: geometry.cv,
+            baseline: geometry.baseline_m,
+            disparity_offset: self.offset.value(),
+        };
         let (left_mat, right_mat) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
         let left = self.tracker.pyramid(&left_mat)?;
         let right = self.tracker.pyramid(&right_mat)?;
@@ -309,7 +347,10 @@ impl Transform for Odometry {
             .filter(|(_, took)| *took > 0)
             .map(|(v, took)| scaled(&v, dt as f64 / took as f64))
             .unwrap_or_else(Isometry3::identity);
-        let (outcome, tracks) = self.step(predicted, &camera, &left, &right, &left_mat)?;
+        // Both frames' disparities enter the offset's measurement.
+        let synchronised = pair.skew_ns.is_some_and(|skew| skew.abs() <= SYNCHRONISED_NS);
+        let both = std::mem::replace(&mut self.last_synchronised, synchronised) && synchronised;
+        let (outcome, tracks) = self.step(both, predicted, &camera, &left, &right, &left_mat)?;
         let coasting = outcome.motion.is_none()
             && !first
             && self.velocity.is_some()
@@ -337,10 +378,19 @@ impl Transform for Odometry {
             "matched": outcome.matched,
             "inliers": outcome.inliers,
             "features": self.previous.as_ref().map_or(0, |p| p.tracks.len()),
+            "disparity_offset_px": self.offset.value(),
         });
         out.send(POSE, Payload::Pose(Arc::new(Pose { transform: self.pose, frame: "vo".into() })))?;
         out.send(MOTION, Payload::Pose(Arc::new(Pose { transform: motion, frame: "previous".into() })))?;
         let blob = Blob { schema: STATUS_SCHEMA.into(), data: Bytes::from(status.to_string()) };
         Ok(out.send(STATUS, Payload::Bytes(blob))?)
+    }
+
+    fn finish(&mut self, _out: &mut Outputs) -> Result<(), NodeError> {
+        if self.config.calibrate_offset {
+            // Worth knowing: a rig's offset belongs in its calibration.
+            tracing::info!(disparity_offset_px = self.offset.value(), "vo.stereo calibrated the disparity offset");
+        }
+        Ok(())
     }
 }

@@ -3,7 +3,9 @@
 //! 3-point RANSAC (the estimator of Geiger, Ziegler and Stiller's StereoScan,
 //! written from the paper).
 
-use nalgebra::{Isometry3, Matrix3, Matrix3x6, Matrix6, Point3, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix3x6, Matrix6, Point3, SMatrix, SVector, Translation3, UnitQuaternion, Vector3, Vector6,
+};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -18,6 +20,10 @@ pub struct Camera {
     pub cv: f64,
     /// Baseline, m.
     pub baseline: f64,
+    /// What every measured disparity lacks, px: the right image's columns sit this far right of
+    /// where the nominal geometry puts them (its principal point is off along the rows). A tenth
+    /// of a pixel biases far points' depth by percents, and with it the scale of the motion.
+    pub disparity_offset: f64,
 }
 
 /// Where a point is seen in a rectified pair: left column, row, right column.
@@ -34,7 +40,7 @@ pub struct Observation {
 impl Camera {
     /// The point a stereo observation triangulates to, in the left camera's axes.
     pub fn triangulate(&self, o: &Observation) -> Point3<f64> {
-        let d = (o.ul - o.ur).max(1e-3);
+        let d = (o.ul - o.ur + self.disparity_offset).max(1e-3);
         let z = self.f * self.baseline / d;
         Point3::new((o.ul - self.cu) * z / self.f, (o.v - self.cv) * z / self.f, z)
     }
@@ -44,7 +50,7 @@ impl Camera {
         (p.z > 1e-6).then(|| Observation {
             ul: self.f * p.x / p.z + self.cu,
             v: self.f * p.y / p.z + self.cv,
-            ur: self.f * (p.x - self.baseline) / p.z + self.cu,
+            ur: self.f * (p.x - self.baseline) / p.z + self.cu + self.disparity_offset,
         })
     }
 }
@@ -76,6 +82,8 @@ pub struct Estimator {
     pub inlier_px: f64,
     /// Seed of the sampling, for reproducible runs.
     pub seed: u64,
+    /// Also estimate the disparity offset that fits this frame best (the motion keeps the camera's).
+    pub measure_offset: bool,
 }
 
 /// The motion found and the correspondences that agree with it.
@@ -85,6 +93,8 @@ pub struct Motion {
     pub transform: Isometry3<f64>,
     /// Indices of the inliers.
     pub inliers: Vec<usize>,
+    /// With [`Estimator::measure_offset`]: this frame's disparity offset and its variance, px and px².
+    pub disparity_offset: Option<(f64, f64)>,
 }
 
 /// Squared reprojection error of one correspondence under `t`.
@@ -136,14 +146,33 @@ fn huber(r: &Vector3<f64>, huber_px: f64) -> f64 {
     if huber_px > 0.0 && norm > huber_px { huber_px / norm } else { 1.0 }
 }
 
-/// A point's part of the normal equations: its 3x3 block inverted, its coupling to the motion, its gradient.
-type PointBlock = (Matrix3<f64>, Matrix3x6<f64>, Vector3<f64>);
+/// A step of the joint parameters: the motion's left perturbation (ω, τ), then the disparity offset.
+type JointStep = SVector<f64, 7>;
+
+/// The derivative of a projection (ul, v, ur) with respect to the joint parameters.
+type JointJacobian = SMatrix<f64, 3, 7>;
+
+/// A point's part of the normal equations: its 3x3 block inverted, its coupling to the joint parameters, its gradient.
+type PointBlock = (Matrix3<f64>, JointJacobian, Vector3<f64>);
+
+/// What a joint adjustment found.
+#[derive(Debug, Clone, Copy)]
+pub struct Adjusted {
+    /// The motion.
+    pub transform: Isometry3<f64>,
+    /// With a free offset: the disparity offset that fits these two frames best and its variance, px and px².
+    pub disparity_offset: Option<(f64, f64)>,
+}
 
 /// Two-frame bundle adjustment: the motion and every chosen point together,
 /// so both frames' observations count alike (holding the points where the
 /// previous frame triangulated them biases the motion by that frame's
 /// disparity noise, which is largest for far points). The points' blocks are
 /// eliminated (Schur complement), so a step costs O(points).
+///
+/// With `free_offset` the camera's disparity offset is adjusted too. It is
+/// observable because it biases depth by how far a point is: only the right
+/// offset lets near and far points tell the same motion.
 pub fn refine_jointly(
     camera: &Camera,
     all: &[Correspondence],
@@ -151,36 +180,56 @@ pub fn refine_jointly(
     start: Isometry3<f64>,
     steps: usize,
     huber_px: f64,
-) -> Option<Isometry3<f64>> {
-    let mut t = start;
+    free_offset: bool,
+) -> Option<Adjusted> {
+    let (mut t, mut camera) = (start, *camera);
     let mut points: Vec<Point3<f64>> = chosen.iter().map(|&i| all[i].point).collect();
+    // The offset moves the right column of both frames' observations alike.
+    let offset_column = Vector3::new(0.0, 0.0, 1.0);
+    let mut variance = f64::NAN;
     for _ in 0..steps {
-        let mut s = Matrix6::<f64>::zeros();
-        let mut b = Vector6::<f64>::zeros();
+        let mut s = SMatrix::<f64, 7, 7>::zeros();
+        let mut b = JointStep::zeros();
+        let (mut squared, mut used) = (0.0, 0usize);
         let mut blocks: Vec<Option<PointBlock>> = Vec::with_capacity(points.len());
         for (k, &i) in chosen.iter().enumerate() {
             let (x, c) = (points[k], &all[i]);
             let p = t * x;
-            let (Some(r0), Some(r1)) = (residual(camera, &x, &c.before), residual(camera, &p, &c.now)) else {
+            let (Some(r0), Some(r1)) = (residual(&camera, &x, &c.before), residual(&camera, &p, &c.now)) else {
                 blocks.push(None);
                 continue;
             };
             let (w0, w1) = (huber(&r0, huber_px), huber(&r1, huber_px));
-            let j0 = projection_jacobian(camera, &x);
-            let j1 = projection_jacobian(camera, &p) * t.rotation.to_rotation_matrix().matrix();
-            let jt = motion_jacobian(camera, &p);
+            (squared, used) = (squared + w0 * r0.norm_squared() + w1 * r1.norm_squared(), used + 1);
+            let j0 = projection_jacobian(&camera, &x);
+            let j1 = projection_jacobian(&camera, &p) * t.rotation.to_rotation_matrix().matrix();
+            let mut jt0 = JointJacobian::zeros();
+            let mut jt1 = JointJacobian::zeros();
+            jt1.fixed_view_mut::<3, 6>(0, 0).copy_from(&motion_jacobian(&camera, &p));
+            jt0.set_column(6, &offset_column);
+            jt1.set_column(6, &offset_column);
             let hpp = w0 * j0.transpose() * j0 + w1 * j1.transpose() * j1;
-            let hpt = w1 * j1.transpose() * jt;
+            let hpt = w0 * j0.transpose() * jt0 + w1 * j1.transpose() * jt1;
             let gp = w0 * j0.transpose() * r0 + w1 * j1.transpose() * r1;
-            s += w1 * jt.transpose() * jt;
-            b += w1 * jt.transpose() * r1;
+            s += w0 * jt0.transpose() * jt0 + w1 * jt1.transpose() * jt1;
+            b += w0 * jt0.transpose() * r0 + w1 * jt1.transpose() * r1;
             let inverse = hpp.try_inverse()?;
             s -= hpt.transpose() * inverse * hpt;
             b -= hpt.transpose() * inverse * gp;
             blocks.push(Some((inverse, hpt, gp)));
         }
-        let delta = s.cholesky()?.solve(&b);
-        t = stepped(t, &delta)?;
+        let delta = if free_offset {
+            let cholesky = s.cholesky()?;
+            // Residual variance per coordinate: 6 per point, less 3 for the point and 7 shared.
+            let dof = (3 * used).saturating_sub(7).max(1) as f64;
+            variance = cholesky.inverse()[(6, 6)] * squared / dof;
+            cholesky.solve(&b)
+        } else {
+            let motion = s.fixed_view::<6, 6>(0, 0).into_owned().cholesky()?.solve(&b.fixed_rows::<6>(0).into_owned());
+            JointStep::from_iterator(motion.iter().copied().chain([0.0]))
+        };
+        t = stepped(t, &delta.fixed_rows::<6>(0).into_owned())?;
+        camera.disparity_offset += delta[6];
         for (x, block) in points.iter_mut().zip(&blocks) {
             if let Some((inverse, hpt, gp)) = block {
                 *x += inverse * (gp - hpt * delta);
@@ -190,7 +239,8 @@ pub fn refine_jointly(
             break;
         }
     }
-    Some(t)
+    let disparity_offset = free_offset.then_some((camera.disparity_offset, variance));
+    Some(Adjusted { transform: t, disparity_offset })
 }
 
 /// Gauss-Newton from `start` over the chosen correspondences; each step
@@ -269,11 +319,16 @@ impl Estimator {
         // Refine on every inlier, then adjust motion and points together on the inliers of that.
         let mut t = refine(camera, all, &best, best_t, 10, self.inlier_px)?;
         let mut inliers = inliers_of(&t);
+        let mut disparity_offset = None;
         if inliers.len() >= 3 {
-            t = refine_jointly(camera, all, &inliers, t, 6, self.inlier_px)?;
+            t = refine_jointly(camera, all, &inliers, t, 6, self.inlier_px, false)?.transform;
             inliers = inliers_of(&t);
+            if self.measure_offset && inliers.len() >= 3 {
+                disparity_offset = refine_jointly(camera, all, &inliers, t, 6, self.inlier_px, true)
+                    .and_then(|adjusted| adjusted.disparity_offset);
+            }
         }
-        Some(Motion { transform: t, inliers })
+        Some(Motion { transform: t, inliers, disparity_offset })
     }
 }
 
@@ -281,9 +336,18 @@ impl Estimator {
 mod tests {
     use super::*;
 
-    const CAMERA: Camera = Camera { f: 700.0, cu: 600.0, cv: 180.0, baseline: 0.54 };
+    const CAMERA: Camera = Camera { f: 700.0, cu: 600.0, cv: 180.0, baseline: 0.54, disparity_offset: 0.0 };
 
-    fn scene(motion: &Isometry3<f64>, outliers: usize) -> Vec<Correspondence> {
+    /// 1 m forward and a 2° turn: the previous frame's points come 1 m closer.
+    fn car_like_motion() -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(0.02, -0.01, -1.0),
+            UnitQuaternion::from_euler_angles(0.001, 2f64.to_radians(), 0.0),
+        )
+    }
+
+    /// 200 points seen by `truth` before and after `motion`, placed by [`CAMERA`]'s geometry.
+    fn scene_through(truth: &Camera, motion: &Isometry3<f64>, outliers: usize) -> Vec<Correspondence> {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         (0..200)
             .map(|i| {
@@ -292,7 +356,7 @@ mod tests {
                     rng.random_range(-2.0..2.0),
                     rng.random_range(4.0..60.0),
                 );
-                let mut now = CAMERA.project(&(motion * point)).unwrap();
+                let mut now = truth.project(&(motion * point)).unwrap();
                 // Quarter-pixel noise, and some gross mismatches.
                 now.ul += rng.random_range(-0.25..0.25);
                 now.ur += rng.random_range(-0.25..0.25);
@@ -301,10 +365,13 @@ mod tests {
                     now.ul += rng.random_range(5.0..40.0);
                     now.ur += rng.random_range(5.0..40.0);
                 }
-                let before = CAMERA.project(&point).unwrap();
-                Correspondence { point, before, now }
+                Correspondence::new(&CAMERA, truth.project(&point).unwrap(), now)
             })
             .collect()
+    }
+
+    fn scene(motion: &Isometry3<f64>, outliers: usize) -> Vec<Correspondence> {
+        scene_through(&CAMERA, motion, outliers)
     }
 
     #[test]
@@ -316,13 +383,9 @@ mod tests {
 
     #[test]
     fn recovers_a_car_like_motion_despite_outliers() {
-        // 1 m forward and a 2° turn: the previous frame's points come 1 m closer.
-        let motion = Isometry3::from_parts(
-            Translation3::new(0.02, -0.01, -1.0),
-            UnitQuaternion::from_euler_angles(0.001, 2f64.to_radians(), 0.0),
-        );
+        let motion = car_like_motion();
         let all = scene(&motion, 40);
-        let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1 };
+        let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: false };
         let found = estimator.estimate(&CAMERA, &all, Isometry3::identity()).unwrap();
         let error = found.transform * motion.inverse();
         assert!(error.translation.vector.norm() < 0.01, "translation error {}", error.translation.vector.norm());
@@ -334,7 +397,32 @@ mod tests {
     #[test]
     fn too_few_points_is_no_motion() {
         let all = scene(&Isometry3::identity(), 0);
-        let estimator = Estimator { iterations: 10, inlier_px: 2.0, seed: 1 };
+        let estimator = Estimator { iterations: 10, inlier_px: 2.0, seed: 1, measure_offset: false };
         assert!(estimator.estimate(&CAMERA, &all[..2], Isometry3::identity()).is_none());
+    }
+
+    #[test]
+    fn measures_the_disparity_offset_that_biases_the_scale() {
+        // The right image sits 0.3 px right of the nominal geometry: every disparity is 0.3 px short.
+        let truth = Camera { disparity_offset: 0.3, ..CAMERA };
+        let motion = car_like_motion();
+        let all = scene_through(&truth, &motion, 0);
+        let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: true };
+        let found = estimator.estimate(&CAMERA, &all, Isometry3::identity()).unwrap();
+        let (offset, variance) = found.disparity_offset.unwrap();
+        assert!(
+            (offset - 0.3).abs() < 3.0 * variance.sqrt() && variance.sqrt() < 0.1,
+            "{offset} ± {}",
+            variance.sqrt()
+        );
+        // With the offset known, the distance comes out right.
+        let known = Camera { disparity_offset: offset, ..CAMERA };
+        let corrected: Vec<Correspondence> = all.iter().map(|c| Correspondence::new(&known, c.before, c.now)).collect();
+        let distance_error = |camera: &Camera, correspondences: &[Correspondence]| {
+            let found = estimator.estimate(camera, correspondences, Isometry3::identity()).unwrap();
+            (found.transform.translation.vector.norm() - motion.translation.vector.norm()).abs()
+        };
+        let (biased, fixed) = (distance_error(&CAMERA, &all), distance_error(&known, &corrected));
+        assert!(fixed < biased / 2.0, "distance error {fixed} m with the offset, {biased} m without");
     }
 }
