@@ -77,16 +77,16 @@ fn evo_reads(dir: &Path) {
     assert!(text.contains("rmse"), "{text}");
 }
 
-#[test]
-fn a_simulated_walk_without_skew_drifts_little() {
+/// Simulates `seconds` of `scenario` with hardware-synchronised cameras and returns the VO's accuracy.
+fn simulated_without_skew(scenario: &str, seconds: &str) -> serde_json::Value {
     let dir = tempfile::tempdir().unwrap();
     let sim = flow_in(
         dir.path(),
         &[
             "sim",
-            "parking-loop",
+            scenario,
             "--seconds",
-            "20",
+            seconds,
             "--width",
             "640",
             "--height",
@@ -105,7 +105,21 @@ fn a_simulated_walk_without_skew_drifts_little() {
         "[nodes.replay]\nop = \"mcap.replay\"\npath = \"walk.mcap\"\n[nodes.rectify]\nop = \"rectify\"\ncalibration = \"rig.yaml\"\ninputs.stereo = \"replay.stereo\"\n{}",
         SINKS.replace("STEREO", "rectify.stereo").replace("TRUTH", "replay.truth")
     );
-    let accuracy = vo_accuracy(dir.path(), &graph);
+    vo_accuracy(dir.path(), &graph)
+}
+
+#[test]
+fn a_simulated_walk_without_skew_drifts_little() {
+    let accuracy = simulated_without_skew("parking-loop", "20");
     let end = accuracy["end_error_percent"].as_f64().unwrap();
     assert!(end < 0.5, "end-point error {end:.2}% over {:.1} m", accuracy["distance_m"]);
+}
+
+#[test]
+fn an_open_field_with_little_texture_drifts_little() {
+    // Grass to the horizon: few corners pass FAST's usual threshold, so detection lowers it
+    // (with the fixed threshold this stretch ended 6.2% off).
+    let accuracy = simulated_without_skew("open-field", "30");
+    let end = accuracy["end_error_percent"].as_f64().unwrap();
+    assert!(end < 1.0, "end-point error {end:.2}% over {:.1} m", accuracy["distance_m"]);
 }

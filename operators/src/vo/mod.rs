@@ -46,7 +46,8 @@ use crate::stereo::gray_mat;
 pub struct StereoVo {
     /// Calibration file (P1, P2) for pairs that do not carry their geometry; empty: from the pairs.
     pub calibration: PathBuf,
-    /// FAST corner threshold, gray levels.
+    /// FAST corner threshold, gray levels; halved (down to 3) on frames where fewer than half
+    /// of `max_features` would be tracked (texture-poor scenes).
     #[schemars(range(min = 1, max = 255))]
     pub fast_threshold: i32,
     /// Features wanted per frame; they are spread over a grid sized for this many, and

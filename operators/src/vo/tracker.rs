@@ -8,6 +8,10 @@ use opencv::{features2d, video};
 
 use super::motion::Observation;
 
+/// The lowest FAST threshold texture-poor images fall back to, gray levels:
+/// below it, corners are mostly image noise.
+const LEAST_FAST_THRESHOLD: i32 = 3;
+
 /// How features are found and followed.
 #[derive(Debug, Clone, Copy)]
 pub struct TrackerConfig {
@@ -142,8 +146,24 @@ impl TrackerConfig {
     }
 
     /// New FAST corners, the strongest per grid cell, in cells holding fewer
-    /// than `per_bucket` of the `existing` points; none within a window of the border.
+    /// than `per_bucket` of the `existing` points; none within a window of the
+    /// border. Texture-poor images (grass to the horizon, a blank wall) have
+    /// few corners above the threshold: while fewer than a quarter of
+    /// `max_features` would be tracked, the threshold is halved (down to 3),
+    /// since weak corners track better than none.
     pub fn detect(&self, image: &Mat, existing: &[Point2f]) -> opencv::Result<Vec<Point2f>> {
+        let mut threshold = self.fast_threshold;
+        loop {
+            let found = self.corners(image, existing, threshold)?;
+            if (existing.len() + found.len()) * 2 >= self.max_features || threshold <= LEAST_FAST_THRESHOLD {
+                return Ok(found);
+            }
+            threshold = (threshold / 2).max(LEAST_FAST_THRESHOLD);
+        }
+    }
+
+    /// [`TrackerConfig::detect`] at one FAST threshold.
+    fn corners(&self, image: &Mat, existing: &[Point2f], threshold: i32) -> opencv::Result<Vec<Point2f>> {
         let (width, height) = (image.cols() as u32, image.rows() as u32);
         let cell = self.cell_px(width, height);
         let (cols, rows) = (width.div_ceil(cell) as usize, height.div_ceil(cell) as usize);
@@ -155,7 +175,7 @@ impl TrackerConfig {
             }
         }
         let mut keypoints = Vector::<KeyPoint>::new();
-        features2d::fast(image, &mut keypoints, self.fast_threshold, true)?;
+        features2d::fast(image, &mut keypoints, threshold, true)?;
         let margin = self.window_px as f32;
         let mut candidates: Vec<(f32, Point2f)> = keypoints
             .iter()
@@ -174,5 +194,35 @@ impl TrackerConfig {
             }
         }
         Ok(found)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+
+    #[test]
+    fn a_texture_poor_image_still_gives_corners() {
+        // Faint texture: under 12 gray levels of contrast, below FAST's usual threshold.
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let pixels: Vec<u8> = (0..640 * 360).map(|_| 128 + rng.random_range(0..12u8)).collect();
+        let image = Mat::from_slice(&pixels).unwrap().reshape(1, 360).unwrap().try_clone().unwrap();
+        let config = TrackerConfig {
+            fast_threshold: 12,
+            max_features: 400,
+            per_bucket: 2,
+            window_px: 11,
+            levels: 3,
+            check_px: 0.5,
+            row_px: 1.0,
+        };
+        let mut at_threshold = Vector::<KeyPoint>::new();
+        features2d::fast(&image, &mut at_threshold, config.fast_threshold, true).unwrap();
+        assert!(at_threshold.is_empty(), "{} corners at 12", at_threshold.len());
+        let found = config.detect(&image, &[]).unwrap();
+        assert!(found.len() * 2 >= config.max_features, "{} corners", found.len());
     }
 }
