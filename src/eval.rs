@@ -83,7 +83,11 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
     let from = args.from.unwrap_or(f64::NEG_INFINITY);
     let read = |path: &std::path::Path| -> anyhow::Result<Vec<trajectory::Stamped>> {
         let mut poses = trajectory::read(path)?;
+        let last = poses.last().map(|p| p.stamp_s);
         poses.retain(|p| p.stamp_s >= from);
+        if let (true, Some(last)) = (poses.is_empty(), last) {
+            bail!("--from {from} s leaves no pose of {} (its last is at {last:.3} s)", path.display());
+        }
         Ok(poses)
     };
     let estimates = args

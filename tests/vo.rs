@@ -57,6 +57,9 @@ fn kitti_06_frames_0_to_50() {
     assert_eq!(from_12["poses"], 39, "frames 12-50");
     let end = from_12["accuracy"]["end_error_percent"].as_f64().unwrap();
     assert!(end < 0.7, "end-point error {end:.2}% from frame 12");
+    let past_the_end = flow_in(dir.path(), &["eval", "--truth", "truth.tum", "--estimate", "vo.tum", "--from", "100"]);
+    assert!(!past_the_end.status.success());
+    assert!(stderr(&past_the_end).contains("leaves no pose of vo.tum"), "{}", stderr(&past_the_end));
     // The KITTI file has a 3x4 matrix per frame, as the benchmark's tools read it.
     let kitti_lines = std::fs::read_to_string(dir.path().join("vo.kitti")).unwrap();
     assert_eq!(kitti_lines.lines().count(), 51);
