@@ -4,6 +4,7 @@ mod describe;
 mod eval;
 mod phone_replay;
 mod run;
+mod signals;
 mod sim;
 
 use std::path::{Path, PathBuf};
@@ -60,6 +61,13 @@ enum Command {
     McapInfo {
         /// The MCAP file.
         file: PathBuf,
+        /// Exit with status 1 unless the file is whole: every chunk and the
+        /// data section match their CRCs, nothing is unreadable, the footer is there.
+        #[arg(long)]
+        check: bool,
+        /// Do not verify CRCs (faster on large files; damage inside chunks then goes unseen).
+        #[arg(long, conflicts_with = "check")]
+        no_crc: bool,
     },
     /// List the V4L2 cameras with their stable names, formats, frame rates and controls.
     Devices,
@@ -110,9 +118,14 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
             print!("{}", if markdown { describe::markdown(&registry) } else { describe::text(&registry) });
             Ok(ExitCode::SUCCESS)
         }
-        Command::McapInfo { file } => {
-            let info = flow_operators::mcap::info::info(&file)?;
+        Command::McapInfo { file, check, no_crc } => {
+            let options = flow_operators::mcap::read::ReadOptions { verify_crcs: !no_crc, ..Default::default() };
+            let info = flow_operators::mcap::info::info(&file, options)?;
             print!("{}", info.render(&file));
+            if check && !info.is_intact() {
+                eprintln!("{}: damaged or incomplete (see above)", file.display());
+                return Ok(ExitCode::FAILURE);
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Devices => {

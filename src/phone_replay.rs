@@ -42,11 +42,6 @@ pub fn phone_replay(registry: &Registry, args: &PhoneReplayArgs) -> anyhow::Resu
         GraphSpec::parse(SourceFile { path: "<flow phone-replay>".into(), text: graph }).map_err(anyhow::Error::new)?;
     let plan = compile(spec, registry).map_err(anyhow::Error::new)?;
     let speed = (!args.fast).then_some(args.speed);
-    let how = super::run::How {
-        options: RunOptions { speed, workers: None },
-        quiet: args.quiet,
-        metrics: None,
-        stall: std::time::Duration::from_secs(super::run::STALL_S),
-    };
+    let how = super::run::How::new(RunOptions { speed, workers: None }, args.quiet);
     super::run::execute(&plan, &how)
 }

@@ -3,18 +3,19 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Args;
 use flow_engine::{Registry, RunOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 
-/// Exit code after an interrupted run, as shells expect for SIGINT.
-const INTERRUPTED: u8 = 130;
 /// How long nothing may move, by default, before `flow run` says what the graph waits for.
 pub const STALL_S: u64 = 30;
+/// How long, by default, a stop may drain queued messages before they are discarded.
+pub const DRAIN_S: f64 = 5.0;
+/// The most worker threads a run may ask for.
+const MAX_WORKERS: usize = 1024;
 
 /// Options of `flow run`.
 #[derive(Debug, Args)]
@@ -39,6 +40,10 @@ pub struct RunArgs {
     /// When nothing has moved for this long, say what the graph waits for (s).
     #[arg(long, default_value_t = STALL_S, value_name = "SECONDS")]
     stall_s: u64,
+    /// After Ctrl-C, SIGTERM or a failure, let queued messages drain this
+    /// long (s); then they are discarded (counted) and the sinks close.
+    #[arg(long, default_value_t = DRAIN_S, value_name = "SECONDS")]
+    drain_s: f64,
 }
 
 /// Runs the graph; the exit code says how it ended.
@@ -47,12 +52,19 @@ pub fn run(registry: &Registry, args: &RunArgs) -> anyhow::Result<ExitCode> {
     if let Some(speed) = speed.filter(|s| !(*s > 0.0 && s.is_finite())) {
         bail!("--speed must be a positive number, got {speed}");
     }
+    if let Some(workers) = args.workers.filter(|w| !(1..=MAX_WORKERS).contains(w)) {
+        bail!("--workers must be between 1 and {MAX_WORKERS}, got {workers}");
+    }
+    if !(args.drain_s.is_finite() && args.drain_s >= 0.0 && args.drain_s <= 3600.0) {
+        bail!("--drain-s must be a number of seconds between 0 and 3600, got {}", args.drain_s);
+    }
     let plan = super::load_plan(&args.graph, registry)?;
     let how = How {
         options: RunOptions { speed, workers: args.workers },
         quiet: args.quiet,
         metrics: args.metrics.clone(),
         stall: Duration::from_secs(args.stall_s),
+        drain: Duration::from_secs_f64(args.drain_s),
     };
     execute(&plan, &how)
 }
@@ -67,36 +79,36 @@ pub struct How {
     pub stall: Duration,
     /// Where to write the metrics JSON.
     pub metrics: Option<PathBuf>,
+    /// How long a stop may drain before queued messages are discarded.
+    pub drain: Duration,
 }
 
-/// Runs a checked plan with a progress bar and Ctrl-C handling, and reports.
+impl How {
+    /// The defaults of `flow run` for a command that runs a graph it made itself.
+    pub fn new(options: RunOptions, quiet: bool) -> Self {
+        Self {
+            options,
+            quiet,
+            metrics: None,
+            stall: Duration::from_secs(STALL_S),
+            drain: Duration::from_secs_f64(DRAIN_S),
+        }
+    }
+}
+
+/// Runs a checked plan with a progress bar and signal handling, and reports.
 pub fn execute(plan: &flow_engine::Plan, how: &How) -> anyhow::Result<ExitCode> {
     let running = flow_engine::start(plan, &how.options)?;
-
-    static INTERRUPTS: AtomicBool = AtomicBool::new(false);
-    let stop = running.stop_token();
-    ctrlc::set_handler(move || {
-        if INTERRUPTS.swap(true, Ordering::SeqCst) {
-            eprintln!("\ninterrupted twice: exiting without draining");
-            #[allow(clippy::disallowed_methods)] // the user asked twice not to wait
-            std::process::exit(INTERRUPTED.into());
-        }
-        eprintln!("\nstopping: draining queues and closing sinks (Ctrl-C again to exit at once)");
-        stop.stop();
-    })
-    .context("installing the Ctrl-C handler")?;
+    let interrupt = crate::signals::install(running.stop_token())?;
 
     let bar = progress_bar(how.quiet, running.progress().expected);
-    let (mut activity, mut since, mut warned) = (running.activity(), std::time::Instant::now(), false);
+    let mut stall = StallWatch::new(running.activity());
+    let mut drain = Drain::default();
     while !running.is_finished() {
         bar.set_position(running.progress().sent);
         std::thread::sleep(Duration::from_millis(50));
-        let now = running.activity();
-        if now != activity {
-            (activity, since, warned) = (now, std::time::Instant::now(), false);
-        } else if !warned && since.elapsed() > how.stall {
+        if stall.nothing_moved_for(running.activity(), how.stall) {
             // Slow operators move nothing for a while too, so this warns and does not stop.
-            warned = true;
             bar.suspend(|| {
                 eprintln!(
                     "warning: no message has moved for {} s. {}. If a merge waits on an input whose producer \
@@ -106,6 +118,9 @@ pub fn execute(plan: &flow_engine::Plan, how: &How) -> anyhow::Result<ExitCode> 
                     running.stall_report()
                 )
             });
+        }
+        if running.stop_token().is_stopped() {
+            drain.watch(&running, how.drain, &bar);
         }
     }
     bar.finish_and_clear();
@@ -125,7 +140,77 @@ pub fn execute(plan: &flow_engine::Plan, how: &How) -> anyhow::Result<ExitCode> 
     if drops > 0 {
         eprintln!("note: {drops} messages were dropped by queue policies (see the edge table)");
     }
-    Ok(if INTERRUPTS.load(Ordering::SeqCst) { ExitCode::from(INTERRUPTED) } else { ExitCode::SUCCESS })
+    let discarded = report.total_discarded();
+    if discarded > 0 {
+        eprintln!(
+            "note: the stop's drain ran out of time (--drain-s {:.1}): {discarded} queued messages were discarded, \
+             and the sinks closed with what they had",
+            how.drain.as_secs_f64()
+        );
+    }
+    Ok(match interrupt.exit_code() {
+        Some(code) => ExitCode::from(code),
+        None => ExitCode::SUCCESS,
+    })
+}
+
+/// Notices when nothing has moved for a while, once per quiet spell.
+struct StallWatch {
+    activity: u64,
+    since: Instant,
+    warned: bool,
+}
+
+impl StallWatch {
+    fn new(activity: u64) -> Self {
+        Self { activity, since: Instant::now(), warned: false }
+    }
+
+    /// Whether the quiet spell has just reached `limit`.
+    fn nothing_moved_for(&mut self, activity: u64, limit: Duration) -> bool {
+        if activity != self.activity {
+            *self = Self::new(activity);
+            return false;
+        }
+        let reached = !self.warned && self.since.elapsed() > limit;
+        self.warned |= reached;
+        reached
+    }
+}
+
+/// The bounded drain after a stop: queued messages may flow to the sinks for
+/// a while; then they are discarded and the sinks close with what they have.
+#[derive(Default)]
+struct Drain {
+    since: Option<Instant>,
+    aborted: Option<Instant>,
+    reported: bool,
+}
+
+/// How long nodes may take to finish their current call after the drain was cut short.
+const FINISH_GRACE: Duration = Duration::from_secs(10);
+
+impl Drain {
+    fn watch(&mut self, running: &flow_engine::Running, limit: Duration, bar: &ProgressBar) {
+        let since = *self.since.get_or_insert_with(Instant::now);
+        if self.aborted.is_none() && since.elapsed() >= limit {
+            running.abort();
+            self.aborted = Some(Instant::now());
+        }
+        if let Some(aborted) = self.aborted
+            && aborted.elapsed() > FINISH_GRACE
+            && !self.reported
+        {
+            self.reported = true;
+            bar.suspend(|| {
+                eprintln!(
+                    "warning: still waiting for {} to finish its current call; a second Ctrl-C exits at once \
+                     (unfinished outputs stay as `*.partial`)",
+                    running.unfinished().join(", ")
+                )
+            });
+        }
+    }
 }
 
 fn progress_bar(quiet: bool, expected: Option<u64>) -> ProgressBar {

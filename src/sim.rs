@@ -100,12 +100,7 @@ pub fn sim(registry: &Registry, args: &SimArgs) -> anyhow::Result<ExitCode> {
     let text = toml::to_string(&graph)?;
     let spec = GraphSpec::parse(SourceFile { path: "<flow sim>".into(), text }).map_err(anyhow::Error::new)?;
     let plan = compile(spec, registry).map_err(anyhow::Error::new)?;
-    let how = super::run::How {
-        options: RunOptions::default(),
-        quiet: args.quiet,
-        metrics: None,
-        stall: std::time::Duration::from_secs(super::run::STALL_S),
-    };
+    let how = super::run::How::new(RunOptions::default(), args.quiet);
     let code = super::run::execute(&plan, &how)?;
     if !args.quiet {
         eprintln!("wrote {} ({}, {} s)", args.output.display(), scenario.scenario.name, scenario.scenario.duration_s);

@@ -124,7 +124,8 @@ fn a_truncated_recording_replays_up_to_its_last_intact_chunk() {
     write(dir.path(), "replay.toml", &REPLAY.replace("out.mcap", "cut.mcap"));
     let output = flow_in(dir.path(), &["run", "--quiet", "replay.toml"]);
     assert!(output.status.success(), "{}", stderr(&output));
-    assert!(stderr(&output).contains("the recording is truncated or damaged"), "{}", stderr(&output));
+    assert!(stderr(&output).contains("replay ended with losses"), "{}", stderr(&output));
+    assert!(stderr(&output).contains("(truncated)"), "{}", stderr(&output));
     let replayed = records(&dir.path().join("replayed.json"));
     let direct = records(&dir.path().join("direct.json"));
     assert!(!replayed.is_empty() && replayed.len() < 45, "{} pairs", replayed.len());
@@ -132,7 +133,8 @@ fn a_truncated_recording_replays_up_to_its_last_intact_chunk() {
 
     let info = flow_in(dir.path(), &["mcap-info", "cut.mcap"]);
     assert!(info.status.success());
-    assert!(stdout(&info).contains("warning: the file is truncated"), "{}", stdout(&info));
+    assert!(stdout(&info).contains("warning: the file does not end with its footer"), "{}", stdout(&info));
+    assert!(stdout(&info).contains("log times"), "the lost chunk's times are named: {}", stdout(&info));
 }
 
 #[test]

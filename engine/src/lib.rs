@@ -13,6 +13,7 @@
 
 pub mod diagnostic;
 pub mod dot;
+pub mod files;
 mod merge;
 pub mod message;
 pub mod metrics;
@@ -31,8 +32,10 @@ mod task;
 pub use diagnostic::{Diagnostic, Diagnostics, SourceFile};
 pub use message::{Clock, Header, Message, Timestamp};
 pub use node::{NodeError, NodeImpl, Outputs, Sink, Source, SourceStatus, StopToken, Transform};
-pub use operator::{BuildContext, BuildError, BuiltinOperator, NodeKind, OperatorDescriptor, PortSpec, Registry};
+pub use operator::{
+    BuildContext, BuildError, BuiltinOperator, NodeKind, OperatorDescriptor, PortSpec, Problems, Registry,
+};
 pub use payload::{Payload, PortType};
 pub use plan::{Plan, compile};
-pub use scheduler::{RunOptions, Running, run, start};
+pub use scheduler::{RunOptions, Running, StartError, run, start};
 pub use spec::{GraphSpec, LoadError};

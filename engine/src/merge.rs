@@ -37,6 +37,14 @@ impl MergeInput {
     }
 
     fn refill(&mut self) {
+        if !self.done && self.edge.is_discarding() {
+            // A stop ran out of time: what this input holds is dropped, counted on its edge.
+            let buffered = self.buffer.len();
+            self.edge.discarded_taken(buffered + usize::from(self.head.is_some()), buffered);
+            self.buffer.clear();
+            self.head = None;
+            self.done = true;
+        }
         if self.head.is_some() || self.done {
             return;
         }

@@ -14,8 +14,10 @@ pub struct Timings(Histogram<u64>);
 
 impl Default for Timings {
     fn default() -> Self {
-        // 1 ns to 1 hour, 3 significant digits.
-        Self(Histogram::new_with_bounds(1, 3_600_000_000_000, 3).expect("valid histogram bounds"))
+        // Two significant digits (1% resolution), grown as values come: a
+        // node that records nothing costs a few hundred bytes, not the
+        // quarter megabyte of a fixed 1 ns to 1 h range at three digits.
+        Self(Histogram::new(2).expect("valid histogram precision"))
     }
 }
 
@@ -188,6 +190,11 @@ impl RunReport {
         self.edges.iter().map(|e| e.counters.dropped).sum()
     }
 
+    /// Messages discarded over all edges because the drain after a stop ran out of time.
+    pub fn total_discarded(&self) -> u64 {
+        self.edges.iter().map(|e| e.counters.discarded).sum()
+    }
+
     /// The node called `name`.
     pub fn node(&self, name: &str) -> Option<&NodeReport> {
         self.nodes.iter().find(|n| n.name == name)
@@ -249,7 +256,10 @@ impl RunReport {
                 e.policy.name().to_string(),
                 e.capacity.to_string(),
                 e.counters.offered.to_string(),
-                e.counters.dropped.to_string(),
+                match e.counters.discarded {
+                    0 => e.counters.dropped.to_string(),
+                    at_stop => format!("{} (+{at_stop} at stop)", e.counters.dropped),
+                },
                 e.counters.high_water.to_string(),
             ]);
         }

@@ -13,7 +13,7 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 
 use crate::diagnostic::nearest;
-use crate::node::NodeImpl;
+use crate::node::{NodeImpl, StopToken};
 use crate::params::{ParamSpec, from_schema};
 use crate::payload::PortType;
 
@@ -80,12 +80,20 @@ pub struct BuildContext {
     /// Which of the node's inputs (by port index) have an edge: operators
     /// with optional inputs know what to wait for.
     pub wired_inputs: Vec<bool>,
+    /// The run's stop token: sinks ask it at the end whether the run failed.
+    pub stop: StopToken,
 }
 
 impl BuildContext {
     /// A context for building an operator outside a graph (tests, benchmarks): every input wired.
     pub fn standalone(node: &str, graph_dir: &Path) -> Self {
-        Self { node: node.into(), graph_dir: graph_dir.to_owned(), live: false, wired_inputs: vec![true; 16] }
+        Self {
+            node: node.into(),
+            graph_dir: graph_dir.to_owned(),
+            live: false,
+            wired_inputs: vec![true; 16],
+            stop: StopToken::default(),
+        }
     }
 
     /// Whether input `port` has an edge.
@@ -109,23 +117,69 @@ pub struct BuildError {
     pub param: Option<String>,
     /// What to do.
     pub help: Option<String>,
+    /// Further problems of the same node, each reported at its own parameter.
+    pub more: Vec<BuildError>,
 }
 
 impl BuildError {
     /// An error about the node as a whole.
     pub fn new(message: impl Into<String>) -> Self {
-        Self { message: message.into(), param: None, help: None }
+        Self { message: message.into(), param: None, help: None, more: Vec::new() }
     }
 
     /// An error about one parameter.
     pub fn param(param: &str, message: impl Into<String>) -> Self {
-        Self { message: message.into(), param: Some(param.into()), help: None }
+        Self { message: message.into(), param: Some(param.into()), help: None, more: Vec::new() }
+    }
+
+    /// This problem and the further ones, one by one.
+    pub fn into_all(mut self) -> Vec<BuildError> {
+        let more = std::mem::take(&mut self.more);
+        std::iter::once(self).chain(more.into_iter().flat_map(BuildError::into_all)).collect()
     }
 
     /// Adds what to do.
     pub fn help(mut self, help: impl Into<String>) -> Self {
         self.help = Some(help.into());
         self
+    }
+}
+
+/// Collects every problem of a node's parameters, so a check reports them
+/// all at once rather than the first.
+#[derive(Debug, Default)]
+pub struct Problems(Vec<BuildError>);
+
+impl Problems {
+    /// Adds a problem.
+    pub fn push(&mut self, error: BuildError) {
+        self.0.push(error);
+    }
+
+    /// Adds the problem `error` makes unless `ok`.
+    pub fn require(&mut self, ok: bool, error: impl FnOnce() -> BuildError) {
+        if !ok {
+            self.0.push(error());
+        }
+    }
+
+    /// Adds the problems of a check that may have failed.
+    pub fn merge(&mut self, result: Result<(), BuildError>) {
+        if let Err(error) = result {
+            self.0.extend(error.into_all());
+        }
+    }
+
+    /// Every problem as one error (the first, with the rest in `more`), or `Ok`.
+    pub fn finish(self) -> Result<(), BuildError> {
+        let mut problems = self.0.into_iter();
+        match problems.next() {
+            None => Ok(()),
+            Some(mut first) => {
+                first.more.extend(problems);
+                Err(first)
+            }
+        }
     }
 }
 

@@ -66,6 +66,26 @@ pub struct ParamSpec {
     pub minimum: Option<f64>,
     /// Largest allowed value, for numbers.
     pub maximum: Option<f64>,
+    /// The range of the Rust integer type behind an integer parameter
+    /// (`u32`: 0 to 4294967295), checked like `minimum` and `maximum`.
+    #[serde(skip)]
+    pub integer_range: Option<(f64, f64)>,
+}
+
+impl ParamSpec {
+    /// A parameter of type `ty` with no default, range or doc, for plugins and tests.
+    pub fn new(name: impl Into<String>, ty: ParamType) -> Self {
+        Self {
+            name: name.into(),
+            ty,
+            required: false,
+            default: None,
+            doc: String::new(),
+            minimum: None,
+            maximum: None,
+            integer_range: None,
+        }
+    }
 }
 
 /// Reads the parameter list and the top-level doc out of a config's JSON schema.
@@ -86,9 +106,32 @@ pub fn from_schema(schema: &Json) -> (String, Vec<ParamSpec>) {
             doc: prop.get("description").and_then(Json::as_str).unwrap_or_default().to_string(),
             minimum: prop.get("minimum").and_then(Json::as_f64),
             maximum: prop.get("maximum").and_then(Json::as_f64),
+            integer_range: format_of(prop).and_then(integer_range),
         })
         .collect();
     (doc, params)
+}
+
+/// The schema's `format` of a property, looking through `Option`.
+fn format_of(prop: &Json) -> Option<&str> {
+    if let Some(format) = prop.get("format").and_then(Json::as_str) {
+        return Some(format);
+    }
+    prop.get("anyOf")?.as_array()?.iter().find_map(|variant| variant.get("format").and_then(Json::as_str))
+}
+
+/// The range of the integer type schemars names by `format`.
+fn integer_range(format: &str) -> Option<(f64, f64)> {
+    Some(match format {
+        "uint8" => (0.0, u8::MAX as f64),
+        "uint16" => (0.0, u16::MAX as f64),
+        "uint32" => (0.0, u32::MAX as f64),
+        "uint64" | "uint" | "uint128" => (0.0, f64::INFINITY),
+        "int8" => (i8::MIN as f64, i8::MAX as f64),
+        "int16" => (i16::MIN as f64, i16::MAX as f64),
+        "int32" => (i32::MIN as f64, i32::MAX as f64),
+        _ => return None,
+    })
 }
 
 fn param_type(prop: &Json) -> ParamType {
@@ -159,6 +202,13 @@ pub fn check_params(
 
 fn check_value(spec: &ParamSpec, value: &Spanned<toml::Value>) -> Option<Diagnostic> {
     let v = value.get_ref();
+    if let Some(bad) = non_finite(v) {
+        return Some(
+            Diagnostic::at(value.span(), format!("`{}` cannot be {bad}", spec.name))
+                .label("not a finite number")
+                .help(format!("parameters take finite numbers; {}: {}", spec.name, spec.doc)),
+        );
+    }
     let number = v.as_integer().map(|n| n as f64).or_else(|| v.as_float());
     let type_ok = match &spec.ty {
         ParamType::Bool => v.is_bool(),
@@ -190,6 +240,14 @@ fn check_value(spec: &ParamSpec, value: &Spanned<toml::Value>) -> Option<Diagnos
         );
     }
     let n = number?;
+    if let Some((lo, hi)) = spec.integer_range.filter(|(lo, hi)| n < *lo || n > *hi) {
+        let range = if hi.is_finite() { format!("between {lo} and {hi}") } else { format!("at least {lo}") };
+        return Some(
+            Diagnostic::at(value.span(), format!("`{}` is out of range", spec.name))
+                .label(format!("must be {range}"))
+                .help(format!("{}: {}", spec.name, spec.doc)),
+        );
+    }
     let below = spec.minimum.is_some_and(|min| n < min);
     let above = spec.maximum.is_some_and(|max| n > max);
     (below || above).then(|| {
@@ -203,6 +261,16 @@ fn check_value(spec: &ParamSpec, value: &Spanned<toml::Value>) -> Option<Diagnos
             .label(format!("must be {range}"))
             .help(format!("{}: {}", spec.name, spec.doc))
     })
+}
+
+/// The first NaN or infinity in a value, arrays and tables included.
+fn non_finite(v: &toml::Value) -> Option<f64> {
+    match v {
+        toml::Value::Float(f) if !f.is_finite() => Some(*f),
+        toml::Value::Array(items) => items.iter().find_map(non_finite),
+        toml::Value::Table(table) => table.values().find_map(non_finite),
+        _ => None,
+    }
 }
 
 fn v_text(v: &toml::Value) -> String {
@@ -279,7 +347,7 @@ mod tests {
             .map(|(k, v)| {
                 (
                     Spanned::new(k.span(), k.get_ref().to_string()),
-                    Spanned::new(v.span(), crate::spec::to_toml_value(v.get_ref())),
+                    Spanned::new(v.span(), crate::spec::to_toml_value(v.get_ref()).unwrap()),
                 )
             })
             .collect();

@@ -11,7 +11,7 @@ use petgraph::algo::tarjan_scc;
 use petgraph::graph::DiGraph;
 
 use crate::diagnostic::{Diagnostic, Diagnostics, suggestion};
-use crate::node::NodeImpl;
+use crate::node::{NodeImpl, StopToken};
 use crate::operator::{BuildContext, BuildError, NodeKind, OperatorDescriptor, Registry};
 use crate::params::check_params;
 use crate::payload::PortType;
@@ -78,8 +78,17 @@ struct RawEdge {
 /// Checks `spec` against `registry`, reporting every problem at once.
 pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics> {
     let mut errors = spec.problems.clone();
-    let ops: Vec<Option<Arc<OperatorDescriptor>>> =
-        spec.nodes.iter().map(|node| resolve_operator(node, registry, &mut errors)).collect();
+    let mut params_ok = Vec::new();
+    let ops: Vec<Option<Arc<OperatorDescriptor>>> = spec
+        .nodes
+        .iter()
+        .map(|node| {
+            let before = errors.len();
+            let op = resolve_operator(node, registry, &mut errors);
+            params_ok.push(op.is_some() && errors.len() == before);
+            op
+        })
+        .collect();
     let index: HashMap<&str, usize> =
         spec.nodes.iter().enumerate().map(|(i, n)| (n.name.get_ref().as_str(), i)).collect();
     let edges = resolve_edges(&spec, &ops, &index, &mut errors);
@@ -87,6 +96,18 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
     let order = topological_order(&spec, &edges, &mut errors);
     let output_types = resolve_types(&spec, &ops, &edges, &order, &mut errors);
     if !errors.is_empty() {
+        // The graph is wrong already: add what the operators' own checks
+        // find in the nodes whose parameters are well-typed, so one run of
+        // `flow check` shows every problem.
+        for (i, ((node, op), ok)) in spec.nodes.iter().zip(&ops).zip(&params_ok).enumerate() {
+            if let (Some(op), true) = (op, ok) {
+                let mut ctx = BuildContext::standalone(node.name.get_ref(), spec.file.dir());
+                ctx.wired_inputs = (0..op.inputs.len()).map(|p| edges.iter().any(|e| e.to == (i, p))).collect();
+                if let Err(err) = op.factory.check(&node.params_table(), &ctx) {
+                    errors.extend(build_diagnostics(node, &op.name, err));
+                }
+            }
+        }
         return Err(Diagnostics { file: spec.file.clone(), items: sorted(errors) });
     }
     let ops: Vec<_> = ops.into_iter().flatten().collect();
@@ -369,43 +390,55 @@ impl Plan {
     /// The context tier of `flow check`: every node's operator checks what
     /// its parameters refer to (files, devices), without starting anything.
     pub fn check_context(&self) -> Result<(), Diagnostics> {
-        self.each_node(|node, ctx| node.op.factory.check(&node.params, ctx).map(|_| ())).map(|_| ())
+        self.each_node(&StopToken::default(), |node, ctx| node.op.factory.check(&node.params, ctx)).map(|_| ())
     }
 
-    /// Builds every node.
-    pub fn build_nodes(&self) -> Result<Vec<NodeImpl>, Diagnostics> {
-        self.each_node(|node, ctx| node.op.factory.build(&node.params, ctx))
+    /// Builds every node, after checking them all: no node opens an output
+    /// while another's parameters are still wrong. `stop` is the run's token.
+    pub fn build_nodes(&self, stop: &StopToken) -> Result<Vec<NodeImpl>, Diagnostics> {
+        self.check_context()?;
+        self.each_node(stop, |node, ctx| node.op.factory.build(&node.params, ctx))
     }
 
     fn each_node<T>(
         &self,
+        stop: &StopToken,
         mut f: impl FnMut(&PlannedNode, &BuildContext) -> Result<T, BuildError>,
     ) -> Result<Vec<T>, Diagnostics> {
+        let mut wired: Vec<Vec<bool>> = self.nodes.iter().map(|n| vec![false; n.op.inputs.len()]).collect();
+        for e in &self.edges {
+            wired[e.to.0][e.to.1] = true;
+        }
         let mut errors = Vec::new();
         let mut built = Vec::new();
-        for (index, (node, spec)) in self.nodes.iter().zip(&self.spec.nodes).enumerate() {
-            let wired_inputs =
-                (0..node.op.inputs.len()).map(|port| self.edges.iter().any(|e| e.to == (index, port))).collect();
+        for ((node, spec), wired_inputs) in self.nodes.iter().zip(&self.spec.nodes).zip(wired) {
             let ctx = BuildContext {
                 node: node.name.clone(),
                 graph_dir: self.spec.file.dir().to_owned(),
                 live: node.live,
                 wired_inputs,
+                stop: stop.clone(),
             };
             match f(node, &ctx) {
                 Ok(value) => built.push(value),
-                Err(err) => errors.push(self.build_diagnostic(spec, &node.op.name, err)),
+                Err(err) => errors.extend(build_diagnostics(spec, &node.op.name, err)),
             }
         }
         if errors.is_empty() { Ok(built) } else { Err(Diagnostics { file: self.spec.file.clone(), items: errors }) }
     }
+}
 
-    fn build_diagnostic(&self, spec: &NodeSpec, op: &str, err: BuildError) -> Diagnostic {
-        let span = err.param.as_deref().and_then(|p| spec.param_span(p)).unwrap_or_else(|| spec.op.span());
-        let diagnostic = Diagnostic::at(span, format!("node `{}` ({op}): {}", spec.name.get_ref(), err.message));
-        match err.help {
-            Some(help) => diagnostic.help(help),
-            None => diagnostic,
-        }
-    }
+/// One diagnostic per problem of a node, each at its parameter.
+fn build_diagnostics(spec: &NodeSpec, op: &str, err: BuildError) -> Vec<Diagnostic> {
+    err.into_all()
+        .into_iter()
+        .map(|err| {
+            let span = err.param.as_deref().and_then(|p| spec.param_span(p)).unwrap_or_else(|| spec.op.span());
+            let diagnostic = Diagnostic::at(span, format!("node `{}` ({op}): {}", spec.name.get_ref(), err.message));
+            match err.help {
+                Some(help) => diagnostic.help(help),
+                None => diagnostic,
+            }
+        })
+        .collect()
 }

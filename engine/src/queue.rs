@@ -62,6 +62,8 @@ pub struct EdgeCounters {
     pub high_water: usize,
     /// Nanoseconds a source thread spent waiting for room (policy `block`).
     pub blocked_ns: u64,
+    /// Messages discarded because the drain after a stop ran out of time.
+    pub discarded: u64,
 }
 
 /// Something to wake when an edge changes: a scheduled task.
@@ -111,6 +113,9 @@ pub(crate) struct Edge {
     producer_waiting: AtomicBool,
     /// The consumer's merge waits on this edge's producer watermark.
     pub(crate) wants_watermark: AtomicBool,
+    /// The drain after a stop ran out of time: what is queued or offered is
+    /// discarded (counted) and the consumer sees the stream end. Set under the lock.
+    discarding: AtomicBool,
 }
 
 impl Edge {
@@ -132,6 +137,7 @@ impl Edge {
             len: AtomicUsize::new(0),
             producer_waiting: AtomicBool::new(false),
             wants_watermark: AtomicBool::new(false),
+            discarding: AtomicBool::new(false),
         }
     }
 
@@ -155,10 +161,14 @@ impl Edge {
         }
         let mut waited_ns = 0;
         state.counters.offered += 1;
+        if self.discarding.load(Ordering::SeqCst) {
+            state.counters.discarded += 1;
+            return 0;
+        }
         match self.policy {
             Policy::Block if self.producer.is_none() && self.full() => {
                 let waited = Instant::now();
-                while !state.consumer_gone {
+                while !state.consumer_gone && !self.discarding.load(Ordering::SeqCst) {
                     // Announce the wait, then look again: a consumer that
                     // made room before seeing the flag is seen here.
                     self.producer_waiting.store(true, Ordering::SeqCst);
@@ -169,7 +179,10 @@ impl Edge {
                 }
                 waited_ns = waited.elapsed().as_nanos() as u64;
                 state.counters.blocked_ns += waited_ns;
-                if state.consumer_gone {
+                if self.discarding.load(Ordering::SeqCst) {
+                    state.counters.discarded += 1;
+                }
+                if state.consumer_gone || self.discarding.load(Ordering::SeqCst) {
                     return waited_ns;
                 }
             }
@@ -208,12 +221,15 @@ impl Edge {
             return true;
         }
         self.producer_waiting.store(true, Ordering::SeqCst);
-        !self.full() || self.lock().consumer_gone
+        !self.full() || { self.lock().consumer_gone || self.discarding.load(Ordering::SeqCst) }
     }
 
     /// Moves what is queued into the consumer's `buffer`.
     pub(crate) fn take(&self, buffer: &mut VecDeque<Message>) -> Taken {
         let mut state = self.lock();
+        if self.discarding.load(Ordering::SeqCst) {
+            return Taken::Ended;
+        }
         if state.queue.is_empty() {
             return if state.closed { Taken::Ended } else { Taken::Empty };
         }
@@ -268,6 +284,33 @@ impl Edge {
     }
 
     /// Wakes the consumer if its merge waits on this edge's watermark.
+    /// Ends the stream for the consumer now: what is queued, and whatever is
+    /// offered from here on, is discarded and counted. For a stop whose drain
+    /// ran out of time.
+    pub(crate) fn discard(&self) {
+        let mut state = self.lock();
+        self.discarding.store(true, Ordering::SeqCst);
+        let queued = state.queue.len();
+        state.queue.clear();
+        state.counters.discarded += queued as u64;
+        self.len.fetch_sub(queued, Ordering::SeqCst);
+        drop(state);
+        self.wake_producer();
+        self.consumer.wake();
+    }
+
+    /// Whether [`Edge::discard`] was called.
+    pub(crate) fn is_discarding(&self) -> bool {
+        self.discarding.load(Ordering::Relaxed)
+    }
+
+    /// Counts messages the consumer had taken but drops unread after
+    /// [`Edge::discard`]; `buffered` of them were not yet [`Edge::consumed`].
+    pub(crate) fn discarded_taken(&self, count: usize, buffered: usize) {
+        self.lock().counters.discarded += count as u64;
+        self.len.fetch_sub(buffered, Ordering::SeqCst);
+    }
+
     pub(crate) fn watermark_raised(&self) {
         if self.wants_watermark.load(Ordering::SeqCst) && self.wants_watermark.swap(false, Ordering::SeqCst) {
             self.consumer.wake();

@@ -66,10 +66,29 @@ pub struct Running {
     queues: Vec<Arc<Edge>>,
 }
 
+/// Why a run could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    /// A node could not be built: its parameters or what they refer to.
+    #[error("{0}")]
+    Invalid(#[from] Diagnostics),
+    /// The system refused a thread.
+    #[error(
+        "cannot start a thread for {what}: {error} (the system's thread or memory limit; fewer sources or `--workers` may help)"
+    )]
+    Thread {
+        /// What the thread was for.
+        what: String,
+        /// The system's error.
+        error: std::io::Error,
+    },
+}
+
 /// Builds every node of `plan` and starts them.
-pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> {
-    let built = plan.build_nodes()?;
+pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, StartError> {
     let stop = StopToken::default();
+    let built = plan.build_nodes(&stop)?;
+    stop.mark_started();
     let watermarks: Vec<Arc<AtomicI64>> = plan.nodes.iter().map(|_| Arc::new(AtomicI64::new(i64::MIN))).collect();
 
     // Every node but the sources is a task.
@@ -81,7 +100,11 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
             tasks - 1
         }));
     }
-    let workers = options.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get())).max(1);
+    // More workers than tasks would only sleep.
+    let workers = options
+        .workers
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()))
+        .clamp(1, tasks.max(1));
     let pool = Pool::new(tasks, workers);
 
     let mut outputs: Vec<Vec<OutputPort>> = plan
@@ -133,11 +156,16 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
                 let outputs = Outputs::new(ports, watermarks[id].clone(), pacer);
                 let counter = Arc::new(AtomicU64::new(0));
                 sent.push(counter.clone());
-                let thread = std::thread::Builder::new()
+                let spawned = std::thread::Builder::new()
                     .name(format!("flow:{}", planned.name))
-                    .spawn(move || runner.run_source(source, outputs, &counter, &slot))
-                    .expect("spawn a source thread");
-                threads.push(thread);
+                    .spawn(move || runner.run_source(source, outputs, &counter, &slot));
+                match spawned {
+                    Ok(thread) => threads.push(thread),
+                    Err(error) => {
+                        abort_started(&stop, &queues, threads);
+                        return Err(StartError::Thread { what: format!("source `{}`", planned.name), error });
+                    }
+                }
             }
             node => {
                 let outputs = Outputs::new(ports, watermarks[id].clone(), None);
@@ -146,7 +174,13 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
             }
         }
     }
-    threads.extend(pool.spawn_workers(workers));
+    match pool.spawn_workers(workers) {
+        Ok(workers) => threads.extend(workers),
+        Err(error) => {
+            abort_started(&stop, &queues, threads);
+            return Err(StartError::Thread { what: "the workers".into(), error });
+        }
+    }
 
     let names = |(node, port): (usize, usize), outputs: bool| {
         let n = &plan.nodes[node];
@@ -178,8 +212,17 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, Diagnostics> 
     })
 }
 
+/// Stops what a start that failed half-way had started, and waits for it.
+fn abort_started(stop: &StopToken, queues: &[Arc<Edge>], threads: Vec<JoinHandle<()>>) {
+    stop.fail();
+    queues.iter().for_each(|q| q.discard());
+    for thread in threads {
+        let _ = thread.join();
+    }
+}
+
 /// Builds, runs and waits for `plan`.
-pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunReport, Diagnostics> {
+pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunReport, StartError> {
     Ok(start(plan, options)?.wait())
 }
 
@@ -218,6 +261,25 @@ impl Running {
             .collect();
         let list = |items: &[String]| if items.is_empty() { "none".to_string() } else { items.join("; ") };
         format!("full queues: {}; merges waiting: {}", list(&full), list(&waiting))
+    }
+
+    /// Ends the drain after a stop now: every queue drops what it holds
+    /// (counted as discarded), every node sees its inputs end, and sinks
+    /// finish with what they already have. For a stop that must not wait for
+    /// a slow operator or a stalled graph.
+    pub fn abort(&self) {
+        self.stop.stop();
+        self.queues.iter().for_each(|q| q.discard());
+    }
+
+    /// The nodes that have not finished yet, by name.
+    pub fn unfinished(&self) -> Vec<&str> {
+        self.outcomes
+            .iter()
+            .zip(&self.node_names)
+            .filter(|(slot, _)| slot.lock().unwrap_or_else(|p| p.into_inner()).is_none())
+            .map(|(_, (name, _))| name.as_str())
+            .collect()
     }
 
     /// Whether every node has finished.
@@ -301,7 +363,7 @@ impl NodeRunner {
         tracing::error!(%error, "node failed; stopping the graph");
         // The first error is the cause; later ones (e.g. from closing) follow from it.
         self.failure.get_or_insert(error);
-        self.stop.stop();
+        self.stop.fail();
         None
     }
 

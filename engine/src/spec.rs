@@ -121,15 +121,8 @@ pub struct GraphSpec {
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
     /// The file could not be read.
-    #[error(
-        "cannot read graph file `{path}`: {error}\n  help: check the path; the graphs that ship with flow are in graphs/"
-    )]
-    Read {
-        /// The path given.
-        path: String,
-        /// The OS error.
-        error: std::io::Error,
-    },
+    #[error("cannot read the graph file: {0}\n  help: check the path; the graphs that ship with flow are in graphs/")]
+    Read(crate::files::FileError),
     /// The file has problems, each with its position.
     #[error("{0}")]
     Invalid(Diagnostics),
@@ -138,8 +131,7 @@ pub enum LoadError {
 impl GraphSpec {
     /// Reads and parses a graph file.
     pub fn load(path: &Path) -> Result<Self, LoadError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|error| LoadError::Read { path: path.display().to_string(), error })?;
+        let text = crate::files::read_text(path, crate::files::MAX_GRAPH_BYTES).map_err(LoadError::Read)?;
         Self::parse(SourceFile { path: path.to_owned(), text }).map_err(LoadError::Invalid)
     }
 
@@ -219,8 +211,8 @@ fn parse_settings(value: &Spanned<DeValue<'_>>, settings: &mut GraphSettings, er
                 Some(name) => settings.name = name.to_string(),
                 None => errors.push(expected(value, "a string")),
             },
-            "capacity" => settings.capacity = positive_integer(value, errors),
-            "lateness_ms" => settings.lateness = positive_integer(value, errors).map(duration_ms),
+            "capacity" => settings.capacity = capacity(value, errors),
+            "lateness_ms" => settings.lateness = positive_integer("lateness_ms", value, errors).map(duration_ms),
             other => errors.push(
                 Diagnostic::at(key.span(), format!("unknown graph setting `{other}`"))
                     .help(suggestion(other, ["name", "capacity", "lateness_ms"])),
@@ -289,10 +281,15 @@ fn parse_node(
                 }
                 None => errors.push(expected(value, "a table: inputs.PORT = \"node.port\"")),
             },
-            other => params.push((
-                Spanned::new(key.span(), other.to_string()),
-                Spanned::new(value.span(), to_toml_value(value.get_ref())),
-            )),
+            other => match to_toml_value(value.get_ref()) {
+                Ok(parsed) => {
+                    params.push((Spanned::new(key.span(), other.to_string()), Spanned::new(value.span(), parsed)))
+                }
+                Err(problem) => errors.push(
+                    Diagnostic::at(value.span(), format!("`{other}`: {problem}"))
+                        .help("give a value within range; `flow inspect OP` shows each parameter's range"),
+                ),
+            },
         }
     }
     let Some(op) = op else {
@@ -333,9 +330,9 @@ fn parse_input(
             for (key, value) in table {
                 match key.get_ref().as_ref() {
                     "from" => from = parse_port_ref(value, errors),
-                    "capacity" => capacity = positive_integer(value, errors).map(|c| Spanned::new(value.span(), c)),
+                    "capacity" => capacity = self::capacity(value, errors).map(|c| Spanned::new(value.span(), c)),
                     "policy" => policy = parse_policy(value, errors),
-                    "lateness_ms" => lateness = positive_integer(value, errors).map(duration_ms),
+                    "lateness_ms" => lateness = positive_integer("lateness_ms", value, errors).map(duration_ms),
                     other => errors.push(
                         Diagnostic::at(key.span(), format!("unknown edge setting `{other}`"))
                             .help(suggestion(other, ["from", "capacity", "policy", "lateness_ms"])),
@@ -387,14 +384,50 @@ fn parse_policy(value: &Spanned<DeValue<'_>>, errors: &mut Vec<Diagnostic>) -> O
     }
 }
 
-fn positive_integer(value: &Spanned<DeValue<'_>>, errors: &mut Vec<Diagnostic>) -> Option<usize> {
-    let parsed = value.get_ref().as_integer().and_then(|i| i64::from_str_radix(i.as_str(), i.radix()).ok());
+/// The deepest queue a graph may ask for: more would only hide a slow stage
+/// behind memory (a 1280x720 stereo pair is 1.8 MB).
+pub const MAX_CAPACITY: usize = 1 << 20;
+/// The longest lateness bound, ms (a day).
+const MAX_LATENESS_MS: usize = 86_400_000;
+
+fn capacity(value: &Spanned<DeValue<'_>>, errors: &mut Vec<Diagnostic>) -> Option<usize> {
+    let capacity = positive_integer("capacity", value, errors)?;
+    if capacity > MAX_CAPACITY {
+        errors.push(
+            Diagnostic::at(value.span(), format!("`capacity` = {capacity} is more than {MAX_CAPACITY}"))
+                .help("a queue that deep hides a slow stage behind memory; give a smaller capacity or another policy"),
+        );
+        return None;
+    }
+    Some(capacity)
+}
+
+fn positive_integer(key: &str, value: &Spanned<DeValue<'_>>, errors: &mut Vec<Diagnostic>) -> Option<usize> {
+    let parsed =
+        value.get_ref().as_integer().and_then(|i| i64::from_str_radix(&i.as_str().replace('_', ""), i.radix()).ok());
     match parsed {
-        Some(n) if n > 0 => Some(n as usize),
-        _ => {
-            errors.push(expected(value, "a positive integer"));
+        Some(n) if n > 0 && (key != "lateness_ms" || n as usize <= MAX_LATENESS_MS) => Some(n as usize),
+        Some(n) => {
+            errors.push(Diagnostic::at(value.span(), format!("`{key}` must be a positive integer, got {n}")).help(
+                format!("`{key}` counts from 1{}", if key == "lateness_ms" { " to 86400000 (a day)" } else { "" }),
+            ));
             None
         }
+        None => {
+            errors.push(
+                Diagnostic::at(value.span(), format!("`{key}` must be a positive integer, found {}", describe(value)))
+                    .help(format!("e.g. `{key} = 16`")),
+            );
+            None
+        }
+    }
+}
+
+/// What a value is, for messages: its type, and the digits of an integer too big to read.
+fn describe(value: &Spanned<DeValue<'_>>) -> String {
+    match value.get_ref() {
+        DeValue::Integer(i) => format!("{}, which does not fit in 64 bits", i.as_str()),
+        other => other.type_str().to_string(),
     }
 }
 
@@ -407,18 +440,30 @@ fn expected(value: &Spanned<DeValue<'_>>, what: &str) -> Diagnostic {
 }
 
 /// Converts a spanned TOML value into a plain one.
-pub fn to_toml_value(value: &DeValue<'_>) -> toml::Value {
-    match value {
+pub fn to_toml_value(value: &DeValue<'_>) -> Result<toml::Value, String> {
+    Ok(match value {
         DeValue::String(s) => toml::Value::String(s.to_string()),
-        DeValue::Integer(i) => toml::Value::Integer(i64::from_str_radix(i.as_str(), i.radix()).unwrap_or(i64::MAX)),
-        DeValue::Float(f) => toml::Value::Float(f.as_str().replace('_', "").parse().unwrap_or(f64::NAN)),
+        DeValue::Integer(i) => {
+            let digits = i.as_str().replace('_', "");
+            toml::Value::Integer(i64::from_str_radix(&digits, i.radix()).map_err(|_| {
+                format!("{} does not fit in a 64-bit integer ({} to {})", i.as_str(), i64::MIN, i64::MAX)
+            })?)
+        }
+        DeValue::Float(f) => toml::Value::Float(
+            f.as_str().replace('_', "").parse().map_err(|_| format!("{} is not a number flow can read", f.as_str()))?,
+        ),
         DeValue::Boolean(b) => toml::Value::Boolean(*b),
         DeValue::Datetime(d) => toml::Value::Datetime(*d),
-        DeValue::Array(items) => toml::Value::Array(items.iter().map(|v| to_toml_value(v.get_ref())).collect()),
+        DeValue::Array(items) => {
+            toml::Value::Array(items.iter().map(|v| to_toml_value(v.get_ref())).collect::<Result<_, _>>()?)
+        }
         DeValue::Table(table) => toml::Value::Table(
-            table.iter().map(|(k, v)| (k.get_ref().to_string(), to_toml_value(v.get_ref()))).collect(),
+            table
+                .iter()
+                .map(|(k, v)| Ok((k.get_ref().to_string(), to_toml_value(v.get_ref())?)))
+                .collect::<Result<_, String>>()?,
         ),
-    }
+    })
 }
 
 #[cfg(test)]

@@ -146,20 +146,25 @@ impl Pool {
         self.tasks[id].wake();
     }
 
-    /// Starts `workers` threads; they end once every task has finished.
-    pub(crate) fn spawn_workers(self: &Arc<Self>, workers: usize) -> Vec<std::thread::JoinHandle<()>> {
+    /// Starts `workers` threads; they end once every task has finished. If
+    /// the system refuses a thread, the pool runs on those it got (at least one).
+    pub(crate) fn spawn_workers(self: &Arc<Self>, workers: usize) -> std::io::Result<Vec<std::thread::JoinHandle<()>>> {
         if self.tasks.is_empty() {
-            return Vec::new();
+            return Ok(Vec::new());
         }
-        (0..workers)
-            .map(|i| {
-                let pool = self.clone();
-                std::thread::Builder::new()
-                    .name(format!("flow:worker{i}"))
-                    .spawn(move || pool.work(workers))
-                    .expect("spawn a worker")
-            })
-            .collect()
+        let mut threads = Vec::new();
+        for i in 0..workers {
+            let pool = self.clone();
+            match std::thread::Builder::new().name(format!("flow:worker{i}")).spawn(move || pool.work(workers)) {
+                Ok(thread) => threads.push(thread),
+                Err(err) if threads.is_empty() => return Err(err),
+                Err(err) => {
+                    tracing::warn!(%err, started = threads.len(), asked = workers, "could not start every worker");
+                    break;
+                }
+            }
+        }
+        Ok(threads)
     }
 
     fn work(&self, workers: usize) {

@@ -9,7 +9,7 @@
 mod convert;
 mod node;
 
-use std::ffi::{CStr, CString, c_char};
+use std::ffi::{CString, c_char};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -74,24 +74,35 @@ pub fn live_counts() -> (usize, usize) {
     (LIVE_STATES.load(Ordering::SeqCst), LIVE_BUFFERS.load(Ordering::SeqCst))
 }
 
-/// A declaration pointer that outlives nothing: the library it points into is
-/// held next to it.
+/// The most operators one library may declare, and ports and parameters one
+/// operator may: far above any real plugin, and a bound on what a corrupt
+/// declaration can make the host read.
+const MAX_OPERATORS: u32 = 4096;
+const MAX_PORTS: u32 = 64;
+const MAX_PARAMS: u32 = 256;
+/// The longest string (name, doc, default) read from a declaration, bytes.
+const MAX_TEXT: usize = 64 * 1024;
+
+/// An operator's entry points, checked non-null when the library is loaded.
 #[derive(Clone, Copy)]
-struct DeclPtr(*const abi::FlowOperatorDecl);
+pub(super) struct EntryPoints {
+    pub(super) kind: u32,
+    pub(super) create: abi::CreateFn,
+    pub(super) process: abi::ProcessFn,
+    pub(super) finish: Option<abi::FinishFn>,
+    pub(super) destroy: abi::DestroyFn,
+}
 
-// The declaration is immutable and valid while the library is loaded.
-unsafe impl Send for DeclPtr {}
-unsafe impl Sync for DeclPtr {}
-
-/// One plugin operator: its library, its declaration and its parameters' ABI types.
+/// One plugin operator: its library, its entry points and its parameters' ABI types.
 struct PluginOperator {
     library: Arc<Library>,
-    decl: DeclPtr,
+    entry: EntryPoints,
     name: String,
     params: Vec<(ParamSpec, u32, abi::FlowParamValue)>,
 }
 
-// The default values' string pointers point into the library's static data.
+// SAFETY: the default values' string pointers point into the library's
+// static data, which is immutable and lives as long as `library`.
 unsafe impl Send for PluginOperator {}
 unsafe impl Sync for PluginOperator {}
 
@@ -130,8 +141,23 @@ pub fn load(path: &Path) -> Result<Vec<OperatorDescriptor>, PluginError> {
         .map_err(|_| invalid("it does not export `flow_plugin_declare`".into()))?;
     // SAFETY: version 1 promises a declaration that lives as long as the library.
     let plugin = unsafe { declare().as_ref() }.ok_or_else(|| invalid("flow_plugin_declare returned null".into()))?;
-    let operators = unsafe { slice(plugin.operators, plugin.operator_count) }.map_err(invalid)?;
-    operators.iter().map(|decl| describe(path, &library, decl).map_err(invalid)).collect()
+    let operators =
+        unsafe { slice(plugin.operators, plugin.operator_count, MAX_OPERATORS, "operators") }.map_err(invalid)?;
+    let described: Vec<OperatorDescriptor> =
+        operators.iter().map(|decl| describe(path, &library, decl).map_err(invalid)).collect::<Result<_, _>>()?;
+    unique(described.iter().map(|op| op.name.as_str()), "operator").map_err(invalid)?;
+    Ok(described)
+}
+
+/// Fails on the first name that appears twice.
+fn unique<'a>(names: impl Iterator<Item = &'a str>, what: &str) -> Result<(), String> {
+    let mut seen = std::collections::HashSet::new();
+    for name in names {
+        if !seen.insert(name) {
+            return Err(format!("two {what}s are called `{name}`"));
+        }
+    }
+    Ok(())
 }
 
 /// Loads every library of a graph's `[plugins]` table into `registry`;
@@ -165,10 +191,11 @@ pub fn load_into(registry: &mut Registry, path: &Path) -> Result<usize, Box<dyn 
 
 /// # Safety
 /// `ptr` must point to `count` valid items (or be anything when `count` is 0).
-unsafe fn slice<'a, T>(ptr: *const T, count: u32) -> Result<&'a [T], String> {
+unsafe fn slice<'a, T>(ptr: *const T, count: u32, max: u32, what: &str) -> Result<&'a [T], String> {
     match (count, ptr.is_null()) {
         (0, _) => Ok(&[]),
-        (_, true) => Err(format!("a list of {count} items is a null pointer")),
+        (n, _) if n > max => Err(format!("it declares {n} {what}, more than the {max} allowed")),
+        (_, true) => Err(format!("a list of {count} {what} is a null pointer")),
         // SAFETY: the caller promises `count` items.
         _ => Ok(unsafe { std::slice::from_raw_parts(ptr, count as usize) }),
     }
@@ -180,45 +207,80 @@ unsafe fn text(ptr: *const c_char, what: &str) -> Result<String, String> {
     if ptr.is_null() {
         return Err(format!("{what} is null"));
     }
-    // SAFETY: the ABI requires NUL-terminated strings.
-    let raw = unsafe { CStr::from_ptr(ptr) };
-    raw.to_str().map(str::to_owned).map_err(|_| format!("{what} is not UTF-8"))
+    // Bounded: a string whose NUL is not within MAX_TEXT bytes is refused
+    // rather than read on through the library's memory.
+    // SAFETY: the ABI requires NUL-terminated strings, so every byte up to the NUL is readable.
+    let len = (0..MAX_TEXT)
+        .find(|&i| unsafe { *ptr.add(i) } == 0)
+        .ok_or_else(|| format!("{what} is longer than {MAX_TEXT} bytes (or lacks its NUL)"))?;
+    // SAFETY: the `len` bytes before the NUL were just read.
+    let bytes = unsafe { std::slice::from_raw_parts(ptr.cast::<u8>(), len) };
+    std::str::from_utf8(bytes).map(str::to_owned).map_err(|_| format!("{what} is not UTF-8"))
+}
+
+/// A name graphs write: non-empty, no NUL, no surrounding blanks.
+fn name(ptr: *const c_char, what: &str) -> Result<String, String> {
+    // SAFETY: declarations hold NUL-terminated strings or null.
+    let name = unsafe { text(ptr, what) }?;
+    if name.trim().is_empty() || name.trim() != name {
+        return Err(format!("{what} `{name}` is empty or has blanks around it"));
+    }
+    Ok(name)
+}
+
+/// An optional string: null reads as empty.
+fn optional_text(ptr: *const c_char, what: &str) -> Result<String, String> {
+    // SAFETY: declarations hold NUL-terminated strings or null.
+    if ptr.is_null() { Ok(String::new()) } else { unsafe { text(ptr, what) } }
 }
 
 fn port_type(code: u32) -> Result<PortType, String> {
     PortType::ALL.get(code as usize).copied().ok_or_else(|| format!("unknown port type {code}"))
 }
 
-fn ports(ptr: *const abi::FlowPortDecl, count: u32, op: &str) -> Result<Vec<PortSpec>, String> {
+fn ports(ptr: *const abi::FlowPortDecl, count: u32, op: &str, what: &str) -> Result<Vec<PortSpec>, String> {
     // SAFETY: the declaration promises `count` ports.
-    let decls = unsafe { slice(ptr, count) }?;
-    decls
+    let decls = unsafe { slice(ptr, count, MAX_PORTS, what) }?;
+    let ports = decls
         .iter()
         .map(|p| {
-            let name = unsafe { text(p.name, &format!("a port name of `{op}`")) }?;
-            let same_as = (!p.same_as.is_null()).then(|| unsafe { text(p.same_as, "same_as") }).transpose()?;
-            let doc = if p.doc.is_null() { String::new() } else { unsafe { text(p.doc, "a port doc") }? };
+            let name = name(p.name, &format!("a port name of `{op}`"))?;
+            let same_as = (!p.same_as.is_null()).then(|| optional_text(p.same_as, "same_as")).transpose()?;
             Ok(PortSpec {
                 name: name.into(),
                 ty: port_type(p.port_type)?,
                 required: p.required != 0,
                 same_as: same_as.map(Into::into),
-                doc: doc.into(),
+                doc: optional_text(p.doc, "a port doc")?.into(),
             })
         })
-        .collect()
+        .collect::<Result<Vec<_>, String>>()?;
+    unique(ports.iter().map(|p| p.name.as_ref()), &format!("{what} of `{op}`")).map(|_| ports)
+}
+
+/// The operator's entry points, refused if a required one is null.
+fn entry_points(decl: &abi::FlowOperatorDecl, op: &str) -> Result<EntryPoints, String> {
+    let missing = |which: &str| format!("operator `{op}` has no `{which}` function (a null pointer)");
+    Ok(EntryPoints {
+        kind: decl.kind,
+        create: decl.create.ok_or_else(|| missing("create"))?,
+        process: decl.process.ok_or_else(|| missing("process"))?,
+        finish: decl.finish,
+        destroy: decl.destroy.ok_or_else(|| missing("destroy"))?,
+    })
 }
 
 fn describe(path: &Path, library: &Arc<Library>, decl: &abi::FlowOperatorDecl) -> Result<OperatorDescriptor, String> {
-    let name = unsafe { text(decl.name, "an operator name") }?;
-    let doc = if decl.doc.is_null() { String::new() } else { unsafe { text(decl.doc, "an operator doc") }? };
+    let name = name(decl.name, "an operator name")?;
+    let doc = optional_text(decl.doc, "an operator doc")?;
     let kind = match decl.kind {
         abi::kind::TRANSFORM => NodeKind::Transform,
         abi::kind::SINK => NodeKind::Sink,
         other => return Err(format!("operator `{name}` has unknown kind {other} (1: transform, 2: sink)")),
     };
-    let inputs = ports(decl.inputs, decl.input_count, &name)?;
-    let outputs = ports(decl.outputs, decl.output_count, &name)?;
+    let entry = entry_points(decl, &name)?;
+    let inputs = ports(decl.inputs, decl.input_count, &name, "inputs")?;
+    let outputs = ports(decl.outputs, decl.output_count, &name, "outputs")?;
     for output in &outputs {
         if let Some(input) = &output.same_as
             && !inputs.iter().any(|i| &i.name == input)
@@ -226,12 +288,18 @@ fn describe(path: &Path, library: &Arc<Library>, decl: &abi::FlowOperatorDecl) -
             return Err(format!("output `{}` of `{name}` follows input `{input}`, which does not exist", output.name));
         }
     }
-    let params = unsafe { slice(decl.params, decl.param_count) }?
+    // SAFETY: the declaration promises `param_count` parameters.
+    let params = unsafe { slice(decl.params, decl.param_count, MAX_PARAMS, "parameters") }?
         .iter()
         .map(|p| param(p, &name))
         .collect::<Result<Vec<_>, String>>()?;
-    let factory =
-        PluginOperator { library: library.clone(), decl: DeclPtr(decl), name: name.clone(), params: params.clone() };
+    unique(params.iter().map(|(spec, _, _)| spec.name.as_str()), &format!("parameter of `{name}`"))?;
+    if let Some((reserved, _, _)) =
+        params.iter().find(|(spec, _, _)| ["op", "inputs", "on_error"].contains(&spec.name.as_str()))
+    {
+        return Err(format!("parameter `{}` of `{name}` is a key every node has", reserved.name));
+    }
+    let factory = PluginOperator { library: library.clone(), entry, name: name.clone(), params: params.clone() };
     Ok(OperatorDescriptor {
         name,
         doc,
@@ -245,27 +313,27 @@ fn describe(path: &Path, library: &Arc<Library>, decl: &abi::FlowOperatorDecl) -
 }
 
 fn param(p: &abi::FlowParamDecl, op: &str) -> Result<(ParamSpec, u32, abi::FlowParamValue), String> {
-    let name = unsafe { text(p.name, &format!("a parameter name of `{op}`")) }?;
+    let name = name(p.name, &format!("a parameter name of `{op}`"))?;
     let d = &p.default_value;
     let (ty, default) = match p.param_type {
         abi::param_type::BOOL => (ParamType::Bool, (d.boolean != 0).to_string()),
         abi::param_type::INTEGER => (ParamType::Integer, d.integer.to_string()),
         abi::param_type::NUMBER => (ParamType::Number, format!("{:?}", d.number)),
-        abi::param_type::STRING => {
-            let value = if d.string.is_null() { String::new() } else { unsafe { text(d.string, "a default") }? };
-            (ParamType::String, format!("{value:?}"))
-        }
+        abi::param_type::STRING => (ParamType::String, format!("{:?}", optional_text(d.string, "a default")?)),
         other => return Err(format!("parameter `{name}` of `{op}` has unknown type {other}")),
     };
-    let doc = if p.doc.is_null() { String::new() } else { unsafe { text(p.doc, "a parameter doc") }? };
+    let bound = |has: u32, value: f64, which: &str| match (has != 0, value.is_finite()) {
+        (false, _) => Ok(None),
+        (true, true) => Ok(Some(value)),
+        (true, false) => Err(format!("parameter `{name}` of `{op}` has a {which} of {value}")),
+    };
     let spec = ParamSpec {
-        name,
-        ty,
         required: p.required != 0,
         default: (p.required == 0).then_some(default),
-        doc,
-        minimum: (p.has_minimum != 0).then_some(p.minimum),
-        maximum: (p.has_maximum != 0).then_some(p.maximum),
+        doc: optional_text(p.doc, "a parameter doc")?,
+        minimum: bound(p.has_minimum, p.minimum, "minimum")?,
+        maximum: bound(p.has_maximum, p.maximum, "maximum")?,
+        ..ParamSpec::new(name.clone(), ty)
     };
     Ok((spec, p.param_type, p.default_value))
 }
@@ -309,6 +377,6 @@ impl Factory for PluginOperator {
 
     fn build(&self, params: &toml::Table, _ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
         let (values, _strings) = self.values(params)?;
-        node::create(self.library.clone(), self.decl.0, &self.name, &values)
+        node::create(self.library.clone(), self.entry, &self.name, &values)
     }
 }

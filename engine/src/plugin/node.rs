@@ -10,7 +10,11 @@ use flow_plugin_abi as abi;
 use libloading::Library;
 
 use super::convert::{Buffers, buffers_of, clock_from_code, payload_from_abi, slice_of, to_abi};
-use super::{LIVE_BUFFERS, LIVE_STATES};
+use super::{EntryPoints, LIVE_BUFFERS, LIVE_STATES};
+
+/// The largest buffer a plugin may ask the host for in one `alloc`: 1 GiB,
+/// far more than any frame.
+const MAX_ALLOC: usize = 1 << 30;
 use crate::message::{Message, Timestamp};
 use crate::node::{NodeError, NodeImpl, Outputs, Sink, Transform};
 use crate::operator::BuildError;
@@ -39,27 +43,26 @@ fn no_error() -> abi::FlowError {
 /// Creates a node's plugin state.
 pub(super) fn create(
     library: Arc<Library>,
-    decl: *const abi::FlowOperatorDecl,
+    entry: EntryPoints,
     name: &str,
     params: &[abi::FlowParam],
 ) -> Result<NodeImpl, BuildError> {
-    // SAFETY: the declaration lives as long as `library`, which we hold.
-    let d = unsafe { &*decl };
     let mut error = no_error();
-    // SAFETY: `params` and the strings they point to outlive the call.
-    let state = unsafe { (d.create)(params.as_ptr(), params.len() as u32, &mut error) };
+    // SAFETY: `create` lives as long as `library`, which we hold; `params`
+    // and the strings they point to outlive the call.
+    let state = unsafe { (entry.create)(params.as_ptr(), params.len() as u32, &mut error) };
     if state.is_null() {
         return Err(BuildError::new(format!("plugin operator `{name}` could not start: {}", error_text(&error))));
     }
     LIVE_STATES.fetch_add(1, Ordering::SeqCst);
-    let node = PluginNode { library, decl, state, name: name.to_owned() };
-    Ok(if d.kind == abi::kind::SINK { NodeImpl::Sink(Box::new(node)) } else { NodeImpl::Transform(Box::new(node)) })
+    let node = PluginNode { library, entry, state, name: name.to_owned() };
+    Ok(if entry.kind == abi::kind::SINK { NodeImpl::Sink(Box::new(node)) } else { NodeImpl::Transform(Box::new(node)) })
 }
 
 struct PluginNode {
-    /// Keeps the code behind `decl` and `state` loaded; dropped after `destroy`.
+    /// Keeps the code behind `entry` and `state` loaded; dropped after `destroy`.
     library: Arc<Library>,
-    decl: *const abi::FlowOperatorDecl,
+    entry: EntryPoints,
     state: *mut c_void,
     name: String,
 }
@@ -70,8 +73,8 @@ unsafe impl Send for PluginNode {}
 
 impl Drop for PluginNode {
     fn drop(&mut self) {
-        // SAFETY: `state` came from this declaration's `create`, and is destroyed once.
-        unsafe { ((*self.decl).destroy)(self.state) };
+        // SAFETY: `state` came from this operator's `create`, and is destroyed once.
+        unsafe { (self.entry.destroy)(self.state) };
         LIVE_STATES.fetch_sub(1, Ordering::SeqCst);
         let _ = &self.library;
     }
@@ -166,9 +169,17 @@ unsafe extern "C" fn emit(context: *mut c_void, port: u32, message: *const abi::
 unsafe extern "C" fn alloc(context: *mut c_void, len: u64) -> abi::FlowBuffer {
     // SAFETY: `context` is the EmitContext of the call in progress.
     let ctx = unsafe { &mut *context.cast::<EmitContext<'_>>() };
-    let Ok(len) = usize::try_from(len) else { return abi::FlowBuffer { data: std::ptr::null_mut(), len: 0 } };
+    let refused = abi::FlowBuffer { data: std::ptr::null_mut(), len: 0 };
+    // The header promises NULL on failure: a size beyond the limit, or one
+    // the allocator refuses, is refused here rather than aborting the host.
+    let Some(len) = usize::try_from(len).ok().filter(|&len| len <= MAX_ALLOC) else { return refused };
+    let mut bytes = Vec::new();
+    if bytes.try_reserve_exact(len).is_err() {
+        return refused;
+    }
+    bytes.resize(len, 0);
     LIVE_BUFFERS.fetch_add(1, Ordering::SeqCst);
-    let mut buffer = LentBuffer(vec![0; len]);
+    let mut buffer = LentBuffer(bytes);
     // The heap block does not move when the Vec does, so the pointer stays valid.
     let data = buffer.0.as_mut_ptr();
     ctx.lent.push(Lent::Filling(buffer));
@@ -187,10 +198,11 @@ impl PluginNode {
         // SAFETY: the state belongs to this declaration; everything passed
         // lives until the call returns.
         let status = unsafe {
-            let d = &*self.decl;
             match (&view, input) {
-                (Some(view), Some((port, _))) => (d.process)(self.state, port as u32, view, &mut emitter, &mut error),
-                _ => match d.finish {
+                (Some(view), Some((port, _))) => {
+                    (self.entry.process)(self.state, port as u32, view, &mut emitter, &mut error)
+                }
+                _ => match self.entry.finish {
                     Some(finish) => finish(self.state, &mut emitter, &mut error),
                     None => abi::status::OK,
                 },

@@ -81,7 +81,8 @@ struct CameraInfo {
 
 impl CameraInfo {
     fn read(path: &Path) -> Result<Self, CalibrationError> {
-        let text = std::fs::read_to_string(path).map_err(|e| error(path, e))?;
+        let text =
+            flow_engine::files::read_text(path, flow_engine::files::MAX_TEXT_BYTES).map_err(|e| error(path, e))?;
         // OpenCV's reader wants its YAML header, which ROS files lack.
         let fs = FileStorage::new(
             format!("%YAML:1.0\n{text}"),
@@ -227,8 +228,12 @@ impl StereoCalibration {
 
     /// Reads an OpenCV FileStorage YAML (or XML) file with the stereo sample's keys.
     pub fn read(path: &Path) -> Result<Self, CalibrationError> {
-        if !path.is_file() {
-            return Err(error(path, "no such file; make one with `calibrate.stereo`"));
+        match flow_engine::files::open_regular(path, flow_engine::files::MAX_TEXT_BYTES) {
+            Err(flow_engine::files::FileError::Missing { .. }) => {
+                return Err(error(path, "no such file; make one with `calibrate.stereo`"));
+            }
+            Err(other) => return Err(error(path, other)),
+            Ok(_) => {}
         }
         let fs = FileStorage::new(path, opencv::core::FileStorage_READ, "").map_err(|e| error(path, e))?;
         let mat = |key: &str| -> Result<Vec<f64>, CalibrationError> {
@@ -301,10 +306,14 @@ impl StereoCalibration {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| error(path, format!("cannot create its folder: {e}")))?;
         }
+        // Written beside the target and renamed over it, so a crash never
+        // leaves half a calibration. OpenCV picks the format by the
+        // extension, which the temporary name keeps.
+        let partial = partial_name(path);
         // OpenCV's own message for an unwritable file is about a null emitter.
-        std::fs::File::create(path).map_err(|e| error(path, format!("cannot create it: {e}")))?;
+        std::fs::File::create(&partial).map_err(|e| error(path, format!("cannot create it: {e}")))?;
         let run = || -> opencv::Result<()> {
-            let mut fs = FileStorage::new(path, opencv::core::FileStorage_WRITE, "")?;
+            let mut fs = FileStorage::new(&partial, opencv::core::FileStorage_WRITE, "")?;
             let cameras = &self.cameras;
             fs.write_i32("image_width", cameras.image_size.0 as i32)?;
             fs.write_i32("image_height", cameras.image_size.1 as i32)?;
@@ -331,7 +340,17 @@ impl StereoCalibration {
             }
             fs.release()
         };
-        run().map_err(|e| error(path, e))
+        run().map_err(|e| error(path, e))?;
+        std::fs::rename(&partial, path).map_err(|e| error(path, format!("cannot replace it: {e}")))
+    }
+}
+
+/// `calib.partial.yaml` for `calib.yaml`.
+fn partial_name(path: &Path) -> std::path::PathBuf {
+    let stem = path.file_stem().unwrap_or_default().to_string_lossy();
+    match path.extension() {
+        Some(ext) => path.with_file_name(format!("{stem}.partial.{}", ext.to_string_lossy())),
+        None => path.with_file_name(format!("{stem}.partial")),
     }
 }
 

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use flow_engine::message::engine_now_ns;
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeImpl, NodeKind, PortSpec};
+use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeImpl, NodeKind, PortSpec, Problems};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use v4l::buffer::Type;
@@ -118,13 +118,14 @@ impl BuiltinOperator for V4l2Stereo {
     }
 
     fn check(&self, _ctx: &BuildContext) -> Result<(), BuildError> {
-        if self.focus_auto == Some(true) && self.focus_absolute.is_some() {
-            return Err(BuildError::param("focus_absolute", "a fixed focus needs `focus_auto = false` (or unset)"));
-        }
-        if self.left == self.right {
-            return Err(BuildError::param("right", format!("both cameras are `{}`", self.left)));
-        }
-        Ok(())
+        let mut problems = Problems::default();
+        problems.require(self.focus_auto != Some(true) || self.focus_absolute.is_none(), || {
+            BuildError::param("focus_absolute", "a fixed focus needs `focus_auto = false` (or unset)")
+        });
+        problems.require(self.left != self.right, || {
+            BuildError::param("right", format!("both cameras are `{}`", self.left))
+        });
+        problems.finish()
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {

@@ -27,7 +27,8 @@ pub struct Verdict {
 
 /// Reads a `verdict.write` CSV file.
 pub fn read_verdicts(path: &Path) -> Result<Vec<Verdict>, EvalError> {
-    let text = std::fs::read_to_string(path).map_err(|e| EvalError::file(path, e))?;
+    let text = flow_engine::files::read_text(path, flow_engine::files::MAX_TEXT_BYTES << 4)
+        .map_err(|e| EvalError::file(path, e))?;
     let mut lines = text.lines().enumerate();
     match lines.next() {
         Some((_, header)) if header.trim() == CSV_HEADER => {}

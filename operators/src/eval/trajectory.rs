@@ -92,7 +92,8 @@ pub fn write_line(out: &mut impl Write, format: Format, s: &Stamped) -> std::io:
 /// Reads a trajectory file: TUM or CSV (stamped), or KITTI (12 numbers a
 /// line, stamped by line number). The format is told by the content.
 pub fn read(path: &Path) -> Result<Vec<Stamped>, EvalError> {
-    let text = std::fs::read_to_string(path).map_err(|e| EvalError::file(path, e))?;
+    let text = flow_engine::files::read_text(path, flow_engine::files::MAX_TEXT_BYTES << 4)
+        .map_err(|e| EvalError::file(path, e))?;
     let mut poses = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();

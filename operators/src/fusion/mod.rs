@@ -15,7 +15,7 @@ use std::sync::Arc;
 use flow_engine::payload::Pose;
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Timestamp, Transform,
+    PortType, Problems, Timestamp, Transform,
 };
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use schemars::JsonSchema;
@@ -120,27 +120,28 @@ impl BuiltinOperator for Fusion {
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
-        let needs = |port: usize, name: &str, why: &str| {
-            if ctx.is_wired(port) {
-                Ok(())
-            } else {
-                Err(BuildError::new(format!("mode `{why}` needs the `{name}` input wired")))
+        let mut problems = Problems::default();
+        let (mode, needed): (&str, &[(usize, &str)]) = match self.mode {
+            Mode::Gps => ("gps", &[(GPS, "gps")]),
+            Mode::Vo => ("vo", &[(MOTION, "motion")]),
+            Mode::VoRotation => ("vo_rotation", &[(MOTION, "motion"), (ORIENTATION, "orientation")]),
+            Mode::Full | Mode::Weighted => {
+                ("full/weighted", &[(MOTION, "motion"), (ORIENTATION, "orientation"), (GPS, "gps")])
             }
         };
-        match self.mode {
-            Mode::Gps => needs(GPS, "gps", "gps"),
-            Mode::Vo => needs(MOTION, "motion", "vo"),
-            Mode::VoRotation => {
-                needs(MOTION, "motion", "vo_rotation").and(needs(ORIENTATION, "orientation", "vo_rotation"))
-            }
-            Mode::Full | Mode::Weighted => needs(MOTION, "motion", "full/weighted")
-                .and(needs(ORIENTATION, "orientation", "full/weighted"))
-                .and(needs(GPS, "gps", "full/weighted")),
-        }?;
-        if !self.date.is_empty() {
-            declination_deg(0.0, 0.0, 0.0, &self.date).map_err(|e| BuildError::param("date", e.to_string()))?;
+        for (port, name) in needed {
+            problems.require(ctx.is_wired(*port), || {
+                BuildError::param("mode", format!("mode `{mode}` needs the `{name}` input wired"))
+            });
         }
-        Ok(())
+        if !self.date.is_empty() {
+            problems.merge(
+                declination_deg(0.0, 0.0, 0.0, &self.date)
+                    .map(|_| ())
+                    .map_err(|e| BuildError::param("date", e.to_string())),
+            );
+        }
+        problems.finish()
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {

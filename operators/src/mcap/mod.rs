@@ -7,6 +7,7 @@
 //! docs/recording.md lists the topics.
 
 pub mod info;
+pub mod read;
 pub mod record;
 pub mod replay;
 mod ros2;

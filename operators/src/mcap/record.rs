@@ -11,7 +11,7 @@ use crossbeam_channel::{Sender, TrySendError};
 use flow_engine::payload::{Image, PixelFormat};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType,
-    Sink,
+    Problems, Sink,
 };
 use foxglove::Encode;
 use foxglove::messages::{
@@ -23,6 +23,10 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use super::foxglove_time;
+use crate::output::OutputFile;
+
+/// The largest file `attach` takes.
+const MAX_ATTACHMENT_BYTES: u64 = 64 << 20;
 
 /// How `mcap.record` stores images.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
@@ -80,6 +84,11 @@ pub struct McapRecord {
     /// Key-value description of the rig, stored as the `flow.rig` metadata record.
     #[serde(default)]
     pub rig: BTreeMap<String, String>,
+    /// Write straight into `path` while recording, so a crash leaves the
+    /// recording under its final name (replayable up to its last chunk).
+    /// By default it is written as `path.partial` and renamed when finished.
+    #[serde(default)]
+    pub in_place: bool,
 }
 
 fn default_buffer() -> usize {
@@ -124,20 +133,25 @@ impl BuiltinOperator for McapRecord {
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
-        crate::output::check(ctx, &self.path, "recordings/run.mcap")?;
+        let mut problems = Problems::default();
+        problems.merge(crate::output::check(ctx, &self.path, "recordings/run.mcap"));
         for file in &self.attach {
-            if !ctx.resolve(file).is_file() {
-                return Err(BuildError::param(
-                    "attach",
-                    format!("cannot attach `{}`: no such file", ctx.resolve(file).display()),
-                ));
-            }
+            problems.merge(
+                flow_engine::files::open_regular(&ctx.resolve(file), MAX_ATTACHMENT_BYTES)
+                    .map(|_| ())
+                    .map_err(|e| BuildError::param("attach", format!("cannot attach {e}"))),
+            );
         }
-        Ok(())
+        problems.finish()
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
-        let (path, file) = crate::output::create(ctx, &self.path)?;
+        let (output, file) = if self.in_place {
+            OutputFile::create_in_place(ctx, &self.path)?
+        } else {
+            OutputFile::create(ctx, &self.path)?
+        };
+        let path = output.target().to_owned();
         let options = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(self.chunk_kib * 1024))
@@ -146,8 +160,8 @@ impl BuiltinOperator for McapRecord {
         let mut writer = options.create(BufWriter::new(file)).map_err(|e| BuildError::new(e.to_string()))?;
         for attachment in &self.attach {
             let source = ctx.resolve(attachment);
-            let data = std::fs::read(&source)
-                .map_err(|e| BuildError::param("attach", format!("{}: {e}", source.display())))?;
+            let data = flow_engine::files::read_limited(&source, MAX_ATTACHMENT_BYTES)
+                .map_err(|e| BuildError::param("attach", e.to_string()))?;
             let name = source.file_name().map_or("attachment".into(), |n| n.to_string_lossy().into_owned());
             let media_type = if name.ends_with(".yaml") || name.ends_with(".yml") {
                 "application/yaml"
@@ -186,7 +200,13 @@ impl BuiltinOperator for McapRecord {
                 (topics, Ok(()))
             })
             .map_err(|e| BuildError::new(format!("cannot start the writer thread: {e}")))?;
-        Ok(NodeImpl::Sink(Box::new(Recorder { tx: Some(tx), thread: Some(thread), drop_when_full, dropped: 0 })))
+        Ok(NodeImpl::Sink(Box::new(Recorder {
+            tx: Some(tx),
+            thread: Some(thread),
+            output,
+            drop_when_full,
+            dropped: 0,
+        })))
     }
 }
 
@@ -196,6 +216,7 @@ type Written = (TopicWriter, Result<(), String>);
 struct Recorder {
     tx: Option<Sender<(usize, Message)>>,
     thread: Option<JoinHandle<Written>>,
+    output: OutputFile,
     drop_when_full: bool,
     dropped: u64,
 }
@@ -225,7 +246,7 @@ impl Sink for Recorder {
     fn finish(&mut self) -> Result<(), NodeError> {
         drop(self.tx.take());
         let Some(thread) = self.thread.take() else { return Ok(()) };
-        let (mut topics, written) = thread.join().map_err(|_| "the MCAP writer thread panicked")?;
+        let (topics, written) = thread.join().map_err(|_| "the MCAP writer thread panicked")?;
         if self.dropped > 0 {
             tracing::warn!(
                 dropped = self.dropped,
@@ -236,7 +257,7 @@ impl Sink for Recorder {
         // Finish the file even after a write error: what was written stays readable.
         let finished = topics.finish(self.dropped);
         written?;
-        Ok(finished?)
+        Ok(self.output.finish(&finished?)?)
     }
 }
 
@@ -249,15 +270,16 @@ struct TopicWriter {
 }
 
 impl TopicWriter {
-    /// Writes the `flow.recording` metadata and the summary section.
-    fn finish(&mut self, dropped: u64) -> Result<(), mcap::McapError> {
+    /// Writes the `flow.recording` metadata and the summary section, and
+    /// hands back the file.
+    fn finish(mut self, dropped: u64) -> Result<File, Box<dyn std::error::Error + Send + Sync>> {
         let stats = BTreeMap::from([
             ("messages".to_string(), self.written.to_string()),
             ("dropped".to_string(), dropped.to_string()),
         ]);
         self.writer.write_metadata(&Metadata { name: "flow.recording".into(), metadata: stats })?;
         self.writer.finish()?;
-        Ok(())
+        Ok(self.writer.into_inner().into_inner().map_err(|e| e.into_error())?)
     }
 
     fn channel(

@@ -2,15 +2,13 @@
 
 use std::cmp::{Ordering, Reverse};
 use std::collections::BinaryHeap;
-use std::fs::File;
-use std::io::BufReader;
 use std::path::PathBuf;
 use std::sync::Arc;
 
 use flow_engine::payload::{Acceleration, GpsFix, Image, Orientation, PixelFormat, Pose, StereoPair};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType,
-    Source, SourceStatus, Timestamp,
+    Problems, Source, SourceStatus, Timestamp,
 };
 use foxglove::Decode;
 use foxglove::messages::{CompressedImage, LocationFix, PoseInFrame, RawImage};
@@ -18,7 +16,8 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::info::integrity;
+use super::info::loss_report;
+use super::read::{Located, McapReader, ReadOptions};
 use super::{nanos, ros2};
 
 /// Which time stamps replayed messages.
@@ -37,8 +36,9 @@ pub enum StampSource {
 /// NavSatFix in CDR). Each output reads the topic named by the parameter of
 /// the same name; left and right images are paired into stereo messages,
 /// with the difference of their capture times as the skew. As fast as the
-/// graph takes it, or paced with `flow run --realtime`. A truncated file
-/// replays up to its last intact chunk, with a warning saying how much was lost.
+/// graph takes it, or paced with `flow run --realtime`. A damaged or
+/// truncated file replays every intact chunk (CRCs are checked), with a
+/// warning saying what was lost: topics, message counts, log times, bytes.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct McapReplay {
@@ -105,6 +105,15 @@ pub struct McapReplay {
     #[serde(default = "default_reorder")]
     #[schemars(range(min = 0.0, max = 60000.0))]
     pub reorder_ms: f64,
+    /// Check every chunk's CRC (and the data section's): corrupt chunks are
+    /// skipped and reported instead of replaying wrong pixels.
+    #[serde(default = "yes")]
+    pub verify_crcs: bool,
+    /// The largest chunk or record read, MiB: a corrupt length never makes
+    /// the replay allocate more.
+    #[serde(default = "default_max_chunk_mib")]
+    #[schemars(range(min = 1, max = 65536))]
+    pub max_chunk_mib: u64,
 }
 
 /// The topics flow's recorder writes, as serde defaults.
@@ -138,6 +147,14 @@ fn default_pair_tolerance() -> f64 {
 
 fn one() -> u32 {
     1
+}
+
+fn yes() -> bool {
+    true
+}
+
+fn default_max_chunk_mib() -> u64 {
+    1024
 }
 
 fn default_reorder() -> f64 {
@@ -176,21 +193,31 @@ impl BuiltinOperator for McapReplay {
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
+        let mut problems = Problems::default();
         let path = ctx.resolve(&self.path);
-        if !path.is_file() {
-            return Err(BuildError::param("path", format!("no recording at `{}`", path.display()))
-                .help("record one with `flow sim` or a graph with an `mcap.record` node"));
+        if path.exists() {
+            problems.merge(
+                McapReader::open(&path, self.read_options())
+                    .map(|_| ())
+                    .map_err(|e| BuildError::param("path", e.to_string())),
+            );
+        } else {
+            problems.push(
+                BuildError::param("path", format!("no recording at `{}`", path.display()))
+                    .help("record one with `flow sim` or a graph with an `mcap.record` node"),
+            );
         }
-        integrity(&path).map_err(|e| BuildError::param("path", e.to_string()))?;
-        if self.end_s > 0.0 && self.end_s <= self.start_s {
-            return Err(BuildError::param("end_s", "`end_s` must come after `start_s` (or be 0 for the end)"));
-        }
-        Ok(())
+        problems.require(self.end_s <= 0.0 || self.end_s > self.start_s, || {
+            BuildError::param("end_s", "`end_s` must come after `start_s` (or be 0 for the end)")
+        });
+        problems.finish()
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
         let path = ctx.resolve(&self.path);
-        let expected = expected_messages(&path, &self);
+        let reader =
+            McapReader::open(&path, self.read_options()).map_err(|e| BuildError::param("path", e.to_string()))?;
+        let expected = expected_messages(&reader, &self);
         Ok(NodeImpl::Source(Box::new(Replay {
             path,
             config: self,
@@ -205,26 +232,21 @@ impl BuiltinOperator for McapReplay {
             read: 0,
             latest_read: None,
             expected,
+            undecodable: 0,
         })))
     }
 }
 
+impl McapReplay {
+    fn read_options(&self) -> ReadOptions {
+        ReadOptions { verify_crcs: self.verify_crcs, max_record_bytes: self.max_chunk_mib << 20 }
+    }
+}
+
 /// How many messages a finished recording will give, from its summary.
-fn expected_messages(path: &std::path::Path, config: &McapReplay) -> Option<u64> {
-    let file = File::open(path).ok()?;
-    // SAFETY: the file is only read; a recording changing under a replay
-    // would give wrong counts for the progress bar, nothing worse.
-    let map = unsafe { memmap2::Mmap::map(&file) }.ok()?;
-    let summary = mcap::Summary::read(&map).ok()??;
-    let stats = summary.stats?;
-    let count = |topic: &str| {
-        summary
-            .channels
-            .values()
-            .filter(|c| c.topic == topic)
-            .map(|c| stats.channel_message_counts.get(&c.id).copied().unwrap_or(0))
-            .sum::<u64>()
-    };
+fn expected_messages(reader: &McapReader, config: &McapReplay) -> Option<u64> {
+    let counts = reader.summary_counts()?;
+    let count = |topic: &str| counts.get(topic).copied().unwrap_or(0);
     let topics = [
         &config.image,
         &config.pose,
@@ -252,7 +274,7 @@ struct Captured {
 struct Replay {
     path: PathBuf,
     config: McapReplay,
-    reader: Option<mcap::io::MessageReader<BufReader<File>>>,
+    reader: Option<McapReader>,
     loop_index: u32,
     /// Added to stamps so they keep increasing across loops.
     loop_offset: i64,
@@ -267,10 +289,15 @@ struct Replay {
     /// The latest log time read into the window in this loop.
     latest_read: Option<u64>,
     expected: Option<u64>,
+    /// Messages that could not be decoded in this loop (each logged, the first few in full).
+    undecodable: u64,
 }
 
+/// Undecodable messages logged one by one; the rest are counted.
+const LOGGED_DECODE_ERRORS: u64 = 5;
+
 /// A message waiting in the reorder window.
-struct Queued(u64, u64, mcap::Message<'static>);
+struct Queued(u64, u64, Located);
 
 impl PartialEq for Queued {
     fn eq(&self, other: &Self) -> bool {
@@ -298,8 +325,7 @@ impl Source for Replay {
             if self.loop_index == self.config.loops {
                 return Ok(SourceStatus::End);
             }
-            let file = File::open(&self.path).map_err(|e| format!("cannot open `{}`: {e}", self.path.display()))?;
-            self.reader = Some(mcap::io::MessageReader::new(BufReader::new(file)));
+            self.reader = Some(McapReader::open(&self.path, self.config.read_options())?);
             self.loop_index += 1;
         }
         let window = (self.config.reorder_ms * 1e6) as u64;
@@ -310,25 +336,39 @@ impl Source for Replay {
             if matches!((earliest, self.latest_read), (Some(e), Some(l)) if l - e >= window) {
                 break;
             }
-            match self.reader.as_mut().and_then(Iterator::next) {
-                Some(Ok(message)) => {
+            let next = self.reader.as_mut().and_then(Iterator::next);
+            self.warn_new_damage();
+            match next {
+                Some(located) => {
+                    let log_time = located.message.log_time;
                     self.read += 1;
-                    self.latest_read = Some(self.latest_read.map_or(message.log_time, |l| l.max(message.log_time)));
-                    self.window.push(Reverse(Queued(message.log_time, self.read, message)));
-                }
-                Some(Err(error)) => {
-                    self.warn_truncated(&error.to_string());
-                    self.reader = None;
-                    break;
+                    self.latest_read = Some(self.latest_read.map_or(log_time, |l| l.max(log_time)));
+                    self.window.push(Reverse(Queued(log_time, self.read, located)));
                 }
                 None => {
+                    self.report_losses();
                     self.reader = None;
                     break;
                 }
             }
         }
         match self.window.pop() {
-            Some(Reverse(Queued(_, _, message))) => self.replay(&message, out),
+            Some(Reverse(Queued(_, _, located))) => match self.replay(&located.message, out) {
+                Ok(status) => Ok(status),
+                Err(error) => {
+                    self.undecodable += 1;
+                    if self.undecodable <= LOGGED_DECODE_ERRORS {
+                        tracing::warn!(
+                            file = %self.path.display(),
+                            "skipped a message that cannot be replayed: topic `{}`, log time {:.6} s, record at byte {}: {error}",
+                            located.message.channel.topic,
+                            located.message.log_time as f64 / 1e9,
+                            located.offset
+                        );
+                    }
+                    Ok(SourceStatus::Continue)
+                }
+            },
             None => {
                 self.end_loop();
                 Ok(SourceStatus::Continue)
@@ -353,17 +393,26 @@ impl Replay {
         self.first_log = None;
     }
 
-    fn warn_truncated(&self, error: &str) {
-        match integrity(&self.path) {
-            Ok(i) => tracing::warn!(
-                file = %self.path.display(),
-                "the recording is truncated or damaged ({error}): replayed up to its last intact chunk; {} of {} bytes ({:.1}%) could not be read",
-                i.lost_bytes(),
-                i.total_bytes,
-                100.0 * i.lost_bytes() as f64 / i.total_bytes.max(1) as f64
-            ),
-            Err(e) => tracing::warn!(file = %self.path.display(), "the recording is damaged ({error}; {e})"),
+    /// Says at once what a damaged part of the file held.
+    fn warn_new_damage(&mut self) {
+        let Some(reader) = self.reader.as_mut() else { return };
+        for damage in reader.new_damage() {
+            tracing::warn!(file = %self.path.display(), "the recording is damaged at {damage}; replay goes on after it");
         }
+    }
+
+    /// At the end of a loop: everything this loop could not replay, in one report.
+    fn report_losses(&mut self) {
+        let Some(reader) = &self.reader else { return };
+        let unread = reader.unread_by_topic().unwrap_or_default();
+        let report = loss_report(reader.size(), reader.is_complete(), reader.damage(), &unread);
+        if !report.is_empty() {
+            tracing::warn!(file = %self.path.display(), "replay ended with losses:\n{}", report.trim_end());
+        }
+        if self.undecodable > 0 {
+            tracing::warn!(file = %self.path.display(), "{} messages could not be decoded and were skipped", self.undecodable);
+        }
+        self.undecodable = 0;
     }
 
     fn replay(&mut self, message: &mcap::Message<'_>, out: &mut Outputs) -> Result<SourceStatus, NodeError> {

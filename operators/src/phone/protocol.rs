@@ -139,13 +139,21 @@ pub fn parse_line(line: &str) -> Result<Sample, ParseError> {
             if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
                 return Err(malformed("lat must be within ±90° and lon within ±180°"));
             }
+            if t.is_some_and(|t| t < 0) {
+                return Err(malformed("t is a device time in ns and cannot be negative"));
+            }
+            let not_negative = |v: f64, what: &str| {
+                if v >= 0.0 { Ok(v) } else { Err(malformed(format!("{what} cannot be negative"))) }
+            };
+            let accuracy = accuracy.map(|a| finite(a, "accuracy").and_then(|a| not_negative(a, "accuracy")));
+            let speed = speed.map(|s| finite(s, "speed").and_then(|s| not_negative(s, "speed")));
             Ok(Sample::Fix {
                 device_ns: t,
                 latitude_deg: lat,
                 longitude_deg: lon,
                 altitude_m: alt.map(|a| finite(a, "alt")).transpose()?,
-                accuracy_m: accuracy.map(|a| finite(a, "accuracy")).transpose()?,
-                speed_mps: speed.map(|s| finite(s, "speed")).transpose()?,
+                accuracy_m: accuracy.transpose()?,
+                speed_mps: speed.transpose()?,
                 bearing_deg: bearing.map(|b| finite(b, "bearing")).transpose()?,
             })
         }
@@ -153,6 +161,9 @@ pub fn parse_line(line: &str) -> Result<Sample, ParseError> {
             let SensorLine { kind, t, values, accuracy } = serde_json::from_value(value).map_err(decode)?;
             if values.iter().any(|v| !v.is_finite()) {
                 return Err(malformed("values must be finite numbers"));
+            }
+            if t < 0 {
+                return Err(malformed("t is a device time in ns and cannot be negative"));
             }
             let rotation = match (kind, values.as_slice()) {
                 // Android gives x, y, z and optionally w (= cos θ/2).
@@ -173,7 +184,8 @@ pub fn parse_line(line: &str) -> Result<Sample, ParseError> {
                 device_ns: t,
                 values: Vector3::new(values[0], values[1], values[2]),
                 rotation,
-                accuracy: accuracy.filter(|a| a.is_finite()),
+                // Android reports an unknown accuracy as -1.
+                accuracy: accuracy.filter(|a| a.is_finite() && *a >= 0.0),
             })
         }
     }

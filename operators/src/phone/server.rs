@@ -7,9 +7,9 @@
 
 use std::collections::HashMap;
 use std::io::{ErrorKind, Read, Write};
-use std::net::{TcpListener, TcpStream};
-use std::sync::Arc;
+use std::net::{IpAddr, SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -25,18 +25,20 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use super::protocol::{Sample, SensorKind, parse_line};
+use super::protocol::{ParseError, Sample, SensorKind, parse_line};
 
 /// A TCP server for phone sensors: JSON lines (rotation vector, linear
 /// acceleration, accelerometer, gyroscope, magnetometer, GPS) or NMEA 0183
 /// GGA/RMC sentences, from one or more phones (over `adb reverse` or
 /// Wi-Fi). Each phone's clock offset to the host is estimated (the minimum of
 /// receive time minus device time) and samples are stamped on the host
-/// clock. Binds 127.0.0.1 unless `bind` says otherwise.
+/// clock. Binds 127.0.0.1 unless `bind` says otherwise (IPv4 or IPv6).
+/// A connection silent for `idle_timeout_s` is closed, so idle or half-open
+/// connections cannot hold every slot.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct PhoneTcp {
-    /// Address to listen on; `0.0.0.0` accepts phones on the network (explicitly).
+    /// Address to listen on: `127.0.0.1` or `::1` (this machine), `0.0.0.0` or `::` (phones on the network, explicitly).
     pub bind: String,
     /// TCP port.
     pub port: u16,
@@ -46,6 +48,14 @@ pub struct PhoneTcp {
     /// Phones connected at once; more are refused.
     #[schemars(range(min = 1, max = 256))]
     pub max_connections: usize,
+    /// Connections from one address at once; more are refused (phones over
+    /// `adb reverse` all come from 127.0.0.1).
+    #[schemars(range(min = 1, max = 256))]
+    pub max_per_address: usize,
+    /// A connection that sends no complete line for this long is closed, s
+    /// (the first line included); 0: never.
+    #[schemars(range(min = 0.0, max = 86400.0))]
+    pub idle_timeout_s: f64,
     /// Samples waiting for the graph; beyond, new ones are dropped (counted).
     #[schemars(range(min = 16, max = 1000000))]
     pub queue: usize,
@@ -61,6 +71,8 @@ impl Default for PhoneTcp {
             port: 5555,
             max_line_bytes: 4096,
             max_connections: 8,
+            max_per_address: 8,
+            idle_timeout_s: 10.0,
             queue: 4096,
             idle_exit_s: 0.0,
         }
@@ -91,10 +103,7 @@ impl BuiltinOperator for PhoneTcp {
     }
 
     fn check(&self, _ctx: &BuildContext) -> Result<(), BuildError> {
-        format!("{}:{}", self.bind, self.port)
-            .parse::<std::net::SocketAddr>()
-            .map(|_| ())
-            .map_err(|e| BuildError::param("bind", format!("`{}:{}` is not an address: {e}", self.bind, self.port)))
+        self.address().map(|_| ())
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
@@ -113,6 +122,17 @@ impl BuiltinOperator for PhoneTcp {
     }
 }
 
+impl PhoneTcp {
+    /// The address to listen on, IPv4 or IPv6.
+    fn address(&self) -> Result<SocketAddr, BuildError> {
+        let ip: IpAddr = self.bind.parse().map_err(|e| {
+            BuildError::param("bind", format!("`{}` is not an IP address: {e}", self.bind))
+                .help("e.g. 127.0.0.1 or ::1 (this machine only), 0.0.0.0 or :: (the network)")
+        })?;
+        Ok(SocketAddr::new(ip, self.port))
+    }
+}
+
 /// Counters the connection threads update.
 #[derive(Default)]
 struct Shared {
@@ -121,9 +141,20 @@ struct Shared {
     connections: AtomicU64,
     lines: AtomicU64,
     malformed: AtomicU64,
+    unsupported: AtomicU64,
     oversize: AtomicU64,
     dropped: AtomicU64,
     refused: AtomicU64,
+    timed_out: AtomicU64,
+    /// Connections open per peer address.
+    per_address: Mutex<HashMap<IpAddr, usize>>,
+}
+
+/// What a connection may do.
+#[derive(Clone, Copy)]
+struct Limits {
+    max_line: usize,
+    idle_timeout: Option<Duration>,
 }
 
 /// What a connection thread reports.
@@ -153,68 +184,141 @@ struct PhoneServer {
     idle_since: Instant,
 }
 
-/// Reads lines from one phone until it disconnects or the server stops.
-fn serve(mut stream: TcpStream, connection: u64, max_line: usize, shared: Arc<Shared>, events: Sender<Event>) {
+/// Reads lines from one phone until it disconnects, falls silent for too
+/// long, or the server stops.
+fn serve(mut stream: TcpStream, connection: u64, limits: Limits, shared: Arc<Shared>, events: Sender<Event>) {
     let _ = stream.set_read_timeout(Some(Duration::from_millis(100)));
-    let mut line: Vec<u8> = Vec::with_capacity(256);
-    let mut discarding = false;
+    let mut lines = LineReader { connection, line: Vec::with_capacity(256), discarding: false, limits };
     let mut buffer = [0u8; 8192];
+    let mut last_line = Instant::now();
     let reason = loop {
         if shared.stop.load(Ordering::Relaxed) {
             break "server stopped".to_string();
         }
+        if limits.idle_timeout.is_some_and(|limit| last_line.elapsed() > limit) {
+            shared.timed_out.fetch_add(1, Ordering::Relaxed);
+            break format!("no complete line for {:.0} s (idle_timeout_s)", last_line.elapsed().as_secs_f64());
+        }
         let n = match stream.read(&mut buffer) {
-            Ok(0) => break "closed by the phone".into(),
+            Ok(0) => {
+                // A last line without its newline still counts.
+                if lines.flush(&shared, &events).is_err() {
+                    return;
+                }
+                break "closed by the phone".into();
+            }
             Ok(n) => n,
             Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted) => {
                 continue;
             }
             Err(e) => break e.to_string(),
         };
-        for &byte in &buffer[..n] {
+        match lines.feed(&buffer[..n], &shared, &events) {
+            Ok(0) => {}
+            Ok(_) => last_line = Instant::now(),
+            Err(Gone) => return,
+        }
+    };
+    shared.connected.fetch_sub(1, Ordering::SeqCst);
+    if let Ok(peer) = stream.peer_addr() {
+        release(&shared, peer.ip());
+    }
+    // Disconnections must arrive even when samples are being dropped.
+    let _ = events.send_timeout(Event::Disconnected { connection, reason }, Duration::from_secs(1));
+}
+
+/// The source has gone: the connection thread ends.
+struct Gone;
+
+/// Splits a connection's bytes into lines, within the length limit.
+struct LineReader {
+    connection: u64,
+    line: Vec<u8>,
+    /// Dropping an oversize line up to its newline.
+    discarding: bool,
+    limits: Limits,
+}
+
+impl LineReader {
+    /// Handles received bytes; returns how many lines ended in them.
+    fn feed(&mut self, bytes: &[u8], shared: &Shared, events: &Sender<Event>) -> Result<usize, Gone> {
+        let mut ended = 0;
+        for &byte in bytes {
             if byte != b'\n' {
-                if !discarding {
-                    if line.len() < max_line {
-                        line.push(byte);
+                if !self.discarding {
+                    if self.line.len() < self.limits.max_line {
+                        self.line.push(byte);
                     } else {
                         // Too long: drop it and what follows up to the next newline.
-                        discarding = true;
-                        line.clear();
+                        self.discarding = true;
+                        self.line.clear();
                         shared.oversize.fetch_add(1, Ordering::Relaxed);
                     }
                 }
                 continue;
             }
-            if std::mem::take(&mut discarding) {
-                continue;
+            ended += 1;
+            if !std::mem::take(&mut self.discarding) {
+                self.flush(shared, events)?;
             }
-            let received_ns = engine_now_ns() as i64;
-            let text = String::from_utf8_lossy(&line);
-            if !text.trim().is_empty() {
-                shared.lines.fetch_add(1, Ordering::Relaxed);
-                match parse_line(&text) {
-                    Ok(sample) => match events.try_send(Event::Line { connection, sample, received_ns }) {
-                        Ok(()) => {}
-                        Err(TrySendError::Full(_)) => {
-                            shared.dropped.fetch_add(1, Ordering::Relaxed);
-                        }
-                        Err(TrySendError::Disconnected(_)) => return,
-                    },
-                    Err(error) => {
-                        let count = shared.malformed.fetch_add(1, Ordering::Relaxed);
-                        if count < 10 {
-                            let shown: String = text.chars().take(80).collect();
-                            tracing::warn!(connection, %error, line = %shown, "phone.tcp: refused a line");
-                        }
-                    }
+        }
+        Ok(ended)
+    }
+
+    /// Parses and hands on the line so far, if any.
+    fn flush(&mut self, shared: &Shared, events: &Sender<Event>) -> Result<(), Gone> {
+        let line = std::mem::take(&mut self.line);
+        if self.discarding || line.iter().all(u8::is_ascii_whitespace) {
+            return Ok(());
+        }
+        let received_ns = engine_now_ns() as i64;
+        shared.lines.fetch_add(1, Ordering::Relaxed);
+        let parsed =
+            std::str::from_utf8(&line).map_err(|_| ParseError::Malformed("not UTF-8 text".into())).and_then(parse_line);
+        match parsed {
+            Ok(sample) => match events.try_send(Event::Line { connection: self.connection, sample, received_ns }) {
+                Ok(()) => {}
+                Err(TrySendError::Full(_)) => {
+                    shared.dropped.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(TrySendError::Disconnected(_)) => return Err(Gone),
+            },
+            Err(ParseError::Unsupported(_)) => {
+                // Sentences such as GSV are valid NMEA the protocol does not use.
+                shared.unsupported.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(error) => {
+                let count = shared.malformed.fetch_add(1, Ordering::Relaxed);
+                if count < 10 {
+                    let shown: String = String::from_utf8_lossy(&line).chars().take(80).collect();
+                    tracing::warn!(connection = self.connection, %error, line = %shown, "phone.tcp: refused a line");
                 }
             }
-            line.clear();
         }
-    };
-    shared.connected.fetch_sub(1, Ordering::SeqCst);
-    // Disconnections must arrive even when samples are being dropped.
-    let _ = events.send_timeout(Event::Disconnected { connection, reason }, Duration::from_secs(1));
+        Ok(())
+    }
+}
+
+/// Counts a connection from `ip`, unless it already has `max` of them.
+fn admit(shared: &Shared, ip: IpAddr, max: usize) -> bool {
+    let mut per_address = shared.per_address.lock().unwrap_or_else(|p| p.into_inner());
+    let open = per_address.entry(ip).or_insert(0);
+    if *open >= max {
+        return false;
+    }
+    *open += 1;
+    true
+}
+
+/// Forgets one connection from `ip`.
+fn release(shared: &Shared, ip: IpAddr) {
+    let mut per_address = shared.per_address.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(open) = per_address.get_mut(&ip) {
+        *open -= 1;
+        if *open == 0 {
+            per_address.remove(&ip);
+        }
+    }
 }
 
 impl PhoneServer {
@@ -230,9 +334,11 @@ impl PhoneServer {
             "connections": s.connections.load(Ordering::Relaxed),
             "lines": s.lines.load(Ordering::Relaxed),
             "malformed": s.malformed.load(Ordering::Relaxed),
+            "unsupported": s.unsupported.load(Ordering::Relaxed),
             "oversize": s.oversize.load(Ordering::Relaxed),
             "dropped": s.dropped.load(Ordering::Relaxed),
             "refused": s.refused.load(Ordering::Relaxed),
+            "timed_out": s.timed_out.load(Ordering::Relaxed),
         })
     }
 
@@ -322,21 +428,34 @@ impl PhoneServer {
 
 impl Source for PhoneServer {
     fn start(&mut self, _stop: &StopToken) -> Result<(), NodeError> {
-        let address = format!("{}:{}", self.config.bind, self.config.port);
-        let listener = TcpListener::bind(&address)
+        let address = self.config.address()?;
+        let listener = TcpListener::bind(address)
             .map_err(|e| format!("phone.tcp cannot listen on {address}: {e} (is another server on that port?)"))?;
         listener.set_nonblocking(true)?;
         tracing::info!(%address, "phone.tcp: listening");
         let (shared, events) = (self.shared.clone(), self.sender.take().expect("started once"));
-        let (max_line, max_connections) = (self.config.max_line_bytes, self.config.max_connections);
-        self.threads.push(std::thread::spawn(move || {
-            let mut workers = Vec::new();
+        let config = &self.config;
+        let limits = Limits {
+            max_line: config.max_line_bytes,
+            idle_timeout: (config.idle_timeout_s > 0.0).then(|| Duration::from_secs_f64(config.idle_timeout_s)),
+        };
+        let (max_connections, max_per_address) = (config.max_connections, config.max_per_address);
+        let accept = move || {
+            let mut workers: Vec<JoinHandle<()>> = Vec::new();
             while !shared.stop.load(Ordering::Relaxed) {
                 match listener.accept() {
                     Ok((mut stream, peer)) => {
-                        if shared.connected.load(Ordering::SeqCst) >= max_connections {
+                        let refusal = if shared.connected.load(Ordering::SeqCst) >= max_connections {
+                            Some("too many phones connected")
+                        } else if !admit(&shared, peer.ip(), max_per_address) {
+                            Some("too many connections from this address")
+                        } else {
+                            None
+                        };
+                        if let Some(refusal) = refusal {
                             shared.refused.fetch_add(1, Ordering::Relaxed);
-                            let _ = stream.write_all(b"error: too many phones connected\n");
+                            let _ = stream.set_write_timeout(Some(Duration::from_millis(100)));
+                            let _ = stream.write_all(format!("error: {refusal}\n").as_bytes());
                             continue;
                         }
                         let _ = stream.set_nonblocking(false);
@@ -347,16 +466,26 @@ impl Source for PhoneServer {
                             Duration::from_secs(1),
                         );
                         let (shared, events) = (shared.clone(), events.clone());
-                        workers.push(std::thread::spawn(move || serve(stream, connection, max_line, shared, events)));
+                        workers.retain(|w| !w.is_finished());
+                        workers.push(std::thread::spawn(move || serve(stream, connection, limits, shared, events)));
                     }
                     Err(e) if e.kind() == ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(10)),
-                    Err(e) => tracing::warn!(error = %e, "phone.tcp: accept failed"),
+                    Err(e) => {
+                        tracing::warn!(error = %e, "phone.tcp: accept failed");
+                        std::thread::sleep(Duration::from_millis(10));
+                    }
                 }
             }
             for worker in workers {
                 let _ = worker.join();
             }
-        }));
+        };
+        self.threads.push(
+            std::thread::Builder::new()
+                .name("flow:phone.tcp:accept".into())
+                .spawn(accept)
+                .map_err(|e| format!("phone.tcp cannot start its accept thread: {e}"))?,
+        );
         self.idle_since = Instant::now();
         Ok(())
     }

@@ -283,6 +283,9 @@ pub enum ScenarioError {
     /// Neither a built-in name nor a readable file.
     #[error("no scenario `{0}`: give a file or one of parking-loop, open-field, car-loop, calibration")]
     Unknown(String),
+    /// The file cannot be read.
+    #[error("scenario file {0}")]
+    File(flow_engine::files::FileError),
     /// The file is not a valid scenario.
     #[error("scenario `{name}`: {message}")]
     Invalid {
@@ -298,8 +301,13 @@ impl Scenario {
     pub fn load(name_or_path: &str) -> Result<Self, ScenarioError> {
         let text = match BUILT_IN.iter().find(|(name, _)| *name == name_or_path) {
             Some((_, text)) => text.to_string(),
-            None => std::fs::read_to_string(Path::new(name_or_path))
-                .map_err(|_| ScenarioError::Unknown(name_or_path.into()))?,
+            None => match flow_engine::files::read_text(Path::new(name_or_path), flow_engine::files::MAX_TEXT_BYTES) {
+                Ok(text) => text,
+                Err(flow_engine::files::FileError::Missing { .. }) => {
+                    return Err(ScenarioError::Unknown(name_or_path.into()));
+                }
+                Err(other) => return Err(ScenarioError::File(other)),
+            },
         };
         let invalid = |message: String| ScenarioError::Invalid { name: name_or_path.into(), message };
         let scenario: Scenario = toml::from_str(&text).map_err(|e| {

@@ -12,6 +12,8 @@ use flow_engine::{
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
+
+use crate::output::OutputFile;
 use serde_json::{Value, json};
 
 /// Writes one JSON record per message (input, sequence, stamp, type and a
@@ -45,15 +47,16 @@ impl BuiltinOperator for Json {
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
-        let (_, file) = crate::output::create(ctx, &self.path)?;
+        let (output, file) = OutputFile::create(ctx, &self.path)?;
         let mut out = BufWriter::new(file);
         out.write_all(b"[").map_err(|e| BuildError::param("path", e.to_string()))?;
-        Ok(NodeImpl::Sink(Box::new(JsonSink { out, records: 0 })))
+        Ok(NodeImpl::Sink(Box::new(JsonSink { out, output, records: 0 })))
     }
 }
 
 struct JsonSink {
     out: BufWriter<File>,
+    output: OutputFile,
     records: u64,
 }
 
@@ -77,8 +80,7 @@ impl Sink for JsonSink {
     fn finish(&mut self) -> Result<(), NodeError> {
         self.out.write_all(b"\n]\n")?;
         self.out.flush()?;
-        self.out.get_ref().sync_all()?;
-        Ok(())
+        Ok(self.output.finish(self.out.get_ref())?)
     }
 }
 

@@ -11,6 +11,8 @@ use flow_engine::{
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::output::OutputFile;
+
 /// Accumulates the point clouds of every kept frame into a binary PLY file
 /// (x y z float, red green blue uchar), averaging the points that fall in
 /// one voxel: memory grows with the mapped volume, not with the run's length.
@@ -43,10 +45,10 @@ impl BuiltinOperator for PlyWrite {
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
-        let (path, file) = crate::output::create(ctx, &self.path)?;
+        let (output, file) = OutputFile::create(ctx, &self.path)?;
         Ok(NodeImpl::Sink(Box::new(PlyWriter {
             file: Some(file),
-            path,
+            output,
             voxel: self.voxel_m as f32,
             voxels: HashMap::new(),
         })))
@@ -63,7 +65,7 @@ struct Voxel {
 
 struct PlyWriter {
     file: Option<std::fs::File>,
-    path: PathBuf,
+    output: OutputFile,
     voxel: f32,
     voxels: HashMap<(i32, i32, i32), Voxel>,
 }
@@ -111,8 +113,8 @@ impl Sink for PlyWriter {
             ])?;
         }
         out.flush()?;
-        out.get_ref().sync_all()?;
-        tracing::info!(path = %self.path.display(), points = self.voxels.len(), "point cloud written");
+        self.output.finish(out.get_ref())?;
+        tracing::info!(path = %self.output.target().display(), points = self.voxels.len(), "point cloud written");
         Ok(())
     }
 }

@@ -11,6 +11,8 @@ use flow_engine::{
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::output::OutputFile;
+
 use crate::eval::trajectory::{Format, Stamped, write_line};
 
 /// Writes every pose it receives, one line each: `tum` (`stamp tx ty tz qx
@@ -39,17 +41,18 @@ impl BuiltinOperator for TrajectoryWrite {
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
-        let (_, file) = crate::output::create(ctx, &self.path)?;
+        let (output, file) = OutputFile::create(ctx, &self.path)?;
         let mut out = BufWriter::new(file);
         if let Some(header) = self.format.header() {
             writeln!(out, "{header}").map_err(|e| BuildError::param("path", e.to_string()))?;
         }
-        Ok(NodeImpl::Sink(Box::new(TrajectoryWriter { out, format: self.format })))
+        Ok(NodeImpl::Sink(Box::new(TrajectoryWriter { out, output, format: self.format })))
     }
 }
 
 struct TrajectoryWriter {
     out: BufWriter<File>,
+    output: OutputFile,
     format: Format,
 }
 
@@ -62,6 +65,7 @@ impl Sink for TrajectoryWriter {
     }
 
     fn finish(&mut self) -> Result<(), NodeError> {
-        Ok(self.out.flush()?)
+        self.out.flush()?;
+        Ok(self.output.finish(self.out.get_ref())?)
     }
 }

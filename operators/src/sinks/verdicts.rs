@@ -11,6 +11,8 @@ use flow_engine::{
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::output::OutputFile;
+
 use crate::eval::filter::CSV_HEADER;
 
 /// Writes one CSV line per verdict: `stamp_s,frame_seq,density,kept,skew_ms`
@@ -35,15 +37,16 @@ impl BuiltinOperator for VerdictWrite {
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
-        let (_, file) = crate::output::create(ctx, &self.path)?;
+        let (output, file) = OutputFile::create(ctx, &self.path)?;
         let mut out = BufWriter::new(file);
         writeln!(out, "{CSV_HEADER}").map_err(|e| BuildError::param("path", e.to_string()))?;
-        Ok(NodeImpl::Sink(Box::new(VerdictWriter { out })))
+        Ok(NodeImpl::Sink(Box::new(VerdictWriter { out, output })))
     }
 }
 
 struct VerdictWriter {
     out: BufWriter<File>,
+    output: OutputFile,
 }
 
 impl Sink for VerdictWriter {
@@ -56,6 +59,7 @@ impl Sink for VerdictWriter {
     }
 
     fn finish(&mut self) -> Result<(), NodeError> {
-        Ok(self.out.flush()?)
+        self.out.flush()?;
+        Ok(self.output.finish(self.out.get_ref())?)
     }
 }

@@ -92,7 +92,8 @@ pub(crate) fn dataset_error(path: &Path, message: impl Into<String>) -> DatasetE
 
 /// Reads a text file.
 pub(crate) fn read_text(path: &Path) -> Result<String, DatasetError> {
-    std::fs::read_to_string(path).map_err(|e| dataset_error(path, e.to_string()))
+    flow_engine::files::read_text(path, flow_engine::files::MAX_TEXT_BYTES << 4)
+        .map_err(|e| dataset_error(path, e.to_string()))
 }
 
 /// Loads an image file as 8-bit gray.

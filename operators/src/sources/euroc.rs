@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use flow_engine::payload::{Acceleration, Pose};
 use flow_engine::{
-    BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType,
+    BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType, Problems,
 };
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use schemars::JsonSchema;
@@ -49,20 +49,20 @@ impl BuiltinOperator for EurocReplay {
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
+        let mut problems = Problems::default();
         let mav = ctx.resolve(&self.path).join("mav0");
-        for needed in ["cam0/data.csv", "cam1/data.csv", "cam0/sensor.yaml"] {
-            if !mav.join(needed).is_file() {
-                return Err(BuildError::param("path", format!("`{}` is missing", mav.join(needed).display()))
-                    .help("point `path` at a EuRoC sequence folder in ASL format (the one holding mav0/)"));
-            }
+        if let Some(missing) =
+            ["cam0/data.csv", "cam1/data.csv", "cam0/sensor.yaml"].iter().find(|needed| !mav.join(needed).is_file())
+        {
+            problems.push(
+                BuildError::param("path", format!("`{}` is missing", mav.join(missing).display()))
+                    .help("point `path` at a EuRoC sequence folder in ASL format (the one holding mav0/)"),
+            );
         }
-        if !self.truth.as_os_str().is_empty() && !ctx.resolve(&self.truth).is_file() {
-            return Err(BuildError::param(
-                "truth",
-                format!("no ground-truth file at `{}`", ctx.resolve(&self.truth).display()),
-            ));
-        }
-        Ok(())
+        problems.require(self.truth.as_os_str().is_empty() || ctx.resolve(&self.truth).is_file(), || {
+            BuildError::param("truth", format!("no ground-truth file at `{}`", ctx.resolve(&self.truth).display()))
+        });
+        problems.finish()
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {

@@ -1,6 +1,6 @@
 //! `stereo.bm`: OpenCV's block matcher (Konolige), every parameter exposed.
 
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeImpl, NodeKind, PortSpec};
+use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeImpl, NodeKind, PortSpec, Problems};
 use opencv::calib3d::{StereoBM, StereoBMTrait, StereoMatcherTrait};
 use opencv::core::{Ptr, Rect};
 use schemars::JsonSchema;
@@ -99,11 +99,12 @@ impl BuiltinOperator for StereoBm {
     }
 
     fn check(&self, _ctx: &BuildContext) -> Result<(), BuildError> {
-        check_window(&self.window())?;
-        if self.pre_filter_size % 2 == 0 {
-            return Err(BuildError::param("pre_filter_size", "`pre_filter_size` must be odd"));
-        }
-        Ok(())
+        let mut problems = Problems::default();
+        check_window(&self.window(), &mut problems);
+        problems.require(self.pre_filter_size % 2 == 1, || {
+            BuildError::param("pre_filter_size", "`pre_filter_size` must be odd")
+        });
+        problems.finish()
     }
 
     fn build(self, _ctx: &BuildContext) -> Result<NodeImpl, BuildError> {

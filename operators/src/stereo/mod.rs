@@ -10,7 +10,7 @@ use std::ffi::c_void;
 use std::sync::Arc;
 
 use flow_engine::payload::{Disparity, Image, PixelFormat};
-use flow_engine::{BuildError, Message, NodeError, Outputs, Payload, PortSpec, PortType, Transform};
+use flow_engine::{BuildError, Message, NodeError, Outputs, Payload, PortSpec, PortType, Problems, Transform};
 use opencv::calib3d::StereoMatcherTrait;
 use opencv::core::{CV_8UC1, CV_16SC1, Mat};
 
@@ -123,14 +123,11 @@ pub(crate) fn matcher_outputs() -> Vec<PortSpec> {
 }
 
 /// The checks OpenCV would otherwise fail on at the first frame.
-pub(crate) fn check_window(window: &Window) -> Result<(), BuildError> {
-    if window.num_disparities % 16 != 0 {
-        return Err(BuildError::param("num_disparities", "`num_disparities` must be a multiple of 16"));
-    }
-    if window.block_size % 2 == 0 {
-        return Err(BuildError::param("block_size", "`block_size` must be odd"));
-    }
-    Ok(())
+pub(crate) fn check_window(window: &Window, problems: &mut Problems) {
+    problems.require(window.num_disparities % 16 == 0, || {
+        BuildError::param("num_disparities", "`num_disparities` must be a multiple of 16")
+    });
+    problems.require(window.block_size % 2 == 1, || BuildError::param("block_size", "`block_size` must be odd"));
 }
 
 /// A running matcher (StereoBM or StereoSGBM).

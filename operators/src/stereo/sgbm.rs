@@ -1,6 +1,6 @@
 //! `stereo.sgbm`: OpenCV's semi-global block matcher (Hirschmüller), every parameter exposed.
 
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeImpl, NodeKind, PortSpec};
+use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeImpl, NodeKind, PortSpec, Problems};
 use opencv::calib3d::StereoSGBM;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -97,11 +97,10 @@ impl BuiltinOperator for StereoSgbm {
     }
 
     fn check(&self, _ctx: &BuildContext) -> Result<(), BuildError> {
-        check_window(&self.window())?;
-        if self.p2 < self.p1 {
-            return Err(BuildError::param("p2", "`p2` must be at least `p1`"));
-        }
-        Ok(())
+        let mut problems = Problems::default();
+        check_window(&self.window(), &mut problems);
+        problems.require(self.p2 >= self.p1, || BuildError::param("p2", "`p2` must be at least `p1`"));
+        problems.finish()
     }
 
     fn build(self, _ctx: &BuildContext) -> Result<NodeImpl, BuildError> {

@@ -17,7 +17,7 @@ use bytes::Bytes;
 use flow_engine::payload::{Blob, Pose, StereoGeometry};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Transform,
+    PortType, Problems, Transform,
 };
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use opencv::core::Point2f;
@@ -149,10 +149,10 @@ impl BuiltinOperator for StereoVo {
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
-        if self.window_px % 2 == 0 {
-            return Err(BuildError::param("window_px", "`window_px` must be odd"));
-        }
-        self.geometry(ctx).map(|_| ())
+        let mut problems = Problems::default();
+        problems.require(self.window_px % 2 == 1, || BuildError::param("window_px", "`window_px` must be odd"));
+        problems.merge(self.geometry(ctx).map(|_| ()));
+        problems.finish()
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {

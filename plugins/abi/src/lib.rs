@@ -427,14 +427,14 @@ pub struct FlowOperatorDecl {
     pub outputs: *const FlowPortDecl,
     /// Parameters.
     pub params: *const FlowParamDecl,
-    /// See [`CreateFn`].
-    pub create: CreateFn,
-    /// See [`ProcessFn`].
-    pub process: ProcessFn,
+    /// See [`CreateFn`]; never null (the host refuses a declaration where it is).
+    pub create: Option<CreateFn>,
+    /// See [`ProcessFn`]; never null.
+    pub process: Option<ProcessFn>,
     /// See [`FinishFn`]; may be null.
     pub finish: Option<FinishFn>,
-    /// See [`DestroyFn`].
-    pub destroy: DestroyFn,
+    /// See [`DestroyFn`]; never null.
+    pub destroy: Option<DestroyFn>,
 }
 
 /// What `flow_plugin_declare` returns.

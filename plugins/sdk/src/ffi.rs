@@ -210,10 +210,10 @@ pub fn operator_decl<O: Operator>() -> abi::FlowOperatorDecl {
         param_count: params.len() as u32,
         outputs,
         params: leak_slice(params),
-        create: create::<O>,
-        process: process::<O>,
+        create: Some(create::<O>),
+        process: Some(process::<O>),
         finish: Some(finish::<O>),
-        destroy: destroy::<O>,
+        destroy: Some(destroy::<O>),
     }
 }
 
@@ -298,13 +298,19 @@ mod tests {
             value: abi::FlowParamValue { boolean: 0, integer: 1, number: 0.0, string: std::ptr::null() },
         }];
         let mut error = abi::FlowError { message: [0; 512] };
-        let state = unsafe { (decl.create)(params.as_ptr(), 1, &mut error) };
+        let state = unsafe { (decl.create.unwrap())(params.as_ptr(), 1, &mut error) };
         assert!(!state.is_null());
         let mut emitter = abi::FlowEmitter { context: std::ptr::null_mut(), emit: refuse, alloc: no_alloc };
-        assert_eq!(unsafe { (decl.process)(state, 0, &message(1.0), &mut emitter, &mut error) }, abi::status::OK);
-        assert_eq!(unsafe { (decl.process)(state, 0, &message(2.0), &mut emitter, &mut error) }, abi::status::ERROR);
+        assert_eq!(
+            unsafe { (decl.process.unwrap())(state, 0, &message(1.0), &mut emitter, &mut error) },
+            abi::status::OK
+        );
+        assert_eq!(
+            unsafe { (decl.process.unwrap())(state, 0, &message(2.0), &mut emitter, &mut error) },
+            abi::status::ERROR
+        );
         assert_eq!(error_text(&error), "panicked: too big: 2");
-        unsafe { (decl.destroy)(state) };
+        unsafe { (decl.destroy.unwrap())(state) };
     }
 
     #[test]
@@ -316,7 +322,7 @@ mod tests {
             value: abi::FlowParamValue { boolean: 0, integer: -1, number: 0.0, string: std::ptr::null() },
         }];
         let mut error = abi::FlowError { message: [0; 512] };
-        assert!(unsafe { (decl.create)(params.as_ptr(), 1, &mut error) }.is_null());
+        assert!(unsafe { (decl.create.unwrap())(params.as_ptr(), 1, &mut error) }.is_null());
         assert_eq!(error_text(&error), "limit must not be negative");
     }
 
