@@ -7,12 +7,13 @@ mod run;
 mod signals;
 mod sim;
 
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, bail};
 use clap::{Parser, Subcommand};
-use flow_engine::{Diagnostics, GraphSpec, LoadError, Plan, Registry, compile};
+use flow_engine::{Diagnostics, GraphSpec, LoadError, Plan, Registry, StartError, compile};
 
 /// Run stereo visual-odometry dataflow graphs declared in TOML.
 #[derive(Debug, Parser)]
@@ -80,12 +81,18 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .with_writer(std::io::stderr)
+        // Colour only for a person at a terminal: not in files, not under NO_COLOR.
+        .with_ansi(std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none())
         .init();
     match dispatch(Cli::parse()) {
         Ok(code) => code,
         Err(err) => {
             // Diagnostics render themselves, positions and all.
-            match err.downcast_ref::<Diagnostics>() {
+            let diagnostics = err.downcast_ref::<Diagnostics>().or_else(|| match err.downcast_ref::<StartError>() {
+                Some(StartError::Invalid(diagnostics)) => Some(diagnostics),
+                _ => None,
+            });
+            match diagnostics {
                 Some(diagnostics) => eprintln!("{diagnostics}"),
                 None => eprintln!("error: {err:#}"),
             }

@@ -88,7 +88,101 @@ fn a_bad_bind_address_is_explained() {
     .unwrap();
     let output = common::flow_in(dir.path(), &["check", "bad.toml"]);
     assert!(!output.status.success());
-    assert!(stderr(&output).contains("`not-an-address:5555` is not an address"), "{}", stderr(&output));
+    assert!(stderr(&output).contains("`not-an-address` is not an IP address"), "{}", stderr(&output));
+}
+
+/// Starts `phone.tcp` on `bind`:`port` with `extra` parameters, logging fixes and statuses.
+fn phone_server(dir: &std::path::Path, bind: &str, port: u16, extra: &str) -> std::process::Child {
+    let graph = format!(
+        "[nodes.phone]\nop = \"phone.tcp\"\nbind = \"{bind}\"\nport = {port}\nidle_exit_s = 1.5\n{extra}\n[nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"phone.gps\"\ninputs.in1 = {{ from = \"phone.status\", capacity = 256 }}\n"
+    );
+    std::fs::write(dir.join("phone.toml"), graph).unwrap();
+    std::process::Command::new(env!("CARGO_BIN_EXE_flow"))
+        .args(["run", "--quiet", "phone.toml"])
+        .current_dir(dir)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn end_counts(dir: &std::path::Path) -> (usize, serde_json::Value) {
+    let records: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("out.json")).unwrap()).unwrap();
+    let fixes = records.iter().filter(|r| r["input"] == "in0").count();
+    let end = records.iter().find(|r| r["value"]["json"]["event"] == "end").expect("an end status");
+    (fixes, end["value"]["json"]["counts"].clone())
+}
+
+const FIX: &str = r#"{"type":"gps","t":1000,"lat":-29.72,"lon":-53.71,"accuracy":4.0}"#;
+
+#[test]
+fn silent_connections_time_out_and_free_their_slots_for_real_phones() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = test_port(2);
+    let server = phone_server(dir.path(), "127.0.0.1", port, "max_connections = 4\nidle_timeout_s = 0.5");
+    // Four connections that never send a line (idle, or half-open after a
+    // partial line), holding every slot.
+    let mut silent: Vec<std::net::TcpStream> = (0..4).map(|_| connect(port)).collect();
+    silent[0].write_all(b"{\"type\":").unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    let mut refused = connect(port);
+    let mut answer = String::new();
+    std::io::Read::read_to_string(&mut refused, &mut answer).unwrap();
+    assert!(answer.contains("too many phones connected"), "{answer:?}");
+    // Once they time out, a real phone gets in and is heard.
+    std::thread::sleep(Duration::from_millis(900));
+    let mut phone = connect(port);
+    writeln!(phone, "{FIX}").unwrap();
+    drop(phone);
+    let output = server.wait_with_output().unwrap();
+    assert!(output.status.success(), "{}", stderr(&output));
+    drop(silent);
+    let (fixes, counts) = end_counts(dir.path());
+    assert_eq!(fixes, 1, "the real phone's fix: {counts}");
+    assert_eq!(counts["timed_out"], 4, "{counts}");
+    assert_eq!(counts["refused"], 1, "{counts}");
+}
+
+#[test]
+fn a_last_line_without_newline_counts_and_unsupported_nmea_is_not_malformed() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = test_port(3);
+    let server = phone_server(dir.path(), "127.0.0.1", port, "");
+    let mut phone = connect(port);
+    writeln!(phone, "$GPGSV,3,1,11,03,03,111,00,04,15,270,00,06,01,010,00,13,06,292,00*74").unwrap();
+    phone.write_all(b"{\"type\":\"hello\",\"device\":\"\xff\xfe\"}\n").unwrap();
+    write!(phone, "{FIX}").unwrap();
+    drop(phone);
+    let output = server.wait_with_output().unwrap();
+    assert!(output.status.success(), "{}", stderr(&output));
+    let (fixes, counts) = end_counts(dir.path());
+    assert_eq!(fixes, 1, "the unterminated last line is read: {counts}");
+    assert_eq!(counts["unsupported"], 1, "GSV: {counts}");
+    assert_eq!(counts["malformed"], 1, "the invalid UTF-8 hello: {counts}");
+}
+
+#[test]
+fn the_server_binds_ipv6_loopback() {
+    if std::net::TcpListener::bind("[::1]:0").is_err() {
+        eprintln!("skipped: this machine has no IPv6 loopback");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let port = test_port(4);
+    let server = phone_server(dir.path(), "::1", port, "");
+    let started = std::time::Instant::now();
+    let mut phone = loop {
+        match std::net::TcpStream::connect(("::1", port)) {
+            Ok(stream) => break stream,
+            Err(_) if started.elapsed().as_secs() < 30 => std::thread::sleep(Duration::from_millis(50)),
+            Err(e) => panic!("the server never listened on [::1]:{port}: {e}"),
+        }
+    };
+    writeln!(phone, "{FIX}").unwrap();
+    drop(phone);
+    let output = server.wait_with_output().unwrap();
+    assert!(output.status.success(), "{}", stderr(&output));
+    assert_eq!(end_counts(dir.path()).0, 1);
 }
 
 #[test]

@@ -324,6 +324,43 @@ fn misbehaving_plugins_fail_their_node_with_the_plugins_message() {
 }
 
 #[test]
+fn hostile_declarations_are_refused_and_a_huge_alloc_fails_only_its_node() {
+    let dir = tempfile::tempdir().unwrap();
+    let lib = c_plugin(dir.path(), "tests/plugins/hostile.c", "libhostile.so");
+    let list = |which: &str| {
+        let output = Command::new(env!("CARGO_BIN_EXE_flow"))
+            .args(["--plugin", lib.to_str().unwrap(), "list"])
+            .env("FLOW_HOSTILE", which)
+            .output()
+            .unwrap();
+        (output.status.code(), stderr(&output))
+    };
+    for (which, expected) in [
+        ("null_create", "operator `hostile.op` has no `create` function"),
+        ("null_process", "operator `hostile.op` has no `process` function"),
+        ("null_destroy", "operator `hostile.op` has no `destroy` function"),
+        ("huge_count", "it declares 1000000000 inputs, more than the 64 allowed"),
+        ("huge_operator_count", "it declares 2000000000 operators, more than the 4096 allowed"),
+        ("empty_name", "an operator name `` is empty"),
+        ("twins", "two operators are called `hostile.op`"),
+        ("same_ports", "two inputs of `hostile.op` are called `in`"),
+    ] {
+        let (code, text) = list(which);
+        assert_eq!(code, Some(1), "{which}: refused, not crashed: {text}");
+        assert!(text.contains("declares something invalid") && text.contains(expected), "{which}: {text}");
+    }
+    let graph = dir.path().join("g.toml");
+    std::fs::write(
+        &graph,
+        "[plugins]\npaths = [\"libhostile.so\"]\n[nodes.src]\nop = \"test.counter\"\ncount = 3\n[nodes.bad]\nop = \"hostile.greedy\"\ninputs.in = \"src.out\"\n[nodes.sink]\nop = \"null\"\ninputs.in = \"bad.out\"\n",
+    )
+    .unwrap();
+    let output = common::flow_in(dir.path(), &["run", "--quiet", graph.to_str().unwrap()]);
+    assert_eq!(output.status.code(), Some(1), "{}", stderr(&output));
+    assert!(stderr(&output).contains("alloc of 2^62 bytes returned NULL"), "{}", stderr(&output));
+}
+
+#[test]
 fn libraries_that_are_not_plugins_for_this_abi_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let wrong = c_plugin(dir.path(), "tests/plugins/wrong_version.c", "libwrong.so");

@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU8, Ordering};
 use crate::message::{Header, Message, Timestamp, engine_now_ns};
 use crate::pacing::Pacer;
 use crate::payload::{Payload, PortType};
-use crate::queue::{Edge, EdgeCounters};
+use crate::queue::Edge;
 
 /// An operator's error while running; the engine names the node it came from.
 pub type NodeError = Box<dyn std::error::Error + Send + Sync>;
@@ -259,16 +259,11 @@ impl Outputs {
         self.ports.iter().flat_map(|p| &p.edges).all(|(_, edge)| edge.has_room())
     }
 
-    /// Ends every stream downstream; returns every edge's counters, by edge index.
-    pub(crate) fn close(&mut self) -> Vec<(usize, EdgeCounters)> {
-        let edges: Vec<_> = self.ports.iter_mut().flat_map(|p| p.edges.drain(..)).collect();
-        edges
-            .into_iter()
-            .map(|(id, edge)| {
-                edge.close();
-                (id, edge.counters())
-            })
-            .collect()
+    /// Ends every stream downstream.
+    pub(crate) fn close(&mut self) {
+        for (_, edge) in self.ports.iter_mut().flat_map(|p| p.edges.drain(..)) {
+            edge.close();
+        }
     }
 }
 

@@ -92,9 +92,10 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
     let index: HashMap<&str, usize> =
         spec.nodes.iter().enumerate().map(|(i, n)| (n.name.get_ref().as_str(), i)).collect();
     let edges = resolve_edges(&spec, &ops, &index, &mut errors);
-    check_required_inputs(&spec, &ops, &edges, &mut errors);
+    let incoming = incoming(spec.nodes.len(), &edges);
+    check_required_inputs(&spec, &ops, &edges, &incoming, &mut errors);
     let order = topological_order(&spec, &edges, &mut errors);
-    let output_types = resolve_types(&spec, &ops, &edges, &order, &mut errors);
+    let output_types = resolve_types(&spec, &ops, &edges, &incoming, &order, &mut errors);
     if !errors.is_empty() {
         // The graph is wrong already: add what the operators' own checks
         // find in the nodes whose parameters are well-typed, so one run of
@@ -102,7 +103,8 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
         for (i, ((node, op), ok)) in spec.nodes.iter().zip(&ops).zip(&params_ok).enumerate() {
             if let (Some(op), true) = (op, ok) {
                 let mut ctx = BuildContext::standalone(node.name.get_ref(), spec.file.dir());
-                ctx.wired_inputs = (0..op.inputs.len()).map(|p| edges.iter().any(|e| e.to == (i, p))).collect();
+                ctx.wired_inputs =
+                    (0..op.inputs.len()).map(|p| incoming[i].iter().any(|&e| edges[e].to.1 == p)).collect();
                 if let Err(err) = op.factory.check(&node.params_table(), &ctx) {
                     errors.extend(build_diagnostics(node, &op.name, err));
                 }
@@ -111,7 +113,7 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
         return Err(Diagnostics { file: spec.file.clone(), items: sorted(errors) });
     }
     let ops: Vec<_> = ops.into_iter().flatten().collect();
-    let live = liveness(&ops, &edges, &order);
+    let live = liveness(&ops, &edges, &incoming, &order);
     let nodes = spec
         .nodes
         .iter()
@@ -260,10 +262,21 @@ fn resolve_edges(
     edges
 }
 
+/// Each node's incoming edges, by index into `edges`: every per-node look
+/// at the edges goes through this, so checking stays linear in the graph's size.
+fn incoming(nodes: usize, edges: &[RawEdge]) -> Vec<Vec<usize>> {
+    let mut incoming = vec![Vec::new(); nodes];
+    for (i, e) in edges.iter().enumerate() {
+        incoming[e.to.0].push(i);
+    }
+    incoming
+}
+
 fn check_required_inputs(
     spec: &GraphSpec,
     ops: &[Option<Arc<OperatorDescriptor>>],
     edges: &[RawEdge],
+    incoming: &[Vec<usize>],
     errors: &mut Vec<Diagnostic>,
 ) {
     for (i, (node, op)) in spec.nodes.iter().zip(ops).enumerate() {
@@ -273,7 +286,7 @@ fn check_required_inputs(
         let has_unknown_input =
             node.declared_inputs.iter().any(|name| op.inputs.iter().all(|p| p.name != name.as_str()));
         for (port, input) in op.inputs.iter().enumerate() {
-            let fed = edges.iter().any(|e| e.to == (i, port))
+            let fed = incoming[i].iter().any(|&e| edges[e].to.1 == port)
                 || node.declared_inputs.iter().any(|name| name == input.name.as_ref());
             if input.required && !fed && !has_unknown_input {
                 let what = if input.ty == PortType::Any {
@@ -331,6 +344,7 @@ fn resolve_types(
     spec: &GraphSpec,
     ops: &[Option<Arc<OperatorDescriptor>>],
     edges: &[RawEdge],
+    incoming: &[Vec<usize>],
     order: &[usize],
     errors: &mut Vec<Diagnostic>,
 ) -> Vec<Vec<PortType>> {
@@ -339,7 +353,7 @@ fn resolve_types(
     for &node in order {
         let Some(op) = &ops[node] else { continue };
         let mut input_types = vec![PortType::Any; op.inputs.len()];
-        for e in edges.iter().filter(|e| e.to.0 == node) {
+        for e in incoming[node].iter().map(|&e| &edges[e]) {
             let carried = types[e.from.0][e.from.1];
             let wanted = op.inputs[e.to.1].ty;
             input_types[e.to.1] = carried;
@@ -376,10 +390,10 @@ fn producer_port<'a>(ops: &'a [Option<Arc<OperatorDescriptor>>], e: &RawEdge) ->
     ops[e.from.0].as_ref().map_or("?", |op| op.outputs[e.from.1].name.as_ref())
 }
 
-fn liveness(ops: &[Arc<OperatorDescriptor>], edges: &[RawEdge], order: &[usize]) -> Vec<bool> {
+fn liveness(ops: &[Arc<OperatorDescriptor>], edges: &[RawEdge], incoming: &[Vec<usize>], order: &[usize]) -> Vec<bool> {
     let mut live: Vec<bool> = ops.iter().map(|op| matches!(op.kind, NodeKind::Source { live: true })).collect();
     for &node in order {
-        if edges.iter().any(|e| e.to.0 == node && live[e.from.0]) {
+        if incoming[node].iter().any(|&e| live[edges[e].from.0]) {
             live[node] = true;
         }
     }

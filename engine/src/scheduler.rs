@@ -45,7 +45,6 @@ pub struct Progress {
 /// What one node hands back when it ends.
 struct NodeOutcome {
     metrics: NodeMetrics,
-    edges: Vec<(usize, EdgeCounters)>,
     failure: Option<String>,
 }
 
@@ -70,7 +69,7 @@ pub struct Running {
 #[derive(Debug, thiserror::Error)]
 pub enum StartError {
     /// A node could not be built: its parameters or what they refer to.
-    #[error("{0}")]
+    #[error(transparent)]
     Invalid(#[from] Diagnostics),
     /// The system refused a thread.
     #[error(
@@ -294,18 +293,18 @@ impl Running {
             // slot empty and is reported below.
             let _ = thread.join();
         }
+        // Read once every node has ended: consumers count what a stop made them discard.
         let mut edges = self.edge_reports;
+        for (report, queue) in edges.iter_mut().zip(&self.queues) {
+            report.counters = queue.counters();
+        }
         let mut nodes = Vec::new();
         let mut failures = Vec::new();
         for (slot, (name, op)) in self.outcomes.iter().zip(&self.node_names) {
             let outcome = slot.lock().unwrap_or_else(|p| p.into_inner()).take().unwrap_or_else(|| NodeOutcome {
                 metrics: NodeMetrics::default(),
-                edges: Vec::new(),
                 failure: Some("the node ended without reporting (an engine bug)".into()),
             });
-            for (id, counters) in outcome.edges {
-                edges[id].counters = counters;
-            }
             if let Some(error) = outcome.failure {
                 failures.push(NodeFailure { node: name.clone(), op: op.clone(), error });
             }
@@ -389,9 +388,9 @@ impl NodeRunner {
     fn store(mut self, mut outputs: Outputs, slot: &OutcomeSlot) {
         self.metrics.messages_out = outputs.sent;
         self.metrics.out_of_order_sends = outputs.out_of_order;
-        let edges = outputs.close();
+        outputs.close();
         *slot.lock().unwrap_or_else(|p| p.into_inner()) =
-            Some(NodeOutcome { metrics: self.metrics, edges, failure: self.failure });
+            Some(NodeOutcome { metrics: self.metrics, failure: self.failure });
     }
 }
 

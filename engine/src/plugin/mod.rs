@@ -145,16 +145,16 @@ pub fn load(path: &Path) -> Result<Vec<OperatorDescriptor>, PluginError> {
         unsafe { slice(plugin.operators, plugin.operator_count, MAX_OPERATORS, "operators") }.map_err(invalid)?;
     let described: Vec<OperatorDescriptor> =
         operators.iter().map(|decl| describe(path, &library, decl).map_err(invalid)).collect::<Result<_, _>>()?;
-    unique(described.iter().map(|op| op.name.as_str()), "operator").map_err(invalid)?;
+    unique(described.iter().map(|op| op.name.as_str()), "operators").map_err(invalid)?;
     Ok(described)
 }
 
-/// Fails on the first name that appears twice.
+/// Fails on the first name that appears twice among `what` (a plural).
 fn unique<'a>(names: impl Iterator<Item = &'a str>, what: &str) -> Result<(), String> {
     let mut seen = std::collections::HashSet::new();
     for name in names {
         if !seen.insert(name) {
-            return Err(format!("two {what}s are called `{name}`"));
+            return Err(format!("two {what} are called `{name}`"));
         }
     }
     Ok(())
@@ -293,7 +293,7 @@ fn describe(path: &Path, library: &Arc<Library>, decl: &abi::FlowOperatorDecl) -
         .iter()
         .map(|p| param(p, &name))
         .collect::<Result<Vec<_>, String>>()?;
-    unique(params.iter().map(|(spec, _, _)| spec.name.as_str()), &format!("parameter of `{name}`"))?;
+    unique(params.iter().map(|(spec, _, _)| spec.name.as_str()), &format!("parameters of `{name}`"))?;
     if let Some((reserved, _, _)) =
         params.iter().find(|(spec, _, _)| ["op", "inputs", "on_error"].contains(&spec.name.as_str()))
     {

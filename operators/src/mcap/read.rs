@@ -92,9 +92,26 @@ pub struct Located {
     pub offset: u64,
 }
 
+/// The bytes of a file: mapped, or held (for fuzzing and tests).
+enum Bytes {
+    Mapped(memmap2::Mmap),
+    Held(Vec<u8>),
+}
+
+impl std::ops::Deref for Bytes {
+    type Target = [u8];
+
+    fn deref(&self) -> &[u8] {
+        match self {
+            Bytes::Mapped(map) => map,
+            Bytes::Held(bytes) => bytes,
+        }
+    }
+}
+
 /// Messages in file order, with damage skipped and recorded.
 pub struct McapReader {
-    map: memmap2::Mmap,
+    map: Bytes,
     options: ReadOptions,
     offset: usize,
     schemas: HashMap<u16, Arc<mcap::Schema<'static>>>,
@@ -130,6 +147,18 @@ impl McapReader {
         // SAFETY: the map is only read. A file truncated by another process
         // while mapped would fault; flow never truncates what it replays.
         let map = unsafe { memmap2::Mmap::map(file) }.map_err(io)?;
+        Ok(Self::from_bytes(Bytes::Mapped(map), options))
+    }
+
+    /// Reads a file held in memory (the fuzz target's way in).
+    pub fn from_memory(data: Vec<u8>, options: ReadOptions) -> Result<Self, OpenError> {
+        if !data.starts_with(MAGIC) {
+            return Err(OpenError::NotMcap { path: "(memory)".into() });
+        }
+        Ok(Self::from_bytes(Bytes::Held(data), options))
+    }
+
+    fn from_bytes(map: Bytes, options: ReadOptions) -> Self {
         let complete = map.len() >= 16 && map.ends_with(MAGIC);
         let definitions = Summary::read(&map).map(|s| s.definitions).unwrap_or_default();
         let mut reader = Self {
@@ -151,7 +180,7 @@ impl McapReader {
         for (opcode, body) in definitions {
             let _ = reader.record(opcode, &body, 0);
         }
-        Ok(reader)
+        reader
     }
 
     /// File size, bytes.

@@ -23,7 +23,7 @@ pub struct PhoneSend {
     pub to: String,
     /// How long to keep trying to connect, s.
     #[serde(default = "default_connect")]
-    #[schemars(range(min = 0.0))]
+    #[schemars(range(min = 0.0, max = 3600.0))]
     pub connect_timeout_s: f64,
     /// The `hello` name to send.
     #[serde(default = "default_device")]
