@@ -11,23 +11,6 @@ use std::path::Path;
 
 use flow_operators::mcap::read::{McapReader, ReadOptions};
 
-const GRAPH: &str = r#"
-[nodes.sim]
-op = "sim.rig"
-scenario = "parking-loop"
-width = 64
-height = 48
-duration_s = 3.0
-[nodes.rec]
-op = "mcap.record"
-path = "rec.mcap"
-images = "raw"
-chunk_kib = 16
-inputs.stereo = "sim.stereo"
-inputs.orientation = "sim.orientation"
-inputs.gps = "sim.gps"
-"#;
-
 /// A message's identity: topic, log time and a digest of its bytes.
 fn identity(m: &mcap::Message<'_>) -> (String, u64, u64) {
     let mut hasher = DefaultHasher::new();
@@ -79,7 +62,7 @@ fn max_rss_kib() -> i64 {
 #[test]
 fn damaged_recordings_read_safely_and_report_every_loss() {
     let dir = tempfile::tempdir().unwrap();
-    std::fs::write(dir.path().join("g.toml"), GRAPH).unwrap();
+    std::fs::write(dir.path().join("g.toml"), common::sim_recording(64, 48, 3.0)).unwrap();
     let output = common::flow_in(dir.path(), &["run", "--quiet", "g.toml"]);
     assert!(output.status.success(), "{}", common::stderr(&output));
     let original = std::fs::read(dir.path().join("rec.mcap")).unwrap();

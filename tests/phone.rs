@@ -105,7 +105,10 @@ fn phone_server(dir: &std::path::Path, bind: &str, port: u16, extra: &str) -> st
         .unwrap()
 }
 
-fn end_counts(dir: &std::path::Path) -> (usize, serde_json::Value) {
+/// Waits for the server to end by itself; the fixes it logged and its final counts.
+fn end_counts(server: std::process::Child, dir: &std::path::Path) -> (usize, serde_json::Value) {
+    let output = server.wait_with_output().unwrap();
+    assert!(output.status.success(), "{}", stderr(&output));
     let records: Vec<serde_json::Value> =
         serde_json::from_str(&std::fs::read_to_string(dir.join("out.json")).unwrap()).unwrap();
     let fixes = records.iter().filter(|r| r["input"] == "in0").count();
@@ -134,10 +137,8 @@ fn silent_connections_time_out_and_free_their_slots_for_real_phones() {
     let mut phone = connect(port);
     writeln!(phone, "{FIX}").unwrap();
     drop(phone);
-    let output = server.wait_with_output().unwrap();
-    assert!(output.status.success(), "{}", stderr(&output));
+    let (fixes, counts) = end_counts(server, dir.path());
     drop(silent);
-    let (fixes, counts) = end_counts(dir.path());
     assert_eq!(fixes, 1, "the real phone's fix: {counts}");
     assert_eq!(counts["timed_out"], 4, "{counts}");
     assert_eq!(counts["refused"], 1, "{counts}");
@@ -153,9 +154,7 @@ fn a_last_line_without_newline_counts_and_unsupported_nmea_is_not_malformed() {
     phone.write_all(b"{\"type\":\"hello\",\"device\":\"\xff\xfe\"}\n").unwrap();
     write!(phone, "{FIX}").unwrap();
     drop(phone);
-    let output = server.wait_with_output().unwrap();
-    assert!(output.status.success(), "{}", stderr(&output));
-    let (fixes, counts) = end_counts(dir.path());
+    let (fixes, counts) = end_counts(server, dir.path());
     assert_eq!(fixes, 1, "the unterminated last line is read: {counts}");
     assert_eq!(counts["unsupported"], 1, "GSV: {counts}");
     assert_eq!(counts["malformed"], 1, "the invalid UTF-8 hello: {counts}");
@@ -180,9 +179,7 @@ fn the_server_binds_ipv6_loopback() {
     };
     writeln!(phone, "{FIX}").unwrap();
     drop(phone);
-    let output = server.wait_with_output().unwrap();
-    assert!(output.status.success(), "{}", stderr(&output));
-    assert_eq!(end_counts(dir.path()).0, 1);
+    assert_eq!(end_counts(server, dir.path()).0, 1);
 }
 
 #[test]

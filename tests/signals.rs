@@ -11,23 +11,6 @@ use std::time::{Duration, Instant};
 
 use common::root;
 
-const SIM: &str = r#"
-[nodes.sim]
-op = "sim.rig"
-scenario = "parking-loop"
-width = 96
-height = 64
-duration_s = 600.0
-[nodes.rec]
-op = "mcap.record"
-path = "rec.mcap"
-images = "raw"
-chunk_kib = 16
-inputs.stereo = "sim.stereo"
-inputs.orientation = "sim.orientation"
-inputs.gps = "sim.gps"
-"#;
-
 const CAMERAS: &str = r#"
 [nodes.cams]
 op = "test.cameras"
@@ -58,6 +41,11 @@ path = "out.json"
 inputs.in0 = { from = "c.out", capacity = 2 }
 inputs.in1 = "fail.out"
 "#;
+
+/// A simulated rig recording for longer than any test waits.
+fn sim() -> String {
+    common::sim_recording(96, 64, 600.0)
+}
 
 fn start(dir: &Path, graph: &str) -> Child {
     std::fs::write(dir.join("g.toml"), graph).unwrap();
@@ -119,9 +107,11 @@ fn assert_whole(dir: &Path) {
 
 #[test]
 fn sigint_or_sigterm_once_finishes_every_recording() {
-    for (graph, sig, code) in [(SIM, libc::SIGINT, 130), (CAMERAS, libc::SIGTERM, 143), (SIM, libc::SIGTERM, 143)] {
+    for (graph, sig, code) in
+        [(sim(), libc::SIGINT, 130), (CAMERAS.to_string(), libc::SIGTERM, 143), (sim(), libc::SIGTERM, 143)]
+    {
         let dir = tempfile::tempdir().unwrap();
-        let child = start(dir.path(), graph);
+        let child = start(dir.path(), &graph);
         std::thread::sleep(Duration::from_millis(1500));
         signal(&child, sig);
         assert_eq!(finish(child), code, "exit code after signal {sig}");
@@ -148,7 +138,7 @@ fn a_second_signal_exits_at_once_and_never_crashes() {
     // while capture threads decode JPEG and the recorder writes.
     for run in 0..30 {
         let dir = tempfile::tempdir().unwrap();
-        let child = start(dir.path(), if run % 2 == 0 { CAMERAS } else { SIM });
+        let child = start(dir.path(), &if run % 2 == 0 { CAMERAS.to_string() } else { sim() });
         std::thread::sleep(Duration::from_millis(700));
         signal(&child, libc::SIGINT);
         std::thread::sleep(Duration::from_millis(10));

@@ -5,6 +5,16 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+/// A graph recording a simulated rig's pairs, rotation vector and GPS into
+/// `rec.mcap` (raw images, 16 KiB chunks, so even short runs have many).
+pub fn sim_recording(width: u32, height: u32, duration_s: f64) -> String {
+    format!(
+        "[nodes.sim]\nop = \"sim.rig\"\nscenario = \"parking-loop\"\nwidth = {width}\nheight = {height}\nduration_s = {duration_s:?}\n\
+         [nodes.rec]\nop = \"mcap.record\"\npath = \"rec.mcap\"\nimages = \"raw\"\nchunk_kib = 16\n\
+         inputs.stereo = \"sim.stereo\"\ninputs.orientation = \"sim.orientation\"\ninputs.gps = \"sim.gps\"\n"
+    )
+}
+
 /// The repository root (tests run the binary from here, so paths in messages are relative).
 pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

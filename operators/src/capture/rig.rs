@@ -232,16 +232,25 @@ impl CaptureRig {
     }
 }
 
+/// Starts a named thread; a refusal (the system's thread limit) is an error, not a panic.
+fn spawn(name: String, work: impl FnOnce() + Send + 'static) -> Result<JoinHandle<()>, NodeError> {
+    std::thread::Builder::new()
+        .name(name.clone())
+        .spawn(work)
+        .map_err(|e| format!("cannot start thread {name}: {e}").into())
+}
+
 impl Source for CaptureRig {
     fn start(&mut self, _stop: &StopToken) -> Result<(), NodeError> {
         let (events, receiver) = bounded(2 * DECODE_QUEUE);
         for (camera, side) in self.cameras.drain(..).zip([Side::Left, Side::Right]) {
             let (frames, decoder_input) = bounded::<Captured>(DECODE_QUEUE);
             let (counts, stop, timeout) = (self.counts.clone(), self.stop.clone(), self.config.timeout);
-            self.threads
-                .push(std::thread::spawn(move || capture_thread(camera, side, &counts, &stop, timeout, frames)));
+            let capture = move || capture_thread(camera, side, &counts, &stop, timeout, frames);
+            self.threads.push(spawn(format!("flow:capture:{side:?}"), capture)?);
             let (counts, events, color) = (self.counts.clone(), events.clone(), self.config.color);
-            self.threads.push(std::thread::spawn(move || decode_thread(side, &counts, color, decoder_input, events)));
+            let decode = move || decode_thread(side, &counts, color, decoder_input, events);
+            self.threads.push(spawn(format!("flow:decode:{side:?}"), decode)?);
         }
         self.events = Some(receiver);
         (self.window, self.started) = (Window::new(), Instant::now());

@@ -503,8 +503,8 @@ impl McapReader {
                 let records = body.get(CHUNK_FIXED + 4 + name_len..CHUNK_FIXED + 12 + name_len);
                 matches!(name, Some(b"" | b"zstd" | b"lz4"))
                     && records.is_some_and(|r| {
-                        u64::from_le_bytes(r.try_into().expect("8 bytes")) + (CHUNK_FIXED + 12 + name_len) as u64
-                            == length
+                        let records = u64::from_le_bytes(r.try_into().expect("8 bytes"));
+                        records.checked_add((CHUNK_FIXED + 12 + name_len) as u64) == Some(length)
                     })
             }
             op::DATA_END => length == 4 && rest >= 4,
@@ -732,6 +732,25 @@ mod tests {
         assert_eq!(reader.damage().len(), 1);
         assert!(reader.damage()[0].reason.contains("truncated"));
         assert_eq!(reader.damage()[0].log_times, Some((20_000_000, 29_000_000)));
+    }
+
+    #[test]
+    fn a_fuzzed_chunk_header_whose_lengths_overflow_is_not_a_chunk() {
+        // Found by fuzz/fuzz_targets/mcap_reader.rs: a records length near
+        // 2^64 made the resync's sum of lengths overflow.
+        let mut data = MAGIC.to_vec();
+        // A record whose length cannot be right, so the reader scans...
+        data.push(0xff);
+        data.extend_from_slice(&u64::MAX.to_le_bytes());
+        // ...and meets a chunk header claiming 2^64 - 1 bytes of records.
+        data.push(op::CHUNK);
+        data.extend_from_slice(&40u64.to_le_bytes());
+        data.extend_from_slice(&[0; 28]);
+        data.extend_from_slice(&0u32.to_le_bytes());
+        data.extend_from_slice(&u64::MAX.to_le_bytes());
+        let mut reader = McapReader::from_memory(data, ReadOptions::default()).unwrap();
+        assert_eq!(reader.by_ref().count(), 0);
+        assert!(!reader.damage().is_empty());
     }
 
     #[test]

@@ -465,9 +465,23 @@ impl Source for PhoneServer {
                             Event::Connected { connection, peer: peer.to_string() },
                             Duration::from_secs(1),
                         );
-                        let (shared, events) = (shared.clone(), events.clone());
+                        let (reader_shared, reader_events) = (shared.clone(), events.clone());
                         workers.retain(|w| !w.is_finished());
-                        workers.push(std::thread::spawn(move || serve(stream, connection, limits, shared, events)));
+                        let reader = std::thread::Builder::new()
+                            .name(format!("flow:phone.tcp:{connection}"))
+                            .spawn(move || serve(stream, connection, limits, reader_shared, reader_events));
+                        match reader {
+                            Ok(reader) => workers.push(reader),
+                            Err(e) => {
+                                // The system refused a thread: this phone is turned away, the others go on.
+                                tracing::warn!(error = %e, "phone.tcp: cannot serve connection {connection}");
+                                shared.connected.fetch_sub(1, Ordering::SeqCst);
+                                release(&shared, peer.ip());
+                                let reason = format!("cannot start its reader thread: {e}");
+                                let _ = events
+                                    .send_timeout(Event::Disconnected { connection, reason }, Duration::from_secs(1));
+                            }
+                        }
                     }
                     Err(e) if e.kind() == ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(10)),
                     Err(e) => {

@@ -219,10 +219,11 @@ typedef struct FlowOperatorDecl {
     uint32_t param_count;
     const FlowPortDecl *outputs;
     const FlowParamDecl *params;
-    void *(*create)(const FlowParam *params, uint32_t count, FlowError *error);
-    int32_t (*process)(void *state, uint32_t input, const FlowMessage *message, FlowEmitter *emitter, FlowError *error);
+    void *(*create)(const FlowParam *params, uint32_t count, FlowError *error); /* never NULL */
+    int32_t (*process)(void *state, uint32_t input, const FlowMessage *message, FlowEmitter *emitter,
+                       FlowError *error); /* never NULL */
     int32_t (*finish)(void *state, FlowEmitter *emitter, FlowError *error); /* may be NULL */
-    void (*destroy)(void *state);
+    void (*destroy)(void *state); /* never NULL */
 } FlowOperatorDecl;
 
 typedef struct FlowPluginDecl {
