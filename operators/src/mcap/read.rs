@@ -113,6 +113,8 @@ impl std::ops::Deref for Bytes {
 pub struct McapReader {
     map: Bytes,
     options: ReadOptions,
+    /// The summary section, where the file has an intact one.
+    summary: Option<Summary>,
     offset: usize,
     schemas: HashMap<u16, Arc<mcap::Schema<'static>>>,
     channels: HashMap<u16, Arc<mcap::Channel<'static>>>,
@@ -160,15 +162,29 @@ impl McapReader {
 
     fn from_bytes(map: Bytes, options: ReadOptions) -> Self {
         let complete = map.len() >= 16 && map.ends_with(MAGIC);
-        let definitions = Summary::read(&map).map(|s| s.definitions).unwrap_or_default();
+        let mut summary = Summary::read(&map);
+        let mut damage = Vec::new();
+        if let Some(found) = summary.as_mut().filter(|s| options.verify_crcs && !s.crc_matches) {
+            // A summary that fails its CRC is not used: its counts and channels could mislead.
+            damage.push(Damage {
+                offset: found.start as u64,
+                bytes: (map.len() - found.start) as u64,
+                reason: "summary section CRC mismatch: its counts and indexes are not used".into(),
+                log_times: None,
+                lost: BTreeMap::new(),
+            });
+            summary = None;
+        }
+        let definitions = summary.as_mut().map(|s| std::mem::take(&mut s.definitions)).unwrap_or_default();
         let mut reader = Self {
             map,
             options,
+            summary,
             offset: MAGIC.len(),
             schemas: HashMap::new(),
             channels: HashMap::new(),
             pending: VecDeque::new(),
-            damage: Vec::new(),
+            damage,
             reported: 0,
             skipped_chunk: None,
             read: BTreeMap::new(),
@@ -215,7 +231,7 @@ impl McapReader {
     /// damage cost, when the file has a summary. Only meaningful once every
     /// message was read.
     pub fn unread_by_topic(&self) -> Option<BTreeMap<String, u64>> {
-        let summary = Summary::read(&self.map)?;
+        let summary = self.summary.as_ref()?;
         let mut unread = BTreeMap::new();
         for (id, expected) in &summary.counts {
             let got = self.read.get(id).copied().unwrap_or(0);
@@ -229,7 +245,7 @@ impl McapReader {
 
     /// Messages per topic, from the summary's statistics, where the file has them.
     pub fn summary_counts(&self) -> Option<BTreeMap<String, u64>> {
-        let summary = Summary::read(&self.map)?;
+        let summary = self.summary.as_ref()?;
         let mut counts = BTreeMap::new();
         for (id, count) in &summary.counts {
             let topic = summary.topics.get(id).cloned().unwrap_or_else(|| format!("channel {id}"));
@@ -280,6 +296,7 @@ impl McapReader {
                 self.finished = true;
             }
             op::CHUNK => self.read_chunk(start, end),
+            op::ATTACHMENT => self.check_attachment(start, end),
             op::MESSAGE_INDEX => {
                 self.skipped_chunk = skipped_chunk;
                 if let Some(entry) = skipped_chunk {
@@ -406,6 +423,16 @@ impl McapReader {
                 format!("{bad} records in the chunk could not be read; the first: {reason}"),
             );
             self.damage[entry].log_times = Some(times);
+        }
+    }
+
+    /// Verifies an attachment's CRC (of every field before it).
+    fn check_attachment(&mut self, start: usize, end: usize) {
+        let body = &self.map[start + RECORD_HEADER..end];
+        let Some(split) = body.len().checked_sub(4).filter(|_| self.options.verify_crcs) else { return };
+        let stored = u32::from_le_bytes(body[split..].try_into().expect("4 bytes"));
+        if stored != 0 && crc32fast::hash(&body[..split]) != stored {
+            self.damaged(start, end - start, "attachment CRC mismatch: the attached file is corrupt");
         }
     }
 
@@ -569,6 +596,10 @@ struct Summary {
     topics: HashMap<u16, String>,
     /// The summary's schema and channel records (opcode, body), in order.
     definitions: Vec<(u8, Vec<u8>)>,
+    /// Where the summary section starts.
+    start: usize,
+    /// Whether the footer's CRC of the summary matches (or is 0: not computed).
+    crc_matches: bool,
 }
 
 impl Summary {
@@ -584,7 +615,11 @@ impl Summary {
             return None;
         };
         let start = usize::try_from(footer.summary_start).ok().filter(|&s| s >= MAGIC.len() && s <= footer_at)?;
-        let mut summary = Summary { counts: BTreeMap::new(), topics: HashMap::new(), definitions: Vec::new() };
+        // The CRC covers the summary and the footer's fields before it.
+        let computed = crc32fast::hash(&map[start..footer_at + RECORD_HEADER + 16]);
+        let crc_matches = footer.summary_crc == 0 || footer.summary_crc == computed;
+        let mut summary =
+            Summary { counts: BTreeMap::new(), topics: HashMap::new(), definitions: Vec::new(), start, crc_matches };
         let mut pos = start;
         while pos + RECORD_HEADER <= footer_at {
             let opcode = map[pos];
@@ -732,6 +767,20 @@ mod tests {
         assert_eq!(reader.damage().len(), 1);
         assert!(reader.damage()[0].reason.contains("truncated"));
         assert_eq!(reader.damage()[0].log_times, Some((20_000_000, 29_000_000)));
+    }
+
+    #[test]
+    fn a_corrupt_summary_is_reported_and_not_trusted() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = recording(dir.path(), 2, 4);
+        let data = std::fs::read(&path).unwrap();
+        let summary_start = u64::from_le_bytes(data[data.len() - 28..data.len() - 20].try_into().unwrap()) as usize;
+        // The statistics record's message count, the summary's first record after the schemas and channels.
+        patch(&path, summary_start + 9, &[0xff]);
+        let (count, damage, unread) = read_all(&path);
+        assert_eq!(count, 8, "every message is still read");
+        assert!(damage.iter().any(|d| d.reason.contains("summary section CRC mismatch")), "{damage:?}");
+        assert_eq!(unread, None, "its counts are not used");
     }
 
     #[test]
