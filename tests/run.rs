@@ -96,6 +96,40 @@ fn an_operator_error_names_the_node_and_keeps_the_output_valid() {
 }
 
 #[test]
+fn a_failed_run_leaves_earlier_results_untouched() {
+    let (dir, _) = graph_copy("failing.toml");
+    let write = |name: &str, text: &str| std::fs::write(dir.path().join(name), text).unwrap();
+    let run = |graph: &str| flow_in(dir.path(), &["run", "--quiet", graph]);
+    write(
+        "good.toml",
+        "[nodes.c]\nop = \"test.counter\"\ncount = 5\n[nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"c.out\"\n",
+    );
+    assert!(run("good.toml").status.success());
+    let earlier = std::fs::read(dir.path().join("out.json")).unwrap();
+
+    // A node that cannot start (its recording is missing) after a sink in the file: nothing is opened.
+    write(
+        "unstartable.toml",
+        "[nodes.c]\nop = \"test.counter\"\n[nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"c.out\"\n[nodes.r]\nop = \"mcap.replay\"\npath = \"missing.mcap\"\n[nodes.n]\nop = \"null\"\ninputs.in = \"r.image\"\n",
+    );
+    assert_eq!(run("unstartable.toml").status.code(), Some(1));
+    assert_eq!(std::fs::read(dir.path().join("out.json")).unwrap(), earlier);
+    assert!(!dir.path().join("out.json.partial").exists(), "an output of a run that never started is removed");
+
+    // A node that fails mid-run: the earlier result stays, this run's output is kept beside it.
+    let failed = run("failing.toml");
+    assert_eq!(failed.status.code(), Some(1));
+    assert!(stderr(&failed).contains("out.json.partial"), "the log names what was kept: {}", stderr(&failed));
+    assert_eq!(std::fs::read(dir.path().join("out.json")).unwrap(), earlier);
+    assert_eq!(records(&dir.path().join("out.json.partial")).len(), 9, "what came before the error is kept");
+
+    // A run that succeeds replaces it, and its own `.partial` (written over the stale one) is gone.
+    assert!(run("good.toml").status.success());
+    assert_eq!(records(&dir.path().join("out.json")).len(), 5);
+    assert!(!dir.path().join("out.json.partial").exists());
+}
+
+#[test]
 fn metrics_cover_every_node_and_edge() {
     let (dir, graph) = graph_copy("merge.toml");
     let metrics = dir.path().join("m.json");
