@@ -67,3 +67,47 @@ fn graph_prints_dot_with_types_and_policies() {
     assert!(output.status.success(), "{}", stderr(&output));
     insta::assert_snapshot!("merge_dot", stdout(&output));
 }
+
+#[test]
+fn every_problem_of_one_node_is_reported_at_its_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = dir.path().join("bm.toml");
+    std::fs::write(
+        &graph,
+        "[nodes.cam]\nop = \"test.pattern\"\n[nodes.bm]\nop = \"stereo.bm\"\nnum_disparities = 50\nblock_size = 14\npre_filter_cap = 100\npre_filter_size = 8\ninputs.stereo = \"cam.stereo\"\n",
+    )
+    .unwrap();
+    let output = flow(&["check", graph.to_str().unwrap()]);
+    assert_eq!(output.status.code(), Some(1));
+    let text = stderr(&output);
+    for (line, what) in [
+        (5, "multiple of 16"),
+        (6, "`block_size` must be odd"),
+        (7, "out of range"),
+        (8, "`pre_filter_size` must be odd"),
+    ] {
+        assert!(text.contains(&format!("bm.toml:{line}:")) && text.contains(what), "{what} at line {line}:\n{text}");
+    }
+    assert!(text.contains("4 problems in"), "{text}");
+}
+
+#[test]
+fn checking_a_long_chain_needs_no_deep_stack() {
+    // 20,000 nodes in a chain, checked on a thread with a 512 KiB stack: any
+    // recursion along the chain would overflow it.
+    let mut text = String::from("[nodes.n0]\nop = \"test.counter\"\n");
+    for i in 1..20_000 {
+        text += &format!("[nodes.n{i}]\nop = \"passthrough\"\ninputs.in = \"n{}.out\"\n", i - 1);
+    }
+    let checked = std::thread::Builder::new()
+        .stack_size(512 * 1024)
+        .spawn(move || {
+            let spec =
+                flow_engine::GraphSpec::parse(flow_engine::SourceFile { path: "chain.toml".into(), text }).unwrap();
+            flow_engine::compile(spec, &flow_operators::builtin_registry()).map(|plan| plan.nodes.len())
+        })
+        .unwrap()
+        .join()
+        .expect("no stack overflow");
+    assert_eq!(checked.unwrap(), 20_000);
+}

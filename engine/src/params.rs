@@ -209,27 +209,16 @@ fn check_value(spec: &ParamSpec, value: &Spanned<toml::Value>) -> Option<Diagnos
                 .help(format!("parameters take finite numbers; {}: {}", spec.name, spec.doc)),
         );
     }
-    let number = v.as_integer().map(|n| n as f64).or_else(|| v.as_float());
-    let type_ok = match &spec.ty {
-        ParamType::Bool => v.is_bool(),
-        ParamType::Integer => v.is_integer(),
-        ParamType::Number => number.is_some(),
-        ParamType::String => v.is_str(),
-        ParamType::Choice(options) => {
-            let text = v.as_str().unwrap_or_default();
-            if !options.iter().any(|o| o == text) {
-                return Some(
-                    Diagnostic::at(value.span(), format!("`{}` cannot be {}", spec.name, v_text(v)))
-                        .label(format!("expected {}", spec.ty))
-                        .help(suggestion(text, options.iter().map(String::as_str))),
-                );
-            }
-            true
-        }
-        ParamType::Array => v.is_array(),
-        ParamType::Table => v.is_table(),
-    };
-    if !type_ok {
+    let number = as_number(v);
+    if let (ParamType::Choice(options), false) = (&spec.ty, fits_type(spec, v)) {
+        let text = v.as_str().unwrap_or_default();
+        return Some(
+            Diagnostic::at(value.span(), format!("`{}` cannot be {}", spec.name, v_text(v)))
+                .label(format!("expected {}", spec.ty))
+                .help(suggestion(text, options.iter().map(String::as_str))),
+        );
+    }
+    if !fits_type(spec, v) {
         return Some(
             Diagnostic::at(
                 value.span(),
@@ -261,6 +250,39 @@ fn check_value(spec: &ParamSpec, value: &Spanned<toml::Value>) -> Option<Diagnos
             .label(format!("must be {range}"))
             .help(format!("{}: {}", spec.name, spec.doc))
     })
+}
+
+fn as_number(v: &toml::Value) -> Option<f64> {
+    v.as_integer().map(|n| n as f64).or_else(|| v.as_float())
+}
+
+/// Whether `v` has the parameter's type (and, for a choice, is one of its options).
+fn fits_type(spec: &ParamSpec, v: &toml::Value) -> bool {
+    match &spec.ty {
+        ParamType::Bool => v.is_bool(),
+        ParamType::Integer => v.is_integer(),
+        ParamType::Number => as_number(v).is_some(),
+        ParamType::String => v.is_str(),
+        ParamType::Choice(options) => v.as_str().is_some_and(|text| options.iter().any(|o| o == text)),
+        ParamType::Array => v.is_array(),
+        ParamType::Table => v.is_table(),
+    }
+}
+
+/// Whether the given parameters would deserialize into the operator's
+/// config: every key known, every required one given, every value of its
+/// type (an integer within its Rust type). Values may still be out of their
+/// declared range: the operator's own checks can then run on them too.
+pub fn well_typed(specs: &[ParamSpec], given: &[(Spanned<String>, Spanned<toml::Value>)]) -> bool {
+    let fits = |(key, value): &(Spanned<String>, Spanned<toml::Value>)| {
+        specs.iter().find(|s| &s.name == key.get_ref()).is_some_and(|spec| {
+            let v = value.get_ref();
+            let in_type = spec.integer_range.is_none_or(|(lo, hi)| as_number(v).is_none_or(|n| n >= lo && n <= hi));
+            fits_type(spec, v) && in_type
+        })
+    };
+    given.iter().all(fits)
+        && specs.iter().filter(|s| s.required).all(|s| given.iter().any(|(k, _)| k.get_ref() == &s.name))
 }
 
 /// The first NaN or infinity in a value, arrays and tables included.

@@ -7,13 +7,13 @@ use std::ops::Range;
 use std::sync::Arc;
 use std::time::Duration;
 
-use petgraph::algo::tarjan_scc;
+use petgraph::algo::kosaraju_scc;
 use petgraph::graph::DiGraph;
 
 use crate::diagnostic::{Diagnostic, Diagnostics, suggestion};
 use crate::node::{NodeImpl, StopToken};
 use crate::operator::{BuildContext, BuildError, NodeKind, OperatorDescriptor, Registry};
-use crate::params::check_params;
+use crate::params::{check_params, well_typed};
 use crate::payload::PortType;
 use crate::queue::Policy;
 use crate::spec::{GraphSpec, NodeSpec, OnError};
@@ -83,9 +83,8 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
         .nodes
         .iter()
         .map(|node| {
-            let before = errors.len();
             let op = resolve_operator(node, registry, &mut errors);
-            params_ok.push(op.is_some() && errors.len() == before);
+            params_ok.push(op.as_ref().is_some_and(|op| well_typed(&op.params, &node.params)));
             op
         })
         .collect();
@@ -105,7 +104,11 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
                 let mut ctx = BuildContext::standalone(node.name.get_ref(), spec.file.dir());
                 ctx.wired_inputs =
                     (0..op.inputs.len()).map(|p| incoming[i].iter().any(|&e| edges[e].to.1 == p)).collect();
-                if let Err(err) = op.factory.check(&node.params_table(), &ctx) {
+                // Values may be out of range here; a check that cannot take them adds nothing.
+                let checked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    op.factory.check(&node.params_table(), &ctx)
+                }));
+                if let Ok(Err(err)) = checked {
                     errors.extend(build_diagnostics(node, &op.name, err));
                 }
             }
@@ -314,9 +317,10 @@ fn topological_order(spec: &GraphSpec, edges: &[RawEdge], errors: &mut Vec<Diagn
     for (i, e) in edges.iter().enumerate() {
         graph.add_edge(ids[e.from.0], ids[e.to.0], i);
     }
-    // Tarjan's SCCs come out in reverse topological order.
+    // SCCs come out in reverse topological order. Kosaraju's, not Tarjan's: petgraph's
+    // Kosaraju walks with an explicit stack, so a long chain cannot overflow the thread's.
     let mut order = Vec::new();
-    for scc in tarjan_scc(&graph).into_iter().rev() {
+    for scc in kosaraju_scc(&graph).into_iter().rev() {
         let is_cycle = scc.len() > 1 || graph.contains_edge(scc[0], scc[0]);
         if is_cycle {
             let mut members: Vec<usize> = scc.iter().map(|n| graph[*n]).collect();
