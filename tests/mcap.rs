@@ -260,3 +260,47 @@ fn replay_errors_name_the_file() {
     let output = flow_in(dir.path(), &["check", "replay.toml"]);
     assert!(stderr(&output).contains("is not an MCAP file"), "{}", stderr(&output));
 }
+
+#[test]
+fn a_mistyped_topic_is_an_error_that_lists_the_recordings_topics() {
+    let dir = tempfile::tempdir().unwrap();
+    record(dir.path(), "raw");
+    write(
+        dir.path(),
+        "typo.toml",
+        &REPLAY.replace("path = \"out.mcap\"", "path = \"out.mcap\"\nleft = \"/camera/lfet/image\""),
+    );
+    let output = flow_in(dir.path(), &["check", "typo.toml"]);
+    assert_eq!(output.status.code(), Some(1));
+    let text = stderr(&output);
+    assert!(text.contains("the recording has no topic `/camera/lfet/image`"), "{text}");
+    assert!(text.contains("did you mean `/camera/left/image`?"), "{text}");
+    assert!(
+        text.contains("/camera/right/image (foxglove.RawImage)"),
+        "the topics are listed with their schemas: {text}"
+    );
+    assert!(text.contains("typo.toml:5:"), "at the key: {text}");
+}
+
+#[test]
+fn a_corrupt_chunk_is_skipped_and_named_and_the_rest_replays() {
+    let dir = tempfile::tempdir().unwrap();
+    record(dir.path(), "raw");
+    let mut data = std::fs::read(dir.path().join("out.mcap")).unwrap();
+    // The first chunk's compressed content, well inside it.
+    let first_chunk = (8..data.len()).find(|&i| data[i] == 0x06).unwrap();
+    data[first_chunk + 200] ^= 0x40;
+    std::fs::write(dir.path().join("flipped.mcap"), &data).unwrap();
+    write(dir.path(), "replay.toml", &REPLAY.replace("out.mcap", "flipped.mcap"));
+    let output = flow_in(dir.path(), &["run", "--quiet", "replay.toml"]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let text = stderr(&output);
+    assert!(text.contains("the recording is damaged at bytes"), "{text}");
+    assert!(text.contains("messages lost:") || text.contains("could not be read"), "{text}");
+    let replayed = records(&dir.path().join("replayed.json"));
+    assert!(!replayed.is_empty() && replayed.len() < 45, "{} pairs", replayed.len());
+    let info = flow_in(dir.path(), &["mcap-info", "--check", "flipped.mcap"]);
+    assert_eq!(info.status.code(), Some(1), "--check fails a damaged file");
+    let whole = flow_in(dir.path(), &["mcap-info", "--check", "out.mcap"]);
+    assert!(whole.status.success(), "{}", stdout(&whole));
+}

@@ -222,6 +222,14 @@ impl McapReader {
         self.complete
     }
 
+    /// The topics known so far (at open: every topic the summary lists) with their schema names.
+    pub fn topics(&self) -> BTreeMap<String, String> {
+        self.channels
+            .values()
+            .map(|c| (c.topic.clone(), c.schema.as_ref().map_or_else(String::new, |s| s.name.clone())))
+            .collect()
+    }
+
     /// The topic of channel `id`, if known.
     pub fn topic(&self, id: u16) -> Option<&str> {
         self.channels.get(&id).map(|c| c.topic.as_str())

@@ -1,6 +1,7 @@
 //! `mcap.replay`: plays an MCAP recording (ours, or a ROS 2 bag) into a graph.
 
 use std::cmp::{Ordering, Reverse};
+use std::collections::BTreeMap;
 use std::collections::BinaryHeap;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -19,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use super::info::loss_report;
 use super::read::{Located, McapReader, ReadOptions};
 use super::{nanos, ros2};
+use flow_engine::diagnostic::nearest;
 
 /// Which time stamps replayed messages.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
@@ -196,11 +198,10 @@ impl BuiltinOperator for McapReplay {
         let mut problems = Problems::default();
         let path = ctx.resolve(&self.path);
         if path.exists() {
-            problems.merge(
-                McapReader::open(&path, self.read_options())
-                    .map(|_| ())
-                    .map_err(|e| BuildError::param("path", e.to_string())),
-            );
+            match McapReader::open(&path, self.read_options()) {
+                Ok(reader) => self.check_topics(&reader.topics(), &mut problems),
+                Err(e) => problems.push(BuildError::param("path", e.to_string())),
+            }
         } else {
             problems.push(
                 BuildError::param("path", format!("no recording at `{}`", path.display()))
@@ -238,6 +239,52 @@ impl BuiltinOperator for McapReplay {
 }
 
 impl McapReplay {
+    /// The topic parameters, with their defaults.
+    fn topic_params(&self) -> [(&'static str, &str, String); 12] {
+        [
+            ("left", &self.left, topics::left()),
+            ("right", &self.right, topics::right()),
+            ("image", &self.image, topics::image()),
+            ("pose", &self.pose, topics::pose()),
+            ("truth", &self.truth, topics::truth()),
+            ("orientation", &self.orientation, topics::orientation()),
+            ("acceleration", &self.acceleration, topics::acceleration()),
+            ("gps", &self.gps, topics::gps()),
+            ("true_orientation", &self.true_orientation, topics::true_orientation()),
+            ("true_acceleration", &self.true_acceleration, topics::true_acceleration()),
+            ("true_gps", &self.true_gps, topics::true_gps()),
+            ("imu", &self.imu, String::new()),
+        ]
+    }
+
+    /// A topic the graph names that the recording lacks is a mistake (a run
+    /// of it would replay nothing from it), and so is a recording none of
+    /// whose topics this replay reads. `known` is empty when the file has no
+    /// summary to say (a recording cut short): then nothing is checked.
+    fn check_topics(&self, known: &BTreeMap<String, String>, problems: &mut Problems) {
+        if known.is_empty() {
+            return;
+        }
+        let listing = || known.iter().map(|(t, schema)| format!("{t} ({schema})")).collect::<Vec<_>>().join(", ");
+        let names = || known.keys().map(String::as_str);
+        let params = self.topic_params();
+        for (param, topic, default) in &params {
+            if !topic.is_empty() && *topic != default && !known.contains_key(*topic) {
+                problems.push(BuildError::param(param, format!("the recording has no topic `{topic}`")).help(
+                    match nearest(topic, names()) {
+                        Some(near) => format!("did you mean `{near}`? The recording's topics: {}", listing()),
+                        None => format!("the recording's topics: {}", listing()),
+                    },
+                ));
+            }
+        }
+        if !params.iter().any(|(_, topic, _)| known.contains_key(*topic)) {
+            problems.push(BuildError::param("path", "none of the topics this replay reads is in the recording").help(
+                format!("name them with `left`, `right`, `image`, `imu`, ...; the recording's topics: {}", listing()),
+            ));
+        }
+    }
+
     fn read_options(&self) -> ReadOptions {
         ReadOptions { verify_crcs: self.verify_crcs, max_record_bytes: self.max_chunk_mib << 20 }
     }

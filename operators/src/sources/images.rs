@@ -41,13 +41,15 @@ fn glob(pattern: &[u8], name: &[u8]) -> bool {
     }
 }
 
-/// The files of `dir` whose names match `pattern`, sorted.
+/// The regular files of `dir` whose names match `pattern`, sorted (a
+/// device or a folder that matches is not an image).
 fn matching(dir: &Path, pattern: &str) -> Result<Vec<PathBuf>, BuildError> {
     let entries = std::fs::read_dir(dir)
         .map_err(|e| BuildError::param("path", format!("cannot read `{}`: {e}", dir.display())))?;
     let mut files: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| glob(pattern.as_bytes(), n.as_bytes())))
+        .filter(|p| p.is_file())
         .collect();
     files.sort();
     Ok(files)
