@@ -176,3 +176,27 @@ fn a_run_in_which_nothing_moves_says_what_it_waits_for() {
     assert!(stderr.contains("no message has moved for 1 s"), "{stderr}");
     assert!(stderr.contains("full queues: c.out → slow.in (1 of 1)"), "{stderr}");
 }
+
+#[test]
+fn kitti_trajectories_come_with_their_times_file() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("g.toml"),
+        "[nodes.sim]\nop = \"sim.rig\"\nscenario = \"parking-loop\"\nwidth = 32\nheight = 24\nduration_s = 1.0\n[nodes.out]\nop = \"trajectory.write\"\npath = \"truth.kitti\"\nformat = \"kitti\"\ninputs.pose = \"sim.truth\"\n[nodes.tum]\nop = \"trajectory.write\"\npath = \"truth.tum\"\ninputs.pose = \"sim.truth\"\n",
+    )
+    .unwrap();
+    let output = flow_in(dir.path(), &["run", "--quiet", "g.toml"]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let lines = |name: &str| std::fs::read_to_string(dir.path().join(name)).unwrap().lines().count();
+    assert!(lines("truth.kitti") > 10);
+    assert_eq!(lines("truth.times.txt"), lines("truth.kitti"), "a time for every pose");
+    // Stamped by the times file, the KITTI poses match the TUM ones against each other exactly.
+    let eval = flow_in(dir.path(), &["eval", "--truth", "truth.tum", "--estimate", "kitti=truth.kitti", "-o", "report"]);
+    assert!(eval.status.success(), "{}", stderr(&eval));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("report/report.json")).unwrap()).unwrap();
+    let kitti = &report["trajectories"][1];
+    assert_eq!(kitti[0], "kitti");
+    assert_eq!(kitti[1]["accuracy"]["poses"], kitti[1]["poses"], "every pose associated by its time: {kitti}");
+    assert!(kitti[1]["accuracy"]["ate_m"].as_f64().unwrap() < 1e-6, "{kitti}");
+}

@@ -89,12 +89,46 @@ pub fn write_line(out: &mut impl Write, format: Format, s: &Stamped) -> std::io:
     }
 }
 
+/// The times file beside a KITTI poses file, as KITTI keeps `times.txt`
+/// beside its poses: `vo.kitti` → `vo.times.txt`, one time in seconds a line.
+pub fn kitti_times_path(poses: &Path) -> std::path::PathBuf {
+    poses.with_extension("times.txt")
+}
+
 /// Reads a trajectory file: TUM or CSV (stamped), or KITTI (12 numbers a
-/// line, stamped by line number). The format is told by the content.
+/// line, stamped by its times file where there is one, else by line
+/// number). The format is told by the content.
 pub fn read(path: &Path) -> Result<Vec<Stamped>, EvalError> {
+    let (mut poses, format) = read_lines(path)?;
+    let times = kitti_times_path(path);
+    if format == Format::Kitti && times.is_file() {
+        let text = flow_engine::files::read_text(&times, flow_engine::files::MAX_TEXT_BYTES)
+            .map_err(|e| EvalError::file(&times, e))?;
+        let stamps: Vec<f64> = text
+            .lines()
+            .filter(|l| !l.trim().is_empty())
+            .enumerate()
+            .map(|(i, l)| l.trim().parse().map_err(|_| EvalError::line(&times, i + 1, format!("not a time: `{l}`"))))
+            .collect::<Result<_, _>>()?;
+        if stamps.len() != poses.len() {
+            return Err(EvalError::file(
+                &times,
+                format!("{} times for the {} poses of {}", stamps.len(), poses.len(), path.display()),
+            ));
+        }
+        for (pose, stamp) in poses.iter_mut().zip(stamps) {
+            pose.stamp_s = stamp;
+        }
+    }
+    Ok(poses)
+}
+
+/// The poses, and whether they were KITTI lines (stamped by line number) or stamped ones.
+fn read_lines(path: &Path) -> Result<(Vec<Stamped>, Format), EvalError> {
     let text = flow_engine::files::read_text(path, flow_engine::files::MAX_TEXT_BYTES << 4)
         .map_err(|e| EvalError::file(path, e))?;
     let mut poses = Vec::new();
+    let mut format = Format::Tum;
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') || line.starts_with("stamp") {
@@ -115,6 +149,7 @@ pub fn read(path: &Path) -> Result<Vec<Stamped>, EvalError> {
                 ),
             },
             12 => {
+                format = Format::Kitti;
                 let v = &values;
                 let r = Matrix3::new(v[0], v[1], v[2], v[4], v[5], v[6], v[8], v[9], v[10]);
                 Stamped {
@@ -138,7 +173,7 @@ pub fn read(path: &Path) -> Result<Vec<Stamped>, EvalError> {
     if poses.is_empty() {
         return Err(EvalError::file(path, "no poses in the file"));
     }
-    Ok(poses)
+    Ok((poses, format))
 }
 
 /// Length of the path through the positions, m.
@@ -375,6 +410,22 @@ mod tests {
             .unzip();
         let found = align(&a, &b);
         assert!(a.iter().zip(&b).all(|(p, q)| (found * p - q).norm() < 1e-9));
+    }
+
+    #[test]
+    fn kitti_poses_take_their_stamps_from_the_times_file_beside_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("vo.kitti");
+        let mut out = Vec::new();
+        for p in straight(3, 0.5, 0.1) {
+            write_line(&mut out, Format::Kitti, &p).unwrap();
+        }
+        std::fs::write(&path, out).unwrap();
+        assert_eq!(read(&path).unwrap().iter().map(|p| p.stamp_s).collect::<Vec<_>>(), [0.0, 1.0, 2.0]);
+        std::fs::write(kitti_times_path(&path), "0.5\n0.7\n1.25\n").unwrap();
+        assert_eq!(read(&path).unwrap().iter().map(|p| p.stamp_s).collect::<Vec<_>>(), [0.5, 0.7, 1.25]);
+        std::fs::write(kitti_times_path(&path), "0.5\n").unwrap();
+        assert!(read(&path).unwrap_err().to_string().contains("1 times for the 3 poses"));
     }
 
     #[test]

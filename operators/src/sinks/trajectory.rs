@@ -13,11 +13,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::output::OutputFile;
 
-use crate::eval::trajectory::{Format, Stamped, write_line};
+use crate::eval::trajectory::{Format, Stamped, kitti_times_path, write_line};
 
 /// Writes every pose it receives, one line each: `tum` (`stamp tx ty tz qx
-/// qy qz qw`), `kitti` (the 3x4 matrix row by row, no stamp) or `csv` (with
-/// a header). Lines are flushed as they come, so a stopped run keeps them.
+/// qy qz qw`), `kitti` (the 3x4 matrix row by row, with the stamps in a
+/// times file beside it: `vo.kitti` → `vo.times.txt`) or `csv` (with a
+/// header). Lines are flushed as they come, so a stopped run keeps them.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TrajectoryWrite {
@@ -46,13 +47,22 @@ impl BuiltinOperator for TrajectoryWrite {
         if let Some(header) = self.format.header() {
             writeln!(out, "{header}").map_err(|e| BuildError::param("path", e.to_string()))?;
         }
-        Ok(NodeImpl::Sink(Box::new(TrajectoryWriter { out, output, format: self.format })))
+        let times = match self.format {
+            Format::Kitti => {
+                let (output, file) = OutputFile::create(ctx, &kitti_times_path(&self.path))?;
+                Some((BufWriter::new(file), output))
+            }
+            _ => None,
+        };
+        Ok(NodeImpl::Sink(Box::new(TrajectoryWriter { out, output, times, format: self.format })))
     }
 }
 
 struct TrajectoryWriter {
     out: BufWriter<File>,
     output: OutputFile,
+    /// KITTI's times file, one stamp a line.
+    times: Option<(BufWriter<File>, OutputFile)>,
     format: Format,
 }
 
@@ -61,11 +71,19 @@ impl Sink for TrajectoryWriter {
         let Payload::Pose(pose) = &msg.payload else { return Err("trajectory.write takes poses".into()) };
         let stamped = Stamped { stamp_s: msg.header.stamp.nanos as f64 / 1e9, pose: pose.transform };
         write_line(&mut self.out, self.format, &stamped)?;
+        if let Some((times, _)) = &mut self.times {
+            writeln!(times, "{:.9}", stamped.stamp_s)?;
+        }
         Ok(())
     }
 
     fn finish(&mut self) -> Result<(), NodeError> {
         self.out.flush()?;
-        Ok(self.output.finish(self.out.get_ref())?)
+        self.output.finish(self.out.get_ref())?;
+        if let Some((times, output)) = &mut self.times {
+            times.flush()?;
+            output.finish(times.get_ref())?;
+        }
+        Ok(())
     }
 }
