@@ -191,7 +191,8 @@ fn kitti_trajectories_come_with_their_times_file() {
     assert!(lines("truth.kitti") > 10);
     assert_eq!(lines("truth.times.txt"), lines("truth.kitti"), "a time for every pose");
     // Stamped by the times file, the KITTI poses match the TUM ones against each other exactly.
-    let eval = flow_in(dir.path(), &["eval", "--truth", "truth.tum", "--estimate", "kitti=truth.kitti", "-o", "report"]);
+    let eval =
+        flow_in(dir.path(), &["eval", "--truth", "truth.tum", "--estimate", "kitti=truth.kitti", "-o", "report"]);
     assert!(eval.status.success(), "{}", stderr(&eval));
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("report/report.json")).unwrap()).unwrap();
