@@ -201,3 +201,20 @@ fn kitti_trajectories_come_with_their_times_file() {
     assert_eq!(kitti[1]["accuracy"]["poses"], kitti[1]["poses"], "every pose associated by its time: {kitti}");
     assert!(kitti[1]["accuracy"]["ate_m"].as_f64().unwrap() < 1e-6, "{kitti}");
 }
+
+#[test]
+fn bad_run_options_are_refused_by_name() {
+    let (dir, graph) = graph_copy("merge.toml");
+    for (args, expected) in [
+        (["--drain-s", "nan"], "--drain-s must be a number of seconds between 0 and 3600"),
+        (["--drain-s", "1e9"], "--drain-s must be a number of seconds between 0 and 3600"),
+        (["--workers", "0"], "--workers must be between 1 and 1024"),
+        (["--workers", "100000"], "--workers must be between 1 and 1024"),
+        (["--speed", "inf"], "--speed must be a positive number"),
+    ] {
+        let output = flow_in(dir.path(), &["run", "--quiet", args[0], args[1], graph.to_str().unwrap()]);
+        assert_eq!(output.status.code(), Some(1), "{args:?}");
+        assert!(stderr(&output).contains(expected), "{args:?}: {}", stderr(&output));
+        assert!(!dir.path().join("out.json").exists(), "{args:?}: nothing was written");
+    }
+}

@@ -27,7 +27,12 @@ pub enum SourceStatus {
 /// run is stopping (Ctrl-C, or another node failed), and sinks learn at the
 /// end whether the run failed or never started.
 #[derive(Debug, Clone, Default)]
-pub struct StopToken(Arc<AtomicU8>, Arc<AtomicBool>);
+pub struct StopToken {
+    /// RUNNING, STOPPED or FAILED.
+    state: Arc<AtomicU8>,
+    /// Every node was built and the run began.
+    started: Arc<AtomicBool>,
+}
 
 /// [`StopToken`] states; a failure outranks a plain stop.
 const RUNNING: u8 = 0;
@@ -37,34 +42,34 @@ const FAILED: u8 = 2;
 impl StopToken {
     /// Asks every source to stop.
     pub fn stop(&self) {
-        self.0.fetch_max(STOPPED, Ordering::SeqCst);
+        self.state.fetch_max(STOPPED, Ordering::SeqCst);
     }
 
     /// Stops the run because a node failed: sinks then keep what they wrote
     /// beside their targets instead of replacing earlier results.
     pub fn fail(&self) {
-        self.0.store(FAILED, Ordering::SeqCst);
+        self.state.store(FAILED, Ordering::SeqCst);
     }
 
     /// Whether a stop was asked for.
     pub fn is_stopped(&self) -> bool {
-        self.0.load(Ordering::Relaxed) != RUNNING
+        self.state.load(Ordering::Relaxed) != RUNNING
     }
 
     /// Whether the run stopped because a node failed.
     pub fn has_failed(&self) -> bool {
-        self.0.load(Ordering::SeqCst) == FAILED
+        self.state.load(Ordering::SeqCst) == FAILED
     }
 
     /// Marks that every node was built and the run began.
     pub fn mark_started(&self) {
-        self.1.store(true, Ordering::SeqCst);
+        self.started.store(true, Ordering::SeqCst);
     }
 
     /// Whether the run began; a node dropped before that was never run
     /// (another node could not be built).
     pub fn has_started(&self) -> bool {
-        self.1.load(Ordering::SeqCst)
+        self.started.load(Ordering::SeqCst)
     }
 }
 

@@ -38,33 +38,7 @@ impl FileInfo {
     pub fn is_intact(&self) -> bool {
         self.damage.is_empty() && self.complete
     }
-}
 
-/// Reads every message of a file (damaged or truncated ones too, as far as
-/// they go) and counts them per topic.
-pub fn info(path: &Path, options: ReadOptions) -> Result<FileInfo, OpenError> {
-    let mut reader = McapReader::open(path, options)?;
-    let mut topics: BTreeMap<String, TopicInfo> = BTreeMap::new();
-    for located in reader.by_ref() {
-        let m = located.message;
-        let topic = topics.entry(m.channel.topic.clone()).or_insert_with(|| TopicInfo {
-            schema: m.channel.schema.as_ref().map_or(String::new(), |s| s.name.clone()),
-            encoding: m.channel.message_encoding.clone(),
-            ..TopicInfo::default()
-        });
-        topic.messages += 1;
-        topic.span = Some(topic.span.map_or((m.log_time, m.log_time), |(a, b)| (a.min(m.log_time), b.max(m.log_time))));
-    }
-    Ok(FileInfo {
-        size: reader.size(),
-        complete: reader.is_complete(),
-        unread: reader.unread_by_topic().unwrap_or_default(),
-        damage: reader.damage().to_vec(),
-        topics,
-    })
-}
-
-impl FileInfo {
     /// The report `flow mcap-info` prints.
     pub fn render(&self, path: &Path) -> String {
         let span = self.topics.values().filter_map(|t| t.span).reduce(|a, b| (a.0.min(b.0), a.1.max(b.1)));
@@ -95,6 +69,30 @@ impl FileInfo {
         out += &loss_report(self.size, self.complete, &self.damage, &self.unread);
         out
     }
+}
+
+/// Reads every message of a file (damaged or truncated ones too, as far as
+/// they go) and counts them per topic.
+pub fn info(path: &Path, options: ReadOptions) -> Result<FileInfo, OpenError> {
+    let mut reader = McapReader::open(path, options)?;
+    let mut topics: BTreeMap<String, TopicInfo> = BTreeMap::new();
+    for located in reader.by_ref() {
+        let m = located.message;
+        let topic = topics.entry(m.channel.topic.clone()).or_insert_with(|| TopicInfo {
+            schema: m.channel.schema.as_ref().map_or(String::new(), |s| s.name.clone()),
+            encoding: m.channel.message_encoding.clone(),
+            ..TopicInfo::default()
+        });
+        topic.messages += 1;
+        topic.span = Some(topic.span.map_or((m.log_time, m.log_time), |(a, b)| (a.min(m.log_time), b.max(m.log_time))));
+    }
+    Ok(FileInfo {
+        size: reader.size(),
+        complete: reader.is_complete(),
+        unread: reader.unread_by_topic().unwrap_or_default(),
+        damage: reader.damage().to_vec(),
+        topics,
+    })
 }
 
 /// What a reader could not read, in words: one line per damaged part, the
