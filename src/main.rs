@@ -23,8 +23,32 @@ struct Cli {
     /// name theirs in `[plugins] paths = [...]`.
     #[arg(long = "plugin", value_name = "PATH", global = true)]
     plugins: Vec<PathBuf>,
+    /// Colour in log lines: `auto` (only on a terminal, and not under NO_COLOR), `always` or `never`.
+    #[arg(long, value_enum, default_value_t = Color::Auto, global = true)]
+    color: Color,
     #[command(subcommand)]
     command: Command,
+}
+
+/// When log lines are coloured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Color {
+    /// On a terminal, unless NO_COLOR is set.
+    Auto,
+    /// Always (e.g. through a pager that shows colour).
+    Always,
+    /// Never.
+    Never,
+}
+
+impl Color {
+    fn enabled(self) -> bool {
+        match self {
+            Color::Auto => std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none(),
+            Color::Always => true,
+            Color::Never => false,
+        }
+    }
 }
 
 #[derive(Debug, Subcommand)]
@@ -75,16 +99,16 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("FLOW_LOG")
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .with_writer(std::io::stderr)
-        // Colour only for a person at a terminal: not in files, not under NO_COLOR.
-        .with_ansi(std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none())
+        .with_ansi(cli.color.enabled())
         .init();
-    match dispatch(Cli::parse()) {
+    match dispatch(cli) {
         Ok(code) => code,
         Err(err) => {
             // Diagnostics render themselves, positions and all.
@@ -135,10 +159,13 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        #[cfg(feature = "v4l")]
         Command::Devices => {
             print!("{}", flow_operators::capture::v4l2::describe_devices());
             Ok(ExitCode::SUCCESS)
         }
+        #[cfg(not(feature = "v4l"))]
+        Command::Devices => bail!("this flow was built without the `v4l` feature: rebuild with default features"),
         Command::Inspect { op } => match registry.get(&op) {
             Some(descriptor) => {
                 print!("{}", describe::operator_text(descriptor));

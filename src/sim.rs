@@ -60,8 +60,7 @@ pub fn sim(registry: &Registry, args: &SimArgs) -> anyhow::Result<ExitCode> {
     };
     let (scenario, truth) = flow_operators::sim::rig_truth(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
     if let Some(path) = &args.calibration {
-        let calibration = truth.calibration(&scenario).context("rectifying the true rig")?;
-        calibration.write(path, &[("baseline", scenario.rig.baseline_m)])?;
+        write_calibration(&truth, &scenario, path)?;
     }
     let images = if args.images == "raw" { ImageEncoding::Raw } else { ImageEncoding::Png };
     let output = std::path::absolute(&args.output).with_context(|| format!("resolving {}", args.output.display()))?;
@@ -106,4 +105,24 @@ pub fn sim(registry: &Registry, args: &SimArgs) -> anyhow::Result<ExitCode> {
         eprintln!("wrote {} ({}, {} s)", args.output.display(), scenario.scenario.name, scenario.scenario.duration_s);
     }
     Ok(code)
+}
+
+/// Writes the rig's true calibration, as `calibrate.stereo` would.
+#[cfg(feature = "opencv")]
+fn write_calibration(
+    truth: &flow_operators::sim::RigTruth,
+    scenario: &flow_operators::sim::scenario::Scenario,
+    path: &std::path::Path,
+) -> anyhow::Result<()> {
+    let calibration = truth.calibration(scenario).context("rectifying the true rig")?;
+    Ok(calibration.write(path, &[("baseline", scenario.rig.baseline_m)])?)
+}
+
+#[cfg(not(feature = "opencv"))]
+fn write_calibration(
+    _: &flow_operators::sim::RigTruth,
+    _: &flow_operators::sim::scenario::Scenario,
+    _: &std::path::Path,
+) -> anyhow::Result<()> {
+    anyhow::bail!("--calibration needs OpenCV: this flow was built without the `opencv` feature")
 }

@@ -55,6 +55,7 @@ fn chunks(data: &[u8]) -> Vec<(usize, usize)> {
 fn max_rss_kib() -> i64 {
     // SAFETY: getrusage fills the struct it is given.
     let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: getrusage writes into the struct it is given.
     assert_eq!(unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) }, 0);
     usage.ru_maxrss
 }

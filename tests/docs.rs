@@ -78,13 +78,18 @@ fn crates_keep_their_layers() {
     for forbidden in ["flow-operators", "flow", "opencv", "opencv-sys"] {
         assert!(!seen.contains(forbidden), "flow-engine depends on {forbidden}: {seen:?}");
     }
-    // Plugins see only the SDK, and the SDK only the ABI.
+    // Plugins see only the SDK of flow's crates, and the SDK only the ABI
+    // (a plugin may use any other crate: the example parses JSON with serde_json).
     for (crate_name, allowed) in [
         ("flow-plugin-abi", &["flow-plugin-abi"][..]),
         ("flow-plugin-sdk", &["flow-plugin-sdk", "flow-plugin-abi"][..]),
         ("flow-plugin-skew-filter", &["flow-plugin-skew-filter", "flow-plugin-sdk", "flow-plugin-abi"][..]),
     ] {
         let reached = reachable(crate_name);
-        assert!(reached.iter().all(|c| allowed.contains(c)), "{crate_name} depends on {reached:?}");
+        let flow_crates: Vec<_> = reached.iter().filter(|c| c.starts_with("flow") || c.starts_with("opencv")).collect();
+        assert!(flow_crates.iter().all(|c| allowed.contains(c)), "{crate_name} depends on {flow_crates:?}");
+        if crate_name != "flow-plugin-skew-filter" {
+            assert!(reached.iter().all(|c| allowed.contains(c)), "{crate_name} depends on {reached:?}");
+        }
     }
 }

@@ -13,7 +13,7 @@ fn a_phone_streams_disconnects_and_reconnects_and_bad_lines_change_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let port = test_port(0);
     let graph = format!(
-        "[nodes.phone]\nop = \"phone.tcp\"\nport = {port}\nmax_line_bytes = 512\nidle_exit_s = 1.0\n[nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"phone.orientation\"\ninputs.in1 = \"phone.gps\"\ninputs.in2 = {{ from = \"phone.status\", capacity = 64 }}\ninputs.in3 = \"phone.acceleration\"\n"
+        "[nodes.phone]\nop = \"phone.tcp\"\nport = {port}\nmax_line_bytes = 512\nidle_exit_s = 1.0\n[nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"phone.orientation\"\ninputs.in1 = \"phone.gps\"\ninputs.in2 = {{ from = \"phone.status\", capacity = 64 }}\ninputs.in3 = \"phone.acceleration\"\n[nodes.imu]\nop = \"debug.json\"\npath = \"imu.json\"\ninputs.in0 = \"phone.gyroscope\"\ninputs.in1 = \"phone.magnetic_field\"\n[nodes.rec]\nop = \"mcap.record\"\npath = \"phone.mcap\"\ninputs.messages = \"phone.gyroscope\"\n"
     );
     std::fs::write(dir.path().join("phone.toml"), graph).unwrap();
     let child = std::process::Command::new(env!("CARGO_BIN_EXE_flow"))
@@ -31,6 +31,10 @@ fn a_phone_streams_disconnects_and_reconnects_and_bad_lines_change_nothing() {
         writeln!(phone, r#"{{"type":"rotation_vector","t":{t},"values":[0,0,0.3826834,0.9238795],"accuracy":0.05}}"#)
             .unwrap();
         writeln!(phone, r#"{{"type":"linear_acceleration","t":{t},"values":[0.1,0.0,-0.2]}}"#).unwrap();
+        writeln!(phone, r#"{{"type":"gyroscope","t":{t},"values":[0.01,-0.02,0.5]}}"#).unwrap();
+        if i % 5 == 0 {
+            writeln!(phone, r#"{{"type":"magnetometer","t":{t},"values":[22.5,-5.0,-40.25]}}"#).unwrap();
+        }
         // Sent as a phone sends them, as they are measured.
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -62,6 +66,22 @@ fn a_phone_streams_disconnects_and_reconnects_and_bad_lines_change_nothing() {
     assert_eq!(on("in0").len(), 50, "every rotation vector");
     assert_eq!(on("in3").len(), 50, "every linear acceleration");
     assert_eq!(on("in1").len(), 2, "the NMEA fix and the JSON fix");
+    // Gyroscope and magnetometer lines have outputs of their own, typed messages.
+    let imu: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("imu.json")).unwrap()).unwrap();
+    let imu_on = |input: &str| imu.iter().filter(|r| r["input"] == input).collect::<Vec<_>>();
+    let gyro = imu_on("in0");
+    assert_eq!(gyro.len(), 50, "every gyroscope sample");
+    assert_eq!(gyro[0]["type"], "gyroscope");
+    assert_eq!(gyro[0]["value"]["json"], serde_json::json!({ "x": 0.01, "y": -0.02, "z": 0.5 }));
+    let magnetic = imu_on("in1");
+    assert_eq!(magnetic.len(), 10);
+    assert_eq!(magnetic[0]["value"]["schema"], "flow.MagneticField");
+    assert_eq!(magnetic[0]["value"]["json"]["z"], -40.25);
+    let info = common::flow_in(dir.path(), &["mcap-info", "phone.mcap"]);
+    assert!(info.status.success(), "{}", stderr(&info));
+    let info = common::stdout(&info);
+    assert!(info.contains("/phone/gyroscope") && info.contains("flow.Gyroscope"), "recorded with its schema:\n{info}");
     let events: Vec<&serde_json::Value> = on("in2").iter().map(|r| &r["value"]["json"]).collect();
     let kinds: Vec<&str> = events.iter().map(|e| e["event"].as_str().unwrap()).collect();
     assert_eq!(kinds.iter().filter(|k| **k == "connected").count(), 2, "{kinds:?}");

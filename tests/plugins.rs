@@ -84,18 +84,21 @@ fn the_c_header_matches_the_rust_abi() {
     let mut rust = BTreeMap::new();
     layout!(rust, FlowError);
     layout!(rust, FlowParamValue, integer, number, string);
-    layout!(rust, FlowPortDecl, port_type, same_as, doc);
+    layout!(rust, FlowPortDecl, port_type, same_as, doc, type_name);
+    layout!(rust, FlowTypeDecl, schema_name, schema, schema_len, message_encoding, topic);
     layout!(rust, FlowParamDecl, default_value, has_minimum, minimum, doc);
     layout!(rust, FlowParam, value);
     layout!(rust, FlowHeader, clock, flags, seq);
     layout!(rust, FlowImage, stride, format, data, len);
-    layout!(rust, FlowStereo, right, has_skew, skew_ns);
+    layout!(rust, FlowStereo, right, has_skew, has_geometry, skew_ns, geometry);
+    layout!(rust, FlowStereoGeometry, cu, cv, baseline_m);
     layout!(rust, FlowDisparity, density, has_left, left);
     layout!(rust, FlowPose, rotation, frame);
     layout!(rust, FlowOrientation, has_accuracy, accuracy_rad);
     layout!(rust, FlowGps, bearing_deg);
     layout!(rust, FlowPointCloud, colors, count);
-    layout!(rust, FlowVerdict, density, kept);
+    layout!(rust, FlowVerdict, density, kept, has_skew, skew_ns);
+    layout!(rust, FlowTyped, type_name, data, len);
     layout!(rust, FlowBytes, data, len);
     layout!(rust, FlowPayload);
     layout!(rust, FlowMessage, payload_type, payload);
@@ -116,7 +119,7 @@ fn the_c_header_matches_the_rust_abi() {
         finish,
         destroy
     );
-    layout!(rust, FlowPluginDecl, operator_count, operators);
+    layout!(rust, FlowPluginDecl, operator_count, type_count, operators, types);
     assert_eq!(c, rust, "include/flow_plugin.h and plugins/abi/src/lib.rs disagree");
 }
 
@@ -286,6 +289,139 @@ fn images_cross_without_copies_and_nothing_leaks() {
 }
 
 #[test]
+fn a_plugin_between_kitti_and_vo_changes_no_bit_of_the_poses() {
+    let kitti = root().join("../shared/data/kitti06_0-50");
+    if !kitti.is_dir() {
+        eprintln!("skipped: {} not found (see ../shared/data/README.md)", kitti.display());
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let rust = rust_plugin();
+    // The same graph twice: pairs straight from the replay, and through a
+    // plugin that forwards them (and VO's typed status through another).
+    let graph = |through_plugin: bool| {
+        let (stereo, status) =
+            if through_plugin { ("fwd.out", "fwd_status.out") } else { ("kitti.stereo", "vo.status") };
+        format!(
+            r#"[plugins]
+paths = [{rust:?}]
+[nodes.kitti]
+op = "kitti.replay"
+path = {kitti:?}
+[nodes.fwd]
+op = "example.forward"
+inputs.in = "kitti.stereo"
+[nodes.vo]
+op = "vo.stereo"
+inputs.stereo = "{stereo}"
+[nodes.fwd_status]
+op = "example.forward"
+inputs.in = "vo.status"
+[nodes.log]
+op = "debug.json"
+path = "out.json"
+inputs.in0 = "vo.pose"
+inputs.in1 = "vo.motion"
+inputs.in2 = "{status}"
+"#
+        )
+    };
+    let run = |name: &str, through_plugin: bool| {
+        std::fs::write(dir.path().join(format!("{name}.toml")), graph(through_plugin)).unwrap();
+        let output = common::flow_in(dir.path(), &["run", "--quiet", &format!("{name}.toml")]);
+        assert!(output.status.success(), "{name}: {}", stderr(&output));
+        std::fs::rename(dir.path().join("out.json"), dir.path().join(format!("{name}.json"))).unwrap();
+        std::fs::read_to_string(dir.path().join(format!("{name}.json"))).unwrap()
+    };
+    let direct = run("direct", false);
+    let forwarded = run("forwarded", true);
+    let records: Vec<serde_json::Value> = serde_json::from_str(&forwarded).unwrap();
+    assert_eq!(records.iter().filter(|r| r["input"] == "in0").count(), 51, "a pose per frame");
+    let status = records.iter().find(|r| r["input"] == "in2").unwrap();
+    assert_eq!(status["type"], "vo.status");
+    assert_eq!(status["value"]["schema"], "flow.VoStatus");
+    // Geometry crosses ABI v2 (v1 dropped it and VO failed); every pose bit is the same.
+    assert!(direct == forwarded, "the poses differ with the plugin in between");
+}
+
+#[test]
+fn a_c_and_a_rust_plugin_exchange_a_type_they_declare() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = c_plugin(dir.path(), "plugins/examples/c-invert/invert.c", "libinvert.so");
+    let mut registry = flow_operators::builtin_registry();
+    flow_engine::plugin::load_into(&mut registry, &rust_plugin()).unwrap();
+    flow_engine::plugin::load_into(&mut registry, &c).unwrap();
+    let (seen_pairs, seen_means) = (Arc::default(), Arc::default());
+    registry.add(recorder("record.pairs", &seen_pairs)).unwrap();
+    registry.add(recorder("record.means", &seen_means)).unwrap();
+    let graph = r#"
+        [nodes.cam]
+        op = "test.pattern"
+        width = 64
+        height = 48
+        frames = 20
+        [nodes.measure]
+        op = "c.brightness"
+        inputs.stereo = "cam.stereo"
+        [nodes.read]
+        op = "brightness.scalar"
+        inputs.brightness = "measure.brightness"
+        [nodes.pairs]
+        op = "record.pairs"
+        inputs.in = "cam.stereo"
+        [nodes.means]
+        op = "record.means"
+        inputs.in = "read.mean"
+        [nodes.rec]
+        op = "mcap.record"
+        path = "typed.mcap"
+        inputs.messages = "measure.brightness"
+    "#;
+    let spec = GraphSpec::parse(SourceFile { path: dir.path().join("g.toml"), text: graph.into() }).unwrap();
+    let plan = compile(spec, &registry).unwrap_or_else(|e| panic!("{e}"));
+    let report = flow_engine::run(&plan, &RunOptions::default()).unwrap();
+    assert!(report.failures.is_empty(), "{:?}", report.failures);
+    let pairs = seen_pairs.lock().unwrap();
+    let means = seen_means.lock().unwrap();
+    assert_eq!((pairs.len(), means.len()), (20, 20));
+    for (pair, mean) in pairs.iter().zip(means.iter()) {
+        let Payload::Stereo(pair) = &pair.payload else { panic!("a pair") };
+        let sum: u64 = (0..pair.left.height()).flat_map(|y| pair.left.row(y)).map(|&v| u64::from(v)).sum();
+        let expected = sum as f64 / f64::from(pair.left.width() * pair.left.height());
+        assert_eq!(mean.payload, Payload::Scalar(expected), "C's mean, through JSON, read in Rust, exactly");
+    }
+    // The type a plugin declared is recorded with its schema, on its topic.
+    let file = dir.path().join("typed.mcap");
+    let summary = Command::new("python3").arg(root().join("tests/mcap/read_mcap.py")).arg(&file).output().unwrap();
+    if summary.status.success() {
+        let summary: serde_json::Value = serde_json::from_slice(&summary.stdout).unwrap();
+        let topic = &summary["topics"]["/example/brightness"];
+        assert_eq!(topic["schema"], "example.Brightness");
+        assert_eq!(topic["encoding"], "json");
+        assert_eq!(topic["count"], 20);
+        assert_eq!(topic["first"]["frame"], 0);
+    } else {
+        eprintln!("skipped the MCAP check: {}", String::from_utf8_lossy(&summary.stderr));
+    }
+}
+
+#[test]
+fn a_plugin_type_that_contradicts_another_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let source = std::fs::read_to_string(root().join("plugins/examples/c-invert/invert.c")).unwrap();
+    let altered =
+        source.replace("\\\"mean\\\":{\\\"type\\\":\\\"number\\\"}", "\\\"mean\\\":{\\\"type\\\":\\\"string\\\"}");
+    assert_ne!(altered, source, "the schema text was found");
+    let path = dir.path().join("altered.c");
+    std::fs::write(&path, altered).unwrap();
+    let lib = c_plugin(dir.path(), path.to_str().unwrap(), "libaltered.so");
+    let output = flow(&["--plugin", rust_plugin().to_str().unwrap(), "--plugin", lib.to_str().unwrap(), "list"]);
+    assert_eq!(output.status.code(), Some(1));
+    let text = stderr(&output);
+    assert!(text.contains("message type `example.brightness`") && text.contains("one name is one type"), "{text}");
+}
+
+#[test]
 fn misbehaving_plugins_fail_their_node_with_the_plugins_message() {
     let dir = tempfile::tempdir().unwrap();
     let lib = c_plugin(dir.path(), "tests/plugins/misbehave.c", "libmisbehave.so");
@@ -368,7 +504,7 @@ fn libraries_that_are_not_plugins_for_this_abi_are_refused() {
     assert_eq!(output.status.code(), Some(1));
     let text = stderr(&output);
     assert!(
-        text.contains("speaks flow plugin ABI version 999, this flow speaks version 1: rebuild the plugin"),
+        text.contains("speaks flow plugin ABI version 999, this flow speaks version 2: rebuild the plugin"),
         "{text}"
     );
 

@@ -24,10 +24,12 @@ pub mod params;
 pub mod payload;
 pub mod plan;
 pub mod plugin;
+pub mod ports;
 pub mod queue;
 pub mod scheduler;
 pub mod spec;
 mod task;
+pub mod types;
 
 pub use diagnostic::{Diagnostic, Diagnostics, SourceFile};
 pub use message::{Clock, Header, Message, Timestamp};
@@ -37,5 +39,7 @@ pub use operator::{
 };
 pub use payload::{Payload, PortType};
 pub use plan::{Plan, compile};
+pub use ports::{PortIndex, Ports};
 pub use scheduler::{RunOptions, Running, StartError, run, start};
 pub use spec::{GraphSpec, LoadError};
+pub use types::{MessageKind, MessageType, Typed};

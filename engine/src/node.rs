@@ -7,6 +7,7 @@ use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU8, Ordering};
 use crate::message::{Header, Message, Timestamp, engine_now_ns};
 use crate::pacing::Pacer;
 use crate::payload::{Payload, PortType};
+use crate::ports::PortIndex;
 use crate::queue::Edge;
 
 /// An operator's error while running; the engine names the node it came from.
@@ -212,19 +213,19 @@ impl Outputs {
     }
 
     /// Sends `payload` on output `port`, stamped like the message being processed.
-    pub fn send(&mut self, port: usize, payload: Payload) -> Result<(), SendError> {
+    pub fn send(&mut self, port: impl PortIndex, payload: Payload) -> Result<(), SendError> {
         let (stamp, origin) = self.current.unwrap_or_else(|| (Timestamp::dataset(0), engine_now_ns()));
-        self.emit(port, stamp, origin, payload)
+        self.emit(port.index(), stamp, origin, payload)
     }
 
     /// Sends `payload` on output `port` with capture time `stamp` (for sources,
     /// and for operators that make new timestamps).
-    pub fn send_at(&mut self, port: usize, stamp: Timestamp, payload: Payload) -> Result<(), SendError> {
+    pub fn send_at(&mut self, port: impl PortIndex, stamp: Timestamp, payload: Payload) -> Result<(), SendError> {
         if let Some(pacer) = &mut self.pacer {
             pacer.wait_until_due(stamp.nanos);
         }
         let origin = self.current.map_or_else(engine_now_ns, |(_, origin)| origin);
-        self.emit(port, stamp, origin, payload)
+        self.emit(port.index(), stamp, origin, payload)
     }
 
     fn emit(&mut self, port: usize, stamp: Timestamp, origin_ns: u64, payload: Payload) -> Result<(), SendError> {

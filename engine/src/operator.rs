@@ -16,6 +16,8 @@ use crate::diagnostic::nearest;
 use crate::node::{NodeImpl, StopToken};
 use crate::params::{ParamSpec, from_schema};
 use crate::payload::PortType;
+use crate::ports::PortIndex;
+use crate::spec::Step;
 
 /// Which lifecycle a node follows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -97,8 +99,8 @@ impl BuildContext {
     }
 
     /// Whether input `port` has an edge.
-    pub fn is_wired(&self, port: usize) -> bool {
-        self.wired_inputs.get(port).copied().unwrap_or(false)
+    pub fn is_wired(&self, port: impl PortIndex) -> bool {
+        self.wired_inputs.get(port.index()).copied().unwrap_or(false)
     }
 
     /// Resolves a path written in the graph file.
@@ -115,6 +117,8 @@ pub struct BuildError {
     pub message: String,
     /// The parameter at fault, if one is.
     pub param: Option<String>,
+    /// Where inside the parameter's value, if the fault is in an element.
+    pub within: Vec<Step>,
     /// What to do.
     pub help: Option<String>,
     /// Further problems of the same node, each reported at its own parameter.
@@ -124,12 +128,35 @@ pub struct BuildError {
 impl BuildError {
     /// An error about the node as a whole.
     pub fn new(message: impl Into<String>) -> Self {
-        Self { message: message.into(), param: None, help: None, more: Vec::new() }
+        Self { message: message.into(), param: None, within: Vec::new(), help: None, more: Vec::new() }
     }
 
     /// An error about one parameter.
     pub fn param(param: &str, message: impl Into<String>) -> Self {
-        Self { message: message.into(), param: Some(param.into()), help: None, more: Vec::new() }
+        Self { param: Some(param.into()), ..Self::new(message) }
+    }
+
+    /// An error from reading a config, at the key or element serde names.
+    fn config(error: serde_path_to_error::Error<toml::de::Error>) -> Self {
+        let mut steps = error.path().iter().filter_map(|segment| match segment {
+            serde_path_to_error::Segment::Seq { index } => Some(Step::Index(*index)),
+            serde_path_to_error::Segment::Map { key } | serde_path_to_error::Segment::Enum { variant: key } => {
+                Some(Step::Key(key.clone()))
+            }
+            serde_path_to_error::Segment::Unknown => None,
+        });
+        let param = match steps.next() {
+            Some(Step::Key(key)) => Some(key),
+            _ => None,
+        };
+        let within: Vec<Step> = steps.collect();
+        let message = error.into_inner().message().to_string();
+        let message = match (&param, within.is_empty()) {
+            (Some(param), true) => format!("`{param}`: {message}"),
+            (Some(param), false) => format!("`{param}{}`: {message}", describe_steps(&within)),
+            (None, _) => message,
+        };
+        Self { param, within, ..Self::new(message) }
     }
 
     /// This problem and the further ones, one by one.
@@ -247,11 +274,22 @@ pub trait BuiltinOperator: DeserializeOwned + JsonSchema + Send + Sync + 'static
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError>;
 }
 
+/// `[1]`, `.key`, as a person writes the path into a value.
+fn describe_steps(steps: &[Step]) -> String {
+    steps
+        .iter()
+        .map(|step| match step {
+            Step::Index(i) => format!("[{i}]"),
+            Step::Key(key) => format!(".{key}"),
+        })
+        .collect()
+}
+
 struct BuiltinFactory<O>(PhantomData<fn() -> O>);
 
 impl<O: BuiltinOperator> BuiltinFactory<O> {
     fn config(params: &toml::Table) -> Result<O, BuildError> {
-        O::deserialize(toml::Value::Table(params.clone())).map_err(|e| BuildError::new(e.message().to_string()))
+        serde_path_to_error::deserialize(toml::Value::Table(params.clone())).map_err(BuildError::config)
     }
 }
 

@@ -10,10 +10,11 @@ use bytes::Bytes;
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
+use crate::types::{MessageKind, MessageType, Typed};
+
 /// The type of a port: what an edge carries. Edges only join equal types
 /// (or an input declared [`PortType::Any`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum PortType {
     /// A left/right image pair from a stereo rig.
     Stereo,
@@ -39,10 +40,18 @@ pub enum PortType {
     Scalar,
     /// Any type; only valid on inputs (and on outputs that follow an input).
     Any,
+    /// A type declared outside the engine (see [`crate::types`]).
+    Typed(MessageType),
+}
+
+impl Serialize for PortType {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        serializer.serialize_str(self.name())
+    }
 }
 
 impl PortType {
-    /// Every concrete port type, for listings and parsers.
+    /// The engine's own port types (declared types come and go with operators and plugins).
     pub const ALL: [PortType; 12] = [
         PortType::Stereo,
         PortType::Image,
@@ -73,7 +82,13 @@ impl PortType {
             PortType::Bytes => "bytes",
             PortType::Scalar => "scalar",
             PortType::Any => "any",
+            PortType::Typed(ty) => ty.name(),
         }
+    }
+
+    /// The port type of messages of `T`.
+    pub fn of<T: MessageKind>() -> Self {
+        PortType::Typed(MessageType::of::<T>())
     }
 
     /// Queue capacity of an edge of this type when the graph sets none:
@@ -93,6 +108,7 @@ impl PortType {
             | PortType::Gps
             | PortType::Verdict
             | PortType::Scalar => 256,
+            PortType::Typed(ty) => ty.decl().capacity,
         }
     }
 
@@ -349,9 +365,16 @@ pub enum Payload {
     Bytes(Blob),
     /// A single number.
     Scalar(f64),
+    /// A message of a declared type (see [`crate::types`]).
+    Typed(Typed),
 }
 
 impl Payload {
+    /// A message of a declared type.
+    pub fn typed<T: MessageKind>(value: T) -> Self {
+        Payload::Typed(Typed::new(value))
+    }
+
     /// The port type this payload travels on.
     pub fn port_type(&self) -> PortType {
         match self {
@@ -366,6 +389,7 @@ impl Payload {
             Payload::Verdict(_) => PortType::Verdict,
             Payload::Bytes(_) => PortType::Bytes,
             Payload::Scalar(_) => PortType::Scalar,
+            Payload::Typed(typed) => PortType::Typed(typed.message_type()),
         }
     }
 }

@@ -109,7 +109,7 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
                     op.factory.check(&node.params_table(), &ctx)
                 }));
                 if let Ok(Err(err)) = checked {
-                    errors.extend(build_diagnostics(node, &op.name, err));
+                    errors.extend(build_diagnostics(node, &spec.file.text, &op.name, err));
                 }
             }
         }
@@ -439,7 +439,7 @@ impl Plan {
             };
             match f(node, &ctx) {
                 Ok(value) => built.push(value),
-                Err(err) => errors.extend(build_diagnostics(spec, &node.op.name, err)),
+                Err(err) => errors.extend(build_diagnostics(spec, &self.spec.file.text, &node.op.name, err)),
             }
         }
         if errors.is_empty() { Ok(built) } else { Err(Diagnostics { file: self.spec.file.clone(), items: errors }) }
@@ -447,11 +447,15 @@ impl Plan {
 }
 
 /// One diagnostic per problem of a node, each at its parameter.
-fn build_diagnostics(spec: &NodeSpec, op: &str, err: BuildError) -> Vec<Diagnostic> {
+fn build_diagnostics(spec: &NodeSpec, text: &str, op: &str, err: BuildError) -> Vec<Diagnostic> {
     err.into_all()
         .into_iter()
         .map(|err| {
-            let span = err.param.as_deref().and_then(|p| spec.param_span(p)).unwrap_or_else(|| spec.op.span());
+            let span = err
+                .param
+                .as_deref()
+                .and_then(|p| spec.element_span(text, p, &err.within))
+                .unwrap_or_else(|| spec.op.span());
             let diagnostic = Diagnostic::at(span, format!("node `{}` ({op}): {}", spec.name.get_ref(), err.message));
             match err.help {
                 Some(help) => diagnostic.help(help),

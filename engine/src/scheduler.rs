@@ -359,7 +359,8 @@ impl NodeRunner {
     }
 
     fn fail<T>(&mut self, error: String) -> Option<T> {
-        tracing::error!(%error, "node failed; stopping the graph");
+        // The run's report carries the error to whoever prints it, once.
+        tracing::debug!(%error, "node failed; stopping the graph");
         // The first error is the cause; later ones (e.g. from closing) follow from it.
         self.failure.get_or_insert(error);
         self.stop.fail();

@@ -72,6 +72,15 @@ pub struct InputSpec {
     pub lateness: Option<Duration>,
 }
 
+/// One step into a parameter's value: an array element or a table key.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Step {
+    /// The element at this index.
+    Index(usize),
+    /// The value under this key.
+    Key(String),
+}
+
 /// One `[nodes.NAME]` table.
 #[derive(Debug, Clone)]
 pub struct NodeSpec {
@@ -98,6 +107,30 @@ impl NodeSpec {
     /// The span of parameter `name`'s value, if given.
     pub fn param_span(&self, name: &str) -> Option<Range<usize>> {
         self.params.iter().find(|(k, _)| k.get_ref() == name).map(|(_, v)| v.span())
+    }
+
+    /// The span of the element `within` parameter `name`'s value (in the
+    /// graph `text`), or of the deepest part of it that exists.
+    pub fn element_span(&self, text: &str, name: &str, within: &[Step]) -> Option<Range<usize>> {
+        let span = self.param_span(name)?;
+        // Spans of nested values are not kept: read the value's text again, alone.
+        let prefix = "v = ";
+        let source = format!("{prefix}{}", text.get(span.clone())?);
+        let Ok(root) = DeTable::parse(&source) else { return Some(span) };
+        let mut value = root.get_ref().get("v")?;
+        for step in within {
+            let next = match (step, value.get_ref()) {
+                (Step::Index(i), DeValue::Array(items)) => items.get(*i),
+                (Step::Key(key), DeValue::Table(table)) => table.get(key.as_str()),
+                _ => None,
+            };
+            match next {
+                Some(next) => value = next,
+                None => break,
+            }
+        }
+        let inner = value.span();
+        Some(span.start + inner.start - prefix.len()..span.start + inner.end - prefix.len())
     }
 }
 

@@ -7,8 +7,12 @@
 
 #![warn(missing_docs)]
 
+#[cfg(feature = "opencv")]
 pub mod calib;
+#[cfg(feature = "opencv")]
 pub mod capture;
+#[cfg(feature = "opencv")]
+mod cv;
 pub mod eval;
 pub mod fusion;
 pub mod geo;
@@ -18,13 +22,16 @@ pub mod phone;
 pub mod sim;
 pub mod sinks;
 pub mod sources;
+#[cfg(feature = "opencv")]
 pub mod stereo;
 pub mod transforms;
+#[cfg(feature = "opencv")]
 pub mod vo;
 
 use flow_engine::Registry;
 
-/// Registers every built-in operator.
+/// Registers every built-in operator (the vision and camera ones when
+/// built with the `opencv` and `v4l` features).
 pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sources::counter::Counter>();
     registry.register::<sources::ticker::Ticker>();
@@ -32,23 +39,18 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sources::kitti::KittiReplay>();
     registry.register::<sources::euroc::EurocReplay>();
     registry.register::<sources::images::ImagesReplay>();
+    #[cfg(feature = "v4l")]
     registry.register::<capture::v4l2::V4l2Stereo>();
-    registry.register::<capture::fake::TestCameras>();
     registry.register::<phone::server::PhoneTcp>();
     registry.register::<phone::send::PhoneSend>();
     registry.register::<sim::SimRig>();
-    registry.register::<stereo::rectify::Rectify>();
-    registry.register::<stereo::bm::StereoBm>();
-    registry.register::<stereo::sgbm::StereoSgbm>();
     registry.register::<transforms::density::DensityFilter>();
-    registry.register::<vo::StereoVo>();
     registry.register::<fusion::Fusion>();
-    registry.register::<stereo::pointcloud::Pointcloud>();
     registry.register::<sinks::ply::PlyWrite>();
     registry.register::<sinks::verdicts::VerdictWrite>();
     registry.register::<sinks::trajectory::TrajectoryWrite>();
-    registry.register::<calib::stereo::CalibrateStereo>();
-    registry.register::<calib::imu::CalibrateImu>();
+    #[cfg(feature = "opencv")]
+    register_vision(registry);
     registry.register::<transforms::passthrough::Passthrough>();
     registry.register::<transforms::fail::Fail>();
     registry.register::<transforms::scale::Scale>();
@@ -57,6 +59,19 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sinks::json::Json>();
     registry.register::<mcap::record::McapRecord>();
     registry.register::<mcap::replay::McapReplay>();
+}
+
+/// The operators that need OpenCV.
+#[cfg(feature = "opencv")]
+fn register_vision(registry: &mut Registry) {
+    registry.register::<capture::fake::TestCameras>();
+    registry.register::<stereo::rectify::Rectify>();
+    registry.register::<stereo::bm::StereoBm>();
+    registry.register::<stereo::sgbm::StereoSgbm>();
+    registry.register::<vo::StereoVo>();
+    registry.register::<stereo::pointcloud::Pointcloud>();
+    registry.register::<calib::stereo::CalibrateStereo>();
+    registry.register::<calib::imu::CalibrateImu>();
 }
 
 /// A registry holding every built-in operator.

@@ -7,9 +7,9 @@
 
 #include "flow_plugin.h"
 
-static const FlowPortDecl ANY_IN[] = {{"in", FLOW_PORT_ANY, 1, NULL, "anything"}};
-static const FlowPortDecl ANY_OUT[] = {{"out", FLOW_PORT_ANY, 1, "in", "the same"}};
-static const FlowPortDecl TWO_INS[] = {{"in", FLOW_PORT_ANY, 1, NULL, ""}, {"in", FLOW_PORT_ANY, 1, NULL, ""}};
+static const FlowPortDecl ANY_IN[] = {{"in", FLOW_PORT_ANY, 1, NULL, "anything", NULL}};
+static const FlowPortDecl ANY_OUT[] = {{"out", FLOW_PORT_ANY, 1, "in", "the same", NULL}};
+static const FlowPortDecl TWO_INS[] = {{"in", FLOW_PORT_ANY, 1, NULL, "", NULL}, {"in", FLOW_PORT_ANY, 1, NULL, "", NULL}};
 
 static void *make(const FlowParam *params, uint32_t count, FlowError *error) {
     (void)params;
@@ -58,7 +58,7 @@ static const FlowOperatorDecl GREEDY[] = {OP("hostile.greedy", ANY_IN, 1, greedy
 #define COUNT(a) (uint32_t)(sizeof a / sizeof a[0])
 
 const FlowPluginDecl *flow_plugin_declare(void) {
-    static FlowPluginDecl plugin = {"hostile", 0, 0, NULL};
+    static FlowPluginDecl plugin = {"hostile", 0, 0, NULL, NULL};
     const char *which = getenv("FLOW_HOSTILE");
     which = which ? which : "";
     const FlowOperatorDecl *ops = GREEDY;

@@ -10,18 +10,21 @@
 int main(void) {
     SIZE(FlowError);
     SIZE(FlowParamValue); FIELD(FlowParamValue, integer); FIELD(FlowParamValue, number); FIELD(FlowParamValue, string);
-    SIZE(FlowPortDecl); FIELD(FlowPortDecl, port_type); FIELD(FlowPortDecl, same_as); FIELD(FlowPortDecl, doc);
+    SIZE(FlowPortDecl); FIELD(FlowPortDecl, port_type); FIELD(FlowPortDecl, same_as); FIELD(FlowPortDecl, doc); FIELD(FlowPortDecl, type_name);
+    SIZE(FlowTypeDecl); FIELD(FlowTypeDecl, schema_name); FIELD(FlowTypeDecl, schema); FIELD(FlowTypeDecl, schema_len); FIELD(FlowTypeDecl, message_encoding); FIELD(FlowTypeDecl, topic);
     SIZE(FlowParamDecl); FIELD(FlowParamDecl, default_value); FIELD(FlowParamDecl, has_minimum); FIELD(FlowParamDecl, minimum); FIELD(FlowParamDecl, doc);
     SIZE(FlowParam); FIELD(FlowParam, value);
     SIZE(FlowHeader); FIELD(FlowHeader, clock); FIELD(FlowHeader, flags); FIELD(FlowHeader, seq);
     SIZE(FlowImage); FIELD(FlowImage, stride); FIELD(FlowImage, format); FIELD(FlowImage, data); FIELD(FlowImage, len);
-    SIZE(FlowStereo); FIELD(FlowStereo, right); FIELD(FlowStereo, has_skew); FIELD(FlowStereo, skew_ns);
+    SIZE(FlowStereo); FIELD(FlowStereo, right); FIELD(FlowStereo, has_skew); FIELD(FlowStereo, has_geometry); FIELD(FlowStereo, skew_ns); FIELD(FlowStereo, geometry);
+    SIZE(FlowStereoGeometry); FIELD(FlowStereoGeometry, cu); FIELD(FlowStereoGeometry, cv); FIELD(FlowStereoGeometry, baseline_m);
     SIZE(FlowDisparity); FIELD(FlowDisparity, density); FIELD(FlowDisparity, has_left); FIELD(FlowDisparity, left);
     SIZE(FlowPose); FIELD(FlowPose, rotation); FIELD(FlowPose, frame);
     SIZE(FlowOrientation); FIELD(FlowOrientation, has_accuracy); FIELD(FlowOrientation, accuracy_rad);
     SIZE(FlowGps); FIELD(FlowGps, bearing_deg);
     SIZE(FlowPointCloud); FIELD(FlowPointCloud, colors); FIELD(FlowPointCloud, count);
-    SIZE(FlowVerdict); FIELD(FlowVerdict, density); FIELD(FlowVerdict, kept);
+    SIZE(FlowVerdict); FIELD(FlowVerdict, density); FIELD(FlowVerdict, kept); FIELD(FlowVerdict, has_skew); FIELD(FlowVerdict, skew_ns);
+    SIZE(FlowTyped); FIELD(FlowTyped, type_name); FIELD(FlowTyped, data); FIELD(FlowTyped, len);
     SIZE(FlowBytes); FIELD(FlowBytes, data); FIELD(FlowBytes, len);
     SIZE(FlowPayload);
     SIZE(FlowMessage); FIELD(FlowMessage, payload_type); FIELD(FlowMessage, payload);
@@ -31,6 +34,6 @@ int main(void) {
     FIELD(FlowOperatorDecl, output_count); FIELD(FlowOperatorDecl, param_count); FIELD(FlowOperatorDecl, outputs);
     FIELD(FlowOperatorDecl, params); FIELD(FlowOperatorDecl, create); FIELD(FlowOperatorDecl, process);
     FIELD(FlowOperatorDecl, finish); FIELD(FlowOperatorDecl, destroy);
-    SIZE(FlowPluginDecl); FIELD(FlowPluginDecl, operator_count); FIELD(FlowPluginDecl, operators);
+    SIZE(FlowPluginDecl); FIELD(FlowPluginDecl, operator_count); FIELD(FlowPluginDecl, type_count); FIELD(FlowPluginDecl, operators); FIELD(FlowPluginDecl, types);
     return 0;
 }

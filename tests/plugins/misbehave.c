@@ -5,9 +5,9 @@
 
 #include "flow_plugin.h"
 
-static const FlowPortDecl ANY_IN[] = {{"in", FLOW_PORT_ANY, 1, NULL, "anything"}};
-static const FlowPortDecl ANY_OUT[] = {{"out", FLOW_PORT_ANY, 1, "in", "the same"}};
-static const FlowPortDecl IMAGE_OUT[] = {{"out", FLOW_PORT_IMAGE, 1, NULL, "an image"}};
+static const FlowPortDecl ANY_IN[] = {{"in", FLOW_PORT_ANY, 1, NULL, "anything", NULL}};
+static const FlowPortDecl ANY_OUT[] = {{"out", FLOW_PORT_ANY, 1, "in", "the same", NULL}};
+static const FlowPortDecl IMAGE_OUT[] = {{"out", FLOW_PORT_IMAGE, 1, NULL, "an image", NULL}};
 static const FlowParamDecl REFUSE_PARAMS[] = {
     {"refuse", FLOW_PARAM_BOOL, 0, {0, 0, 0.0, NULL}, 0, 0, 0.0, 0.0, "fail in create"},
 };
@@ -65,7 +65,7 @@ static const FlowOperatorDecl OPERATORS[] = {
      NULL, make, bad_emit, NULL, destroy},
 };
 
-static const FlowPluginDecl PLUGIN = {"misbehave", 3, 0, OPERATORS};
+static const FlowPluginDecl PLUGIN = {"misbehave", 3, 0, OPERATORS, NULL};
 
 uint32_t flow_plugin_abi_version(void) { return FLOW_PLUGIN_ABI_VERSION; }
 const FlowPluginDecl *flow_plugin_declare(void) { return &PLUGIN; }

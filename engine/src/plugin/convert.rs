@@ -12,8 +12,56 @@ use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vect
 use crate::message::{Clock, Message};
 use crate::payload::{
     Acceleration, Blob, Disparity, FrameVerdict, GpsFix, Image, Orientation, Payload, PixelFormat, PointCloud,
-    PortType, Pose, StereoPair,
+    PortType, Pose, StereoGeometry, StereoPair,
 };
+use crate::types::{MessageType, Typed};
+
+/// The ABI code of a port type: written out, not derived from the enum's
+/// order, so reordering [`PortType`] cannot change the ABI.
+pub(super) fn port_code(ty: PortType) -> u32 {
+    use abi::port_type as code;
+    match ty {
+        PortType::Stereo => code::STEREO,
+        PortType::Image => code::IMAGE,
+        PortType::Disparity => code::DISPARITY,
+        PortType::Pose => code::POSE,
+        PortType::Orientation => code::ORIENTATION,
+        PortType::Acceleration => code::ACCELERATION,
+        PortType::Gps => code::GPS,
+        PortType::PointCloud => code::POINTCLOUD,
+        PortType::Verdict => code::VERDICT,
+        PortType::Bytes => code::BYTES,
+        PortType::Scalar => code::SCALAR,
+        PortType::Any => code::ANY,
+        PortType::Typed(_) => code::TYPED,
+    }
+}
+
+/// The port type of an ABI code; `TYPED` needs the type's name, which must be declared.
+pub(super) fn port_from_code(code: u32, type_name: Option<&str>) -> Result<PortType, String> {
+    use abi::port_type as c;
+    Ok(match code {
+        c::STEREO => PortType::Stereo,
+        c::IMAGE => PortType::Image,
+        c::DISPARITY => PortType::Disparity,
+        c::POSE => PortType::Pose,
+        c::ORIENTATION => PortType::Orientation,
+        c::ACCELERATION => PortType::Acceleration,
+        c::GPS => PortType::Gps,
+        c::POINTCLOUD => PortType::PointCloud,
+        c::VERDICT => PortType::Verdict,
+        c::BYTES => PortType::Bytes,
+        c::SCALAR => PortType::Scalar,
+        c::ANY => PortType::Any,
+        c::TYPED => {
+            let name = type_name.filter(|n| !n.is_empty()).ok_or("a TYPED port or message has no type_name")?;
+            PortType::Typed(MessageType::named(name).ok_or_else(|| {
+                format!("type `{name}` is declared neither by flow nor by the plugin (list it in the plugin's types)")
+            })?)
+        }
+        other => return Err(format!("unknown port type {other}")),
+    })
+}
 
 pub(super) fn clock_code(clock: Clock) -> u32 {
     match clock {
@@ -67,6 +115,9 @@ fn image_view(image: &Image) -> abi::FlowImage {
     }
 }
 
+const NO_GEOMETRY: abi::FlowStereoGeometry =
+    abi::FlowStereoGeometry { focal_px: 0.0, cu: 0.0, cv: 0.0, baseline_m: 0.0 };
+
 const NO_IMAGE: abi::FlowImage =
     abi::FlowImage { width: 0, height: 0, stride: 0, format: 0, reserved: 0, data: std::ptr::null(), len: 0 };
 
@@ -86,8 +137,17 @@ fn none_if_nan(value: f64) -> Option<f64> {
     (!value.is_nan()).then_some(value)
 }
 
-/// A borrowed view of `msg`; strings it points to are kept in `strings`.
-pub(super) fn to_abi(msg: &Message, strings: &mut Vec<CString>) -> abi::FlowMessage {
+/// What a view of a message points to besides the message itself: its
+/// strings, and the encoded bytes of a typed payload.
+#[derive(Default)]
+pub(super) struct Kept {
+    strings: Vec<CString>,
+    encoded: Vec<Bytes>,
+}
+
+/// A borrowed view of `msg`; what it points to is held in `kept`.
+pub(super) fn to_abi(msg: &Message, kept: &mut Kept) -> Result<abi::FlowMessage, String> {
+    let Kept { strings, encoded } = kept;
     let mut keep = |s: &str| -> *const c_char {
         let c = CString::new(s.replace('\0', "")).expect("NULs removed");
         let ptr = c.as_ptr();
@@ -100,8 +160,14 @@ pub(super) fn to_abi(msg: &Message, strings: &mut Vec<CString>) -> abi::FlowMess
                 left: image_view(&p.left),
                 right: image_view(&p.right),
                 has_skew: p.skew_ns.is_some() as u32,
-                reserved: 0,
+                has_geometry: p.geometry.is_some() as u32,
                 skew_ns: p.skew_ns.unwrap_or(0),
+                geometry: p.geometry.map_or(NO_GEOMETRY, |g| abi::FlowStereoGeometry {
+                    focal_px: g.focal_px,
+                    cu: g.cu,
+                    cv: g.cv,
+                    baseline_m: g.baseline_m,
+                }),
             },
         },
         Payload::Image(image) => abi::FlowPayload { image: image_view(image) },
@@ -148,24 +214,41 @@ pub(super) fn to_abi(msg: &Message, strings: &mut Vec<CString>) -> abi::FlowMess
             },
         },
         Payload::Verdict(v) => abi::FlowPayload {
-            verdict: abi::FlowVerdict { frame_seq: v.frame_seq, density: v.density, kept: v.kept as u32 },
+            verdict: abi::FlowVerdict {
+                frame_seq: v.frame_seq,
+                density: v.density,
+                kept: v.kept as u32,
+                has_skew: v.skew_ns.is_some() as u32,
+                reserved: 0,
+                skew_ns: v.skew_ns.unwrap_or(0),
+            },
         },
         Payload::Bytes(b) => abi::FlowPayload {
             bytes: abi::FlowBytes { schema: keep(&b.schema), data: b.data.as_ptr(), len: b.data.len() as u64 },
         },
         Payload::Scalar(v) => abi::FlowPayload { scalar: *v },
+        Payload::Typed(t) => {
+            let data = t.encoded().map_err(|e| format!("cannot encode a {} message: {e}", t.message_type().name()))?;
+            let typed = abi::FlowTyped {
+                type_name: keep(t.message_type().name()),
+                data: data.as_ptr(),
+                len: data.len() as u64,
+            };
+            encoded.push(data);
+            abi::FlowPayload { typed }
+        }
     };
-    abi::FlowMessage {
+    Ok(abi::FlowMessage {
         header: abi::FlowHeader {
             stamp_ns: msg.header.stamp.nanos,
             clock: clock_code(msg.header.stamp.clock),
             flags: abi::header_flags::EXPLICIT_STAMP,
             seq: msg.header.seq,
         },
-        payload_type: msg.payload.port_type() as u32,
+        payload_type: port_code(msg.payload.port_type()),
         reserved: 0,
         payload,
-    }
+    })
 }
 
 /// Finds the buffer we own that holds `len` bytes at `ptr`, as a shared slice.
@@ -215,100 +298,129 @@ unsafe fn owned_text(ptr: *const c_char) -> Result<String, String> {
 /// The union field named by `raw.payload_type` must be the one written, and
 /// its pointers valid for the call, as the ABI requires.
 pub(super) unsafe fn payload_from_abi(raw: &abi::FlowMessage, buffers: &mut dyn Buffers) -> Result<Payload, String> {
-    let ty = PortType::ALL.get(raw.payload_type as usize).copied().ok_or("unknown payload type")?;
     let p = &raw.payload;
-    // SAFETY (each arm): the plugin wrote the field its payload_type names.
-    Ok(match ty {
-        PortType::Stereo => {
-            let s = unsafe { &p.stereo };
-            Payload::Stereo(Arc::new(StereoPair {
-                left: image_from_abi(&s.left, buffers)?,
-                right: image_from_abi(&s.right, buffers)?,
-                skew_ns: (s.has_skew != 0).then_some(s.skew_ns),
-                // ABI v1 pairs carry no geometry.
-                geometry: None,
-            }))
-        }
-        PortType::Image => Payload::Image(image_from_abi(unsafe { &p.image }, buffers)?),
-        PortType::Disparity => {
-            let d = unsafe { &p.disparity };
-            let left = if d.has_left != 0 { Some(image_from_abi(&d.left, buffers)?) } else { None };
-            Payload::Disparity(Arc::new(Disparity { map: image_from_abi(&d.map, buffers)?, density: d.density, left }))
-        }
-        PortType::Pose => {
-            let pose = unsafe { &p.pose };
-            let [x, y, z] = pose.translation;
-            let transform = Isometry3::from_parts(Translation3::new(x, y, z), unit_quaternion(pose.rotation));
-            Payload::Pose(Arc::new(Pose { transform, frame: unsafe { owned_text(pose.frame) }?.into() }))
-        }
-        PortType::Orientation => {
-            let o = unsafe { &p.orientation };
-            Payload::Orientation(Orientation {
-                rotation: unit_quaternion(o.rotation),
-                accuracy_rad: (o.has_accuracy != 0).then_some(o.accuracy_rad),
-            })
-        }
-        PortType::Acceleration => {
-            Payload::Acceleration(Acceleration { linear: Vector3::from(unsafe { p.acceleration }) })
-        }
-        PortType::Gps => {
-            let g = unsafe { &p.gps };
-            Payload::Gps(Arc::new(GpsFix {
-                latitude_deg: g.latitude_deg,
-                longitude_deg: g.longitude_deg,
-                altitude_m: none_if_nan(g.altitude_m),
-                accuracy_m: none_if_nan(g.accuracy_m),
-                speed_mps: none_if_nan(g.speed_mps),
-                bearing_deg: none_if_nan(g.bearing_deg),
-            }))
-        }
-        PortType::PointCloud => {
-            let c = unsafe { &p.pointcloud };
-            let count = c.count as usize;
-            if count > 0 && (c.points.is_null() || c.colors.is_null()) {
-                return Err("an emitted point cloud has null arrays".into());
+    let type_name = if raw.payload_type == abi::port_type::TYPED {
+        // SAFETY: a TYPED message has its `typed` field written.
+        Some(unsafe { owned_text(p.typed.type_name) }?)
+    } else {
+        None
+    };
+    let ty = port_from_code(raw.payload_type, type_name.as_deref())?;
+    // SAFETY: the plugin wrote the union field its payload_type names, and
+    // the pointers in it (images, strings, arrays) are valid for the call:
+    // the ABI's rules, which the caller promises.
+    Ok(unsafe {
+        match ty {
+            PortType::Stereo => {
+                let s = &p.stereo;
+                Payload::Stereo(Arc::new(StereoPair {
+                    left: image_from_abi(&s.left, buffers)?,
+                    right: image_from_abi(&s.right, buffers)?,
+                    skew_ns: (s.has_skew != 0).then_some(s.skew_ns),
+                    geometry: (s.has_geometry != 0).then_some(StereoGeometry {
+                        focal_px: s.geometry.focal_px,
+                        cu: s.geometry.cu,
+                        cv: s.geometry.cv,
+                        baseline_m: s.geometry.baseline_m,
+                    }),
+                }))
             }
-            let (points, colors) = if count == 0 {
-                (Vec::new(), Vec::new())
-            } else {
-                // SAFETY: the plugin promises `count` points and colours.
-                let xyz = unsafe { std::slice::from_raw_parts(c.points, count * 3) };
-                let rgb = unsafe { std::slice::from_raw_parts(c.colors, count * 3) };
-                (
-                    xyz.chunks_exact(3).map(|v| Point3::new(v[0], v[1], v[2])).collect(),
-                    rgb.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect(),
-                )
-            };
-            Payload::PointCloud(Arc::new(PointCloud { points, colors }))
-        }
-        PortType::Verdict => {
-            let v = unsafe { &p.verdict };
-            // ABI v1 verdicts carry no skew.
-            Payload::Verdict(FrameVerdict {
-                frame_seq: v.frame_seq,
-                density: v.density,
-                kept: v.kept != 0,
-                skew_ns: None,
-            })
-        }
-        PortType::Bytes => {
-            let b = unsafe { &p.bytes };
-            let len = b.len as usize;
-            let data = if len == 0 {
-                Bytes::new()
-            } else if b.data.is_null() {
-                return Err("emitted bytes are a null pointer".into());
-            } else {
-                match buffers.share(b.data, len) {
-                    Some(shared) => shared,
-                    // SAFETY: the plugin promises `len` readable bytes.
-                    None => Bytes::copy_from_slice(unsafe { std::slice::from_raw_parts(b.data, len) }),
+            PortType::Image => Payload::Image(image_from_abi(&p.image, buffers)?),
+            PortType::Disparity => {
+                let d = &p.disparity;
+                let left = if d.has_left != 0 { Some(image_from_abi(&d.left, buffers)?) } else { None };
+                Payload::Disparity(Arc::new(Disparity {
+                    map: image_from_abi(&d.map, buffers)?,
+                    density: d.density,
+                    left,
+                }))
+            }
+            PortType::Pose => {
+                let pose = &p.pose;
+                let [x, y, z] = pose.translation;
+                let transform = Isometry3::from_parts(Translation3::new(x, y, z), unit_quaternion(pose.rotation));
+                Payload::Pose(Arc::new(Pose { transform, frame: owned_text(pose.frame)?.into() }))
+            }
+            PortType::Orientation => {
+                let o = &p.orientation;
+                Payload::Orientation(Orientation {
+                    rotation: unit_quaternion(o.rotation),
+                    accuracy_rad: (o.has_accuracy != 0).then_some(o.accuracy_rad),
+                })
+            }
+            PortType::Acceleration => Payload::Acceleration(Acceleration { linear: Vector3::from(p.acceleration) }),
+            PortType::Gps => {
+                let g = &p.gps;
+                Payload::Gps(Arc::new(GpsFix {
+                    latitude_deg: g.latitude_deg,
+                    longitude_deg: g.longitude_deg,
+                    altitude_m: none_if_nan(g.altitude_m),
+                    accuracy_m: none_if_nan(g.accuracy_m),
+                    speed_mps: none_if_nan(g.speed_mps),
+                    bearing_deg: none_if_nan(g.bearing_deg),
+                }))
+            }
+            PortType::PointCloud => {
+                let c = &p.pointcloud;
+                let count = c.count as usize;
+                if count > 0 && (c.points.is_null() || c.colors.is_null()) {
+                    return Err("an emitted point cloud has null arrays".into());
                 }
-            };
-            Payload::Bytes(Blob { schema: unsafe { owned_text(b.schema) }?.into(), data })
+                let (points, colors) = if count == 0 {
+                    (Vec::new(), Vec::new())
+                } else {
+                    let xyz = std::slice::from_raw_parts(c.points, count * 3);
+                    let rgb = std::slice::from_raw_parts(c.colors, count * 3);
+                    (
+                        xyz.chunks_exact(3).map(|v| Point3::new(v[0], v[1], v[2])).collect(),
+                        rgb.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect(),
+                    )
+                };
+                Payload::PointCloud(Arc::new(PointCloud { points, colors }))
+            }
+            PortType::Verdict => {
+                let v = &p.verdict;
+                Payload::Verdict(FrameVerdict {
+                    frame_seq: v.frame_seq,
+                    density: v.density,
+                    kept: v.kept != 0,
+                    skew_ns: (v.has_skew != 0).then_some(v.skew_ns),
+                })
+            }
+            PortType::Bytes => {
+                let b = &p.bytes;
+                let data = emitted_bytes(b.data, b.len, buffers)?;
+                Payload::Bytes(Blob { schema: owned_text(b.schema)?.into(), data })
+            }
+            PortType::Scalar => Payload::Scalar(p.scalar),
+            PortType::Typed(ty) => {
+                let t = &p.typed;
+                let typed = Typed::from_encoded(ty, emitted_bytes(t.data, t.len, buffers)?);
+                // A type flow knows must decode: a consumer would otherwise fail far from the cause.
+                typed.validate().map_err(|e| format!("an emitted `{}` message: {e}", ty.name()))?;
+                Payload::Typed(typed)
+            }
+            PortType::Any => return Err("a message cannot have type `any`".into()),
         }
-        PortType::Scalar => Payload::Scalar(unsafe { p.scalar }),
-        PortType::Any => return Err("a message cannot have type `any`".into()),
+    })
+}
+
+/// `len` emitted bytes at `data`: shared where they lie in a buffer we own, else copied.
+///
+/// # Safety
+/// `data` must point to `len` readable bytes for the call.
+unsafe fn emitted_bytes(data: *const u8, len: u64, buffers: &mut dyn Buffers) -> Result<Bytes, String> {
+    let len = usize::try_from(len).map_err(|_| "an emitted length does not fit in memory")?;
+    if len == 0 {
+        return Ok(Bytes::new());
+    }
+    if data.is_null() {
+        return Err("emitted bytes are a null pointer".into());
+    }
+    Ok(match buffers.share(data, len) {
+        Some(shared) => shared,
+        // SAFETY: the caller promises `len` readable bytes.
+        None => Bytes::copy_from_slice(unsafe { std::slice::from_raw_parts(data, len) }),
     })
 }
 

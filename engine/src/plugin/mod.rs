@@ -21,8 +21,8 @@ use crate::diagnostic::Diagnostic;
 use crate::node::NodeImpl;
 use crate::operator::{BuildContext, BuildError, Factory, NodeKind, OperatorDescriptor, PortSpec, Registry};
 use crate::params::{ParamSpec, ParamType};
-use crate::payload::PortType;
 use crate::spec::GraphSpec;
+use crate::types::{MessageType, TypeDecl};
 
 /// Why a plugin library was refused.
 #[derive(Debug, thiserror::Error)]
@@ -104,6 +104,7 @@ struct PluginOperator {
 // SAFETY: the default values' string pointers point into the library's
 // static data, which is immutable and lives as long as `library`.
 unsafe impl Send for PluginOperator {}
+// SAFETY: as for Send: nothing in it is ever written.
 unsafe impl Sync for PluginOperator {}
 
 /// Every library loaded so far, by canonical path: each is opened once and
@@ -132,21 +133,67 @@ pub fn load(path: &Path) -> Result<Vec<OperatorDescriptor>, PluginError> {
     // SAFETY: the symbol's signature is fixed by the ABI.
     let version: libloading::Symbol<'_, abi::VersionFn> =
         unsafe { library.get(abi::VERSION_SYMBOL) }.map_err(|_| PluginError::NotAPlugin { path: path.to_owned() })?;
+    // SAFETY: the symbol has the ABI's signature; it takes nothing and returns a number.
     let found = unsafe { version() };
     if found != abi::ABI_VERSION {
         return Err(PluginError::Version { path: path.to_owned(), found, expected: abi::ABI_VERSION });
     }
     let invalid = |reason: String| PluginError::Invalid { path: path.to_owned(), reason };
+    // SAFETY: the symbol's signature is fixed by the ABI.
     let declare: libloading::Symbol<'_, abi::DeclareFn> = unsafe { library.get(abi::DECLARE_SYMBOL) }
         .map_err(|_| invalid("it does not export `flow_plugin_declare`".into()))?;
-    // SAFETY: version 1 promises a declaration that lives as long as the library.
+    // SAFETY: the ABI promises a declaration that lives as long as the library.
     let plugin = unsafe { declare().as_ref() }.ok_or_else(|| invalid("flow_plugin_declare returned null".into()))?;
+    declare_types(path, plugin).map_err(invalid)?;
+    // SAFETY: the declaration promises `operator_count` operators.
     let operators =
         unsafe { slice(plugin.operators, plugin.operator_count, MAX_OPERATORS, "operators") }.map_err(invalid)?;
     let described: Vec<OperatorDescriptor> =
         operators.iter().map(|decl| describe(path, &library, decl).map_err(invalid)).collect::<Result<_, _>>()?;
     unique(described.iter().map(|op| op.name.as_str()), "operators").map_err(invalid)?;
     Ok(described)
+}
+
+/// The most message types one library may declare, and the largest schema, bytes.
+const MAX_TYPES: u32 = 256;
+const MAX_SCHEMA: u64 = 1 << 20;
+
+/// Declares the plugin's message types, so its ports can name them.
+fn declare_types(path: &Path, plugin: &abi::FlowPluginDecl) -> Result<(), String> {
+    // SAFETY: the declaration promises `type_count` types.
+    let decls = unsafe { slice(plugin.types, plugin.type_count, MAX_TYPES, "message types") }?;
+    let mut names = Vec::new();
+    for t in decls {
+        let name = name(t.name, "a message type name")?;
+        if t.schema_len > MAX_SCHEMA || (t.schema_len > 0 && t.schema.is_null()) {
+            return Err(format!("type `{name}` has a schema of {} bytes at {:?}", t.schema_len, t.schema));
+        }
+        let schema = if t.schema_len == 0 {
+            Vec::new()
+        } else {
+            // SAFETY: checked non-null; the declaration promises `schema_len` bytes.
+            unsafe { std::slice::from_raw_parts(t.schema, t.schema_len as usize) }.to_vec()
+        };
+        let decl = TypeDecl {
+            schema_name: name_or(t.schema_name, &name, "a schema name")?,
+            schema_encoding: optional_text(t.schema_encoding, "a schema encoding")?,
+            schema,
+            message_encoding: name_or(t.message_encoding, "json", "a message encoding")?,
+            topic: name_or(t.topic, &format!("/{name}"), "a topic")?,
+            capacity: 256,
+            origin: path.display().to_string(),
+            name,
+        };
+        names.push(decl.name.clone());
+        MessageType::declare(decl).map_err(|e| e.to_string())?;
+    }
+    unique(names.iter().map(String::as_str), "message types")
+}
+
+/// An optional declared string, `default` where it is null or empty.
+fn name_or(ptr: *const c_char, default: &str, what: &str) -> Result<String, String> {
+    let text = optional_text(ptr, what)?;
+    Ok(if text.is_empty() { default.to_owned() } else { text })
 }
 
 /// Fails on the first name that appears twice among `what` (a plural).
@@ -234,10 +281,6 @@ fn optional_text(ptr: *const c_char, what: &str) -> Result<String, String> {
     if ptr.is_null() { Ok(String::new()) } else { unsafe { text(ptr, what) } }
 }
 
-fn port_type(code: u32) -> Result<PortType, String> {
-    PortType::ALL.get(code as usize).copied().ok_or_else(|| format!("unknown port type {code}"))
-}
-
 fn ports(ptr: *const abi::FlowPortDecl, count: u32, op: &str, what: &str) -> Result<Vec<PortSpec>, String> {
     // SAFETY: the declaration promises `count` ports.
     let decls = unsafe { slice(ptr, count, MAX_PORTS, what) }?;
@@ -246,9 +289,12 @@ fn ports(ptr: *const abi::FlowPortDecl, count: u32, op: &str, what: &str) -> Res
         .map(|p| {
             let name = name(p.name, &format!("a port name of `{op}`"))?;
             let same_as = (!p.same_as.is_null()).then(|| optional_text(p.same_as, "same_as")).transpose()?;
+            let type_name = optional_text(p.type_name, "a port's type_name")?;
+            let ty = convert::port_from_code(p.port_type, Some(&type_name))
+                .map_err(|e| format!("port `{name}` of `{op}`: {e}"))?;
             Ok(PortSpec {
                 name: name.into(),
-                ty: port_type(p.port_type)?,
+                ty,
                 required: p.required != 0,
                 same_as: same_as.map(Into::into),
                 doc: optional_text(p.doc, "a port doc")?.into(),

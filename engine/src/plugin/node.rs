@@ -1,7 +1,7 @@
 //! A running plugin operator: calls across the boundary, the emitter the
 //! plugin sends through, and the buffers lent to it.
 
-use std::ffi::{CStr, CString, c_void};
+use std::ffi::{CStr, c_void};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
@@ -9,7 +9,7 @@ use bytes::Bytes;
 use flow_plugin_abi as abi;
 use libloading::Library;
 
-use super::convert::{Buffers, buffers_of, clock_from_code, payload_from_abi, slice_of, to_abi};
+use super::convert::{Buffers, Kept, buffers_of, clock_from_code, payload_from_abi, slice_of, to_abi};
 use super::{EntryPoints, LIVE_BUFFERS, LIVE_STATES};
 
 /// The largest buffer a plugin may ask the host for in one `alloc`: 1 GiB,
@@ -67,8 +67,8 @@ struct PluginNode {
     name: String,
 }
 
-// The ABI requires operator state that may move between threads; the engine
-// never calls one node from two threads at once.
+// SAFETY: the ABI requires operator state that may move between threads,
+// and the engine never calls one node from two threads at once.
 unsafe impl Send for PluginNode {}
 
 impl Drop for PluginNode {
@@ -153,6 +153,7 @@ impl EmitContext<'_> {
 unsafe extern "C" fn emit(context: *mut c_void, port: u32, message: *const abi::FlowMessage) -> i32 {
     // SAFETY: `context` is the EmitContext of the call in progress.
     let ctx = unsafe { &mut *context.cast::<EmitContext<'_>>() };
+    // SAFETY: the plugin passes null or a message valid for the call.
     let Some(message) = (unsafe { message.as_ref() }) else {
         ctx.failure.get_or_insert("emitted a null message".into());
         return abi::status::ERROR;
@@ -190,8 +191,11 @@ impl PluginNode {
     /// Calls `process` (with an input) or `finish` (without), turning a
     /// reported error or a broken emit into this node's error.
     fn call(&mut self, input: Option<(usize, &Message)>, outputs: Option<&mut Outputs>) -> Result<(), NodeError> {
-        let mut strings = Vec::<CString>::new();
-        let view = input.map(|(_, msg)| to_abi(msg, &mut strings));
+        let mut kept = Kept::default();
+        let view = input
+            .map(|(_, msg)| to_abi(msg, &mut kept))
+            .transpose()
+            .map_err(|message| PluginCallError { op: self.name.clone(), message })?;
         let mut ctx = EmitContext { outputs, input: input.map(|(_, m)| m), lent: Vec::new(), failure: None };
         let mut emitter = abi::FlowEmitter { context: (&raw mut ctx).cast(), emit, alloc };
         let mut error = no_error();

@@ -13,7 +13,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::{Cameras, StereoCalibration, values};
-use crate::stereo::gray_mat;
+use crate::cv::gray_mat;
 
 /// OpenCV calibration flags `calibrate.stereo` accepts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
@@ -151,9 +151,6 @@ struct Calibrator {
     size: Option<Size>,
 }
 
-// OpenCV vectors are plain data, used by one thread at a time.
-unsafe impl Send for Calibrator {}
-
 /// The calibration's quality figures.
 #[derive(Debug, Clone, Copy)]
 pub struct Report {
@@ -172,7 +169,10 @@ pub struct Report {
 }
 
 impl Calibrator {
-    fn corners(&self, image: &Mat) -> Result<Option<Vector<Point2f>>, NodeError> {
+    fn corners(
+        &self,
+        image: &(impl opencv::core::ToInputArray + opencv::prelude::MatTraitConst),
+    ) -> Result<Option<Vector<Point2f>>, NodeError> {
         let pattern = Size::new(self.config.board_cols, self.config.board_rows);
         let mut corners = Vector::<Point2f>::new();
         let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_NORMALIZE_IMAGE;

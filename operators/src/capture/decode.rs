@@ -1,8 +1,6 @@
 //! Turns what a camera delivered (MJPEG, YUYV, GREY) into an image for the
 //! graph. Runs on a decode thread per camera, never on a capture thread.
 
-use std::ffi::c_void;
-
 use bytes::Bytes;
 use flow_engine::payload::{Image, PixelFormat};
 use opencv::core::{CV_8UC1, CV_8UC2, CV_8UC3, Mat};
@@ -11,7 +9,7 @@ use opencv::imgproc::{COLOR_GRAY2BGR, COLOR_YUV2BGR_YUYV, COLOR_YUV2GRAY_YUYV, c
 use opencv::prelude::*;
 
 use super::{FrameFormat, RawFrame};
-use crate::stereo::OutputPixels;
+use crate::cv::{OutputPixels, mat_over};
 
 /// Why a frame could not be decoded.
 #[derive(Debug, thiserror::Error)]
@@ -64,8 +62,8 @@ pub fn decode(frame: &RawFrame, color: bool) -> Result<Image, DecodeError> {
             }
             image(decoded.data_bytes().map_err(|e| corrupt(e.to_string()))?.to_vec())
         }),
-        (FrameFormat::Yuyv, false) => image(convert(frame, CV_8UC2, COLOR_YUV2GRAY_YUYV, 1).map_err(corrupt)?),
-        (FrameFormat::Yuyv, true) => image(convert(frame, CV_8UC2, COLOR_YUV2BGR_YUYV, 3).map_err(corrupt)?),
+        (FrameFormat::Yuyv, false) => image(convert(frame, (CV_8UC2, 2), COLOR_YUV2GRAY_YUYV, 1).map_err(corrupt)?),
+        (FrameFormat::Yuyv, true) => image(convert(frame, (CV_8UC2, 2), COLOR_YUV2BGR_YUYV, 3).map_err(corrupt)?),
         (FrameFormat::Grey, false) => image(
             frame
                 .data
@@ -75,29 +73,19 @@ pub fn decode(frame: &RawFrame, color: bool) -> Result<Image, DecodeError> {
                 .copied()
                 .collect(),
         ),
-        (FrameFormat::Grey, true) => image(convert(frame, CV_8UC1, COLOR_GRAY2BGR, 3).map_err(corrupt)?),
+        (FrameFormat::Grey, true) => image(convert(frame, (CV_8UC1, 1), COLOR_GRAY2BGR, 3).map_err(corrupt)?),
     }
 }
 
-/// Converts an uncompressed frame (a `Mat` of `input_type` over its rows) with
-/// OpenCV's `cvtColor` straight into packed output pixels.
-fn convert(frame: &RawFrame, input_type: i32, code: i32, channels: usize) -> Result<Vec<u8>, String> {
-    let (width, height) = (frame.width as i32, frame.height as i32);
+/// Converts an uncompressed frame (a `Mat` of `input` = (type, bytes per
+/// pixel) over its rows) with OpenCV's `cvtColor` straight into packed output pixels.
+fn convert(frame: &RawFrame, input: (i32, usize), code: i32, channels: usize) -> Result<Vec<u8>, String> {
     let output_type = if channels == 1 { CV_8UC1 } else { CV_8UC3 };
+    let (input_type, input_bpp) = input;
+    let view = mat_over(&frame.data, frame.height, frame.width, input_type, input_bpp, frame.stride)
+        .map_err(|e| e.to_string())?;
     OutputPixels::new(frame.width, frame.height, channels)
-        .fill(output_type, |out| {
-            // SAFETY: the header only reads `frame.data`, checked by `decode` to hold every row.
-            let input = unsafe {
-                Mat::new_rows_cols_with_data_unsafe(
-                    height,
-                    width,
-                    input_type,
-                    frame.data.as_ptr() as *mut c_void,
-                    frame.stride,
-                )?
-            };
-            cvt_color_def(&input, out, code)
-        })
+        .fill(output_type, |out| cvt_color_def(&view, out, code))
         .map_err(|e| e.to_string())
 }
 

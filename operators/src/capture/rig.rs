@@ -13,14 +13,15 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use bytes::Bytes;
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError, bounded};
 use flow_engine::message::engine_now_ns;
-use flow_engine::payload::{Blob, Image, StereoPair};
-use flow_engine::{Clock, NodeError, Outputs, Payload, PortSpec, PortType, Source, SourceStatus, StopToken, Timestamp};
+use flow_engine::payload::{Image, StereoPair};
+use flow_engine::{
+    Clock, MessageKind, NodeError, Outputs, Payload, PortSpec, PortType, Ports, Source, SourceStatus, StopToken,
+    Timestamp,
+};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::{Value, json};
 
 use super::decode::decode;
 use super::pairing::{Pair, Pairer, Side, Stamped};
@@ -52,19 +53,69 @@ pub struct RigConfig {
     pub timeout: Duration,
 }
 
-/// The rig's outputs.
-pub fn outputs() -> Vec<PortSpec> {
-    vec![
-        PortSpec::new("stereo", PortType::Stereo, "Pairs stamped with the left capture time, carrying their skew"),
-        PortSpec::new("status", PortType::Bytes, "flow.CameraStatus JSON once a second: rates, drops, skew"),
-    ]
+flow_engine::ports! {
+    /// What a camera rig sends.
+    enum Out {
+        Stereo => PortSpec::new("stereo", PortType::Stereo, "Pairs stamped with the left capture time, carrying their skew"),
+        Status => PortSpec::new("status", PortType::of::<CameraStatus>(), "Once a second: rates, drops, skew"),
+    }
 }
 
-const STEREO: usize = 0;
-const STATUS: usize = 1;
+/// The rig's outputs.
+pub fn outputs() -> Vec<PortSpec> {
+    Out::specs()
+}
 
-/// Schema of the status messages.
-pub const STATUS_SCHEMA: &str = "flow.CameraStatus";
+/// The rig's status, once a second and when capture stops.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct CameraStatus {
+    /// `running` or `stopped`.
+    pub event: String,
+    /// The left camera's counts.
+    pub left: CameraReport,
+    /// The right camera's.
+    pub right: CameraReport,
+    /// Pairs sent.
+    pub pairs: u64,
+    /// Pairs further apart than `max_skew_ms`.
+    pub over_skew_limit: u64,
+    /// The pairs' skew since the last status, ms (none without pairs).
+    pub skew_ms: Option<SkewSummary>,
+}
+
+/// One camera's counts since capture started.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct CameraReport {
+    /// The device.
+    pub device: String,
+    /// Frames captured.
+    pub frames: u64,
+    /// Frames per second since capture started.
+    pub fps: f64,
+    /// Frames the driver dropped (sequence gaps).
+    pub driver_dropped: u64,
+    /// Frames dropped because decoding fell behind.
+    pub capture_dropped: u64,
+    /// Frames that did not decode.
+    pub decode_errors: u64,
+    /// Frames that found no partner.
+    pub unpaired: u64,
+}
+
+/// Skews over a window, ms.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct SkewSummary {
+    /// Mean.
+    pub mean: f64,
+    /// Largest magnitude.
+    pub max_abs: f64,
+}
+
+impl MessageKind for CameraStatus {
+    const NAME: &'static str = "camera.status";
+    const SCHEMA: &'static str = "flow.CameraStatus";
+    const TOPIC: &'static str = "/camera/status";
+}
 
 /// Frames a decode thread may have waiting; more are dropped at capture.
 const DECODE_QUEUE: usize = 2;
@@ -159,50 +210,47 @@ impl CaptureRig {
         let stereo =
             StereoPair { left: pair.left.item, right: pair.right.item, skew_ns: Some(skew_ns), geometry: None };
         self.pairs += 1;
-        Ok(out.send_at(STEREO, stamp, Payload::Stereo(Arc::new(stereo)))?)
+        Ok(out.send_at(Out::Stereo, stamp, Payload::Stereo(Arc::new(stereo)))?)
     }
 
     /// The counts so far and the rates and skews since the last status.
-    fn status_json(&self, event: &str) -> Value {
+    fn status(&self, event: &str) -> CameraStatus {
         let running_s = self.started.elapsed().as_secs_f64().max(1e-3);
         let unpaired = self.pairer.unpaired();
         let camera = |side: Side| {
             let counts = &self.counts[side.index()];
             let frames = counts.frames.load(Ordering::Relaxed);
-            json!({
-                "device": self.names[side.index()],
-                "frames": frames,
-                "fps": frames as f64 / running_s,
-                "driver_dropped": counts.driver_dropped.load(Ordering::Relaxed),
-                "capture_dropped": counts.capture_dropped.load(Ordering::Relaxed),
-                "decode_errors": counts.decode_errors.load(Ordering::Relaxed),
-                "unpaired": unpaired[side.index()],
-            })
+            CameraReport {
+                device: self.names[side.index()].clone(),
+                frames,
+                fps: frames as f64 / running_s,
+                driver_dropped: counts.driver_dropped.load(Ordering::Relaxed),
+                capture_dropped: counts.capture_dropped.load(Ordering::Relaxed),
+                decode_errors: counts.decode_errors.load(Ordering::Relaxed),
+                unpaired: unpaired[side.index()],
+            }
         };
         let skews = &self.window.skews_ns;
-        let skew = (!skews.is_empty()).then(|| {
-            json!({
-                "mean": skews.iter().sum::<i64>() as f64 / skews.len() as f64 / 1e6,
-                "max_abs": skews.iter().map(|s| s.abs()).max().unwrap_or(0) as f64 / 1e6,
-            })
+        let skew = (!skews.is_empty()).then(|| SkewSummary {
+            mean: skews.iter().sum::<i64>() as f64 / skews.len() as f64 / 1e6,
+            max_abs: skews.iter().map(|s| s.abs()).max().unwrap_or(0) as f64 / 1e6,
         });
-        json!({
-            "event": event,
-            "left": camera(Side::Left),
-            "right": camera(Side::Right),
-            "pairs": self.pairs,
-            "over_skew_limit": self.over_limit,
-            "skew_ms": skew,
-        })
+        CameraStatus {
+            event: event.into(),
+            left: camera(Side::Left),
+            right: camera(Side::Right),
+            pairs: self.pairs,
+            over_skew_limit: self.over_limit,
+            skew_ms: skew,
+        }
     }
 
     fn send_status(&mut self, out: &mut Outputs, event: &str) -> Result<(), NodeError> {
-        let value = self.status_json(event);
+        let status = self.status(event);
         self.window = Window::new();
-        let blob = Blob { schema: STATUS_SCHEMA.into(), data: Bytes::from(value.to_string()) };
         let stamp = Timestamp { nanos: self.last_stamp.max(engine_now_ns() as i64), clock: Clock::Host };
         self.last_stamp = stamp.nanos;
-        Ok(out.send_at(STATUS, stamp, Payload::Bytes(blob))?)
+        Ok(out.send_at(Out::Status, stamp, Payload::typed(status))?)
     }
 
     fn handle(&mut self, event: Event, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
@@ -277,7 +325,7 @@ impl Source for CaptureRig {
         for thread in self.threads.drain(..) {
             let _ = thread.join();
         }
-        tracing::info!(status = %self.status_json("stopped"), "capture stopped");
+        tracing::info!(status = ?self.status("stopped"), "capture stopped");
         Ok(())
     }
 }

@@ -2,6 +2,7 @@
 //! `flow eval`) reports and plots people can read.
 
 pub mod filter;
+#[cfg(feature = "plots")]
 pub mod plot;
 pub mod report;
 pub mod trajectory;

@@ -250,6 +250,14 @@ impl Report {
         };
         put("report.md", self.markdown())?;
         put("report.json", serde_json::to_string_pretty(self).map_err(|e| EvalError::file(dir, e))? + "\n")?;
+        #[cfg(feature = "plots")]
+        self.plot(dir, &mut written)?;
+        Ok(written)
+    }
+
+    /// Draws density.svg and trajectories.svg into `dir`, where there is something to draw.
+    #[cfg(feature = "plots")]
+    fn plot(&self, dir: &Path, written: &mut Vec<PathBuf>) -> Result<(), EvalError> {
         if !self.inputs.verdicts.is_empty() {
             let path = dir.join("density.svg");
             super::plot::density(&path, &self.inputs.verdicts, &self.classes)?;
@@ -261,6 +269,6 @@ impl Report {
             super::plot::trajectories(&path, truth, &self.inputs.estimates, self.inputs.anchor)?;
             written.push(path);
         }
-        Ok(written)
+        Ok(())
     }
 }

@@ -15,7 +15,7 @@ use std::sync::Arc;
 use flow_engine::payload::Pose;
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Problems, Timestamp, Transform,
+    PortType, Ports, Problems, Timestamp, Transform,
 };
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use schemars::JsonSchema;
@@ -94,21 +94,22 @@ impl Default for Fusion {
     }
 }
 
-const MOTION: usize = 0;
-const ORIENTATION: usize = 1;
-const GPS: usize = 2;
+flow_engine::ports! {
+    /// What `fusion` takes; which it needs depends on the mode.
+    enum In {
+        Motion => PortSpec::new("motion", PortType::Pose, "vo.stereo's per-frame motion").optional(),
+        Orientation => PortSpec::new("orientation", PortType::Orientation, "The phone's rotation vector (magnetic north)")
+            .optional(),
+        Gps => PortSpec::new("gps", PortType::Gps, "The phone's GPS fixes").optional(),
+    }
+}
 
 impl BuiltinOperator for Fusion {
     const NAME: &'static str = "fusion";
     const KIND: NodeKind = NodeKind::Transform;
 
     fn inputs() -> Vec<PortSpec> {
-        vec![
-            PortSpec::new("motion", PortType::Pose, "vo.stereo's per-frame motion").optional(),
-            PortSpec::new("orientation", PortType::Orientation, "The phone's rotation vector (magnetic north)")
-                .optional(),
-            PortSpec::new("gps", PortType::Gps, "The phone's GPS fixes").optional(),
-        ]
+        In::specs()
     }
 
     fn outputs() -> Vec<PortSpec> {
@@ -121,16 +122,15 @@ impl BuiltinOperator for Fusion {
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
         let mut problems = Problems::default();
-        let (mode, needed): (&str, &[(usize, &str)]) = match self.mode {
-            Mode::Gps => ("gps", &[(GPS, "gps")]),
-            Mode::Vo => ("vo", &[(MOTION, "motion")]),
-            Mode::VoRotation => ("vo_rotation", &[(MOTION, "motion"), (ORIENTATION, "orientation")]),
-            Mode::Full | Mode::Weighted => {
-                ("full/weighted", &[(MOTION, "motion"), (ORIENTATION, "orientation"), (GPS, "gps")])
-            }
+        let (mode, needed): (&str, &[In]) = match self.mode {
+            Mode::Gps => ("gps", &[In::Gps]),
+            Mode::Vo => ("vo", &[In::Motion]),
+            Mode::VoRotation => ("vo_rotation", &[In::Motion, In::Orientation]),
+            Mode::Full | Mode::Weighted => ("full/weighted", &[In::Motion, In::Orientation, In::Gps]),
         };
-        for (port, name) in needed {
+        for port in needed {
             problems.require(ctx.is_wired(*port), || {
+                let name = port.spec().name;
                 BuildError::param("mode", format!("mode `{mode}` needs the `{name}` input wired"))
             });
         }
@@ -172,8 +172,8 @@ impl BuiltinOperator for Fusion {
         };
         Ok(NodeImpl::Transform(Box::new(Fuser {
             estimator: Estimator::new(self.mode, weights, start),
-            waits_for_orientation: ctx.is_wired(ORIENTATION),
-            waits_for_fix: ctx.is_wired(GPS),
+            waits_for_orientation: ctx.is_wired(In::Orientation),
+            waits_for_fix: ctx.is_wired(In::Gps),
             mount: mount(self.mount_pitch_deg, self.mount_yaw_deg, self.mount_roll_deg),
             offset_ns: (self.phone_clock_offset_ms * 1e6) as i64,
             frame,
@@ -285,12 +285,12 @@ fn today() -> String {
 
 impl Transform for Fuser {
     fn process(&mut self, input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
-        match (&msg.payload, input) {
-            (Payload::Pose(motion), MOTION) => self.frames.push_back((msg.header.stamp, motion.transform)),
-            (Payload::Orientation(o), ORIENTATION) => {
+        match (&msg.payload, In::of(input)?) {
+            (Payload::Pose(motion), In::Motion) => self.frames.push_back((msg.header.stamp, motion.transform)),
+            (Payload::Orientation(o), In::Orientation) => {
                 self.orientations.push_back((msg.header.stamp.nanos - self.offset_ns, o.rotation));
             }
-            (Payload::Gps(fix), GPS) => {
+            (Payload::Gps(fix), In::Gps) => {
                 let frame = self.georeference(fix)?;
                 let (e, n, u) =
                     frame.to_local(fix.latitude_deg, fix.longitude_deg, fix.altitude_m.unwrap_or(frame.altitude_m));

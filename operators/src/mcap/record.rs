@@ -11,7 +11,7 @@ use crossbeam_channel::{Sender, TrySendError};
 use flow_engine::payload::{Image, PixelFormat};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType,
-    Problems, Sink,
+    Problems, Sink, Typed,
 };
 use foxglove::Encode;
 use foxglove::messages::{
@@ -100,7 +100,7 @@ fn default_chunk_kib() -> u64 {
 }
 
 /// Each input: its name, type, topic and doc.
-const INPUTS: [(&str, PortType, &str, &str); 11] = [
+const INPUTS: [(&str, PortType, &str, &str); 12] = [
     ("stereo", PortType::Stereo, super::LEFT, "Stereo pairs: /camera/left/image and /camera/right/image"),
     ("image", PortType::Image, super::IMAGE, "Images: /camera/image"),
     ("pose", PortType::Pose, super::POSE, "Estimated poses: /pose and /tf"),
@@ -122,6 +122,12 @@ const INPUTS: [(&str, PortType, &str, &str); 11] = [
         "True acceleration: /ground_truth/linear_acceleration",
     ),
     ("true_gps", PortType::Gps, super::TRUE_GPS, "True position: /ground_truth/gps"),
+    (
+        "messages",
+        PortType::Any,
+        "",
+        "Messages of declared types (statuses, gyroscope, magnetic field, plugins' types), each on its type's topic with its schema",
+    ),
 ];
 
 impl BuiltinOperator for McapRecord {
@@ -411,6 +417,14 @@ impl TopicWriter {
         Ok(())
     }
 
+    /// A message of a declared type, on its topic, in its own encoding.
+    fn typed(&mut self, stamp: i64, typed: &Typed) -> Result<(), Box<dyn std::error::Error>> {
+        let decl = typed.message_type().decl();
+        let schema = (decl.schema_name.clone(), decl.schema_encoding.clone(), decl.schema.clone());
+        let channel = self.channel(&decl.topic, schema, &decl.message_encoding)?;
+        self.raw(channel, stamp, stamp, &typed.encoded()?)
+    }
+
     fn write(&mut self, input: usize, msg: &Message) -> Result<(), Box<dyn std::error::Error>> {
         let stamp = msg.header.stamp.nanos;
         let (port, _, topic, _) = INPUTS[input];
@@ -460,6 +474,7 @@ impl TopicWriter {
                 });
                 self.put_json(topic, ("flow.FrameVerdict", super::VERDICT_SCHEMA), stamp, value)
             }
+            Payload::Typed(typed) => self.typed(stamp, typed),
             other => Err(format!("input `{port}` cannot record a {} message", other.port_type()).into()),
         }
     }

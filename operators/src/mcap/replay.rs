@@ -9,7 +9,7 @@ use std::sync::Arc;
 use flow_engine::payload::{Acceleration, GpsFix, Image, Orientation, PixelFormat, Pose, StereoPair};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType,
-    Problems, Source, SourceStatus, Timestamp,
+    Ports, Problems, Source, SourceStatus, Timestamp,
 };
 use foxglove::Decode;
 use foxglove::messages::{CompressedImage, LocationFix, PoseInFrame, RawImage};
@@ -163,35 +163,28 @@ fn default_reorder() -> f64 {
     500.0
 }
 
-/// Output ports, by index.
-const STEREO: usize = 0;
-const IMAGE: usize = 1;
-const POSE: usize = 2;
-const TRUTH: usize = 3;
-const ORIENTATION: usize = 4;
-const ACCELERATION: usize = 5;
-const GPS: usize = 6;
-const TRUE_ORIENTATION: usize = 7;
-const TRUE_ACCELERATION: usize = 8;
-const TRUE_GPS: usize = 9;
+flow_engine::ports! {
+    /// What `mcap.replay` sends.
+    enum Out {
+        Stereo => PortSpec::new("stereo", PortType::Stereo, "Left and right images paired by capture time"),
+        Image => PortSpec::new("image", PortType::Image, "Single images"),
+        Pose => PortSpec::new("pose", PortType::Pose, "Estimated poses"),
+        Truth => PortSpec::new("truth", PortType::Pose, "Ground-truth poses"),
+        Orientation => PortSpec::new("orientation", PortType::Orientation, "Rotation-vector samples"),
+        Acceleration => PortSpec::new("acceleration", PortType::Acceleration, "Linear-acceleration samples"),
+        Gps => PortSpec::new("gps", PortType::Gps, "GPS fixes"),
+        TrueOrientation => PortSpec::new("true_orientation", PortType::Orientation, "True rotation (simulations)"),
+        TrueAcceleration => PortSpec::new("true_acceleration", PortType::Acceleration, "True linear acceleration (simulations)"),
+        TrueGps => PortSpec::new("true_gps", PortType::Gps, "True position (simulations)"),
+    }
+}
 
 impl BuiltinOperator for McapReplay {
     const NAME: &'static str = "mcap.replay";
     const KIND: NodeKind = NodeKind::Source { live: false };
 
     fn outputs() -> Vec<PortSpec> {
-        vec![
-            PortSpec::new("stereo", PortType::Stereo, "Left and right images paired by capture time"),
-            PortSpec::new("image", PortType::Image, "Single images"),
-            PortSpec::new("pose", PortType::Pose, "Estimated poses"),
-            PortSpec::new("truth", PortType::Pose, "Ground-truth poses"),
-            PortSpec::new("orientation", PortType::Orientation, "Rotation-vector samples"),
-            PortSpec::new("acceleration", PortType::Acceleration, "Linear-acceleration samples"),
-            PortSpec::new("gps", PortType::Gps, "GPS fixes"),
-            PortSpec::new("true_orientation", PortType::Orientation, "True rotation (simulations)"),
-            PortSpec::new("true_acceleration", PortType::Acceleration, "True linear acceleration (simulations)"),
-            PortSpec::new("true_gps", PortType::Gps, "True position (simulations)"),
-        ]
+        Out::specs()
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
@@ -495,13 +488,13 @@ impl Replay {
         }
         let (port, stamp, payload) = if topic == c.image {
             let (image, capture_ns) = decode_image(schema, data).ok_or_else(|| wrong("an image"))??;
-            (IMAGE, stamp_of(capture_ns), Payload::Image(image))
+            (Out::Image, stamp_of(capture_ns), Payload::Image(image))
         } else if topic == c.pose || topic == c.truth {
             if schema != "foxglove.PoseInFrame" {
                 return Err(wrong("a pose").into());
             }
             let pose = PoseInFrame::decode(data)?;
-            let port = if topic == c.pose { POSE } else { TRUTH };
+            let port = if topic == c.pose { Out::Pose } else { Out::Truth };
             let header = pose.timestamp.as_ref().map_or(message.log_time as i64, nanos);
             (port, stamp_of(header), Payload::Pose(Arc::new(pose_from(&pose))))
         } else if (topic == c.orientation || topic == c.true_orientation) && schema == "flow.RotationVector" {
@@ -509,13 +502,13 @@ impl Replay {
             let q = |k: &str| v[k].as_f64().ok_or_else(|| format!("{topic}: `{k}` is missing"));
             let rotation = UnitQuaternion::from_quaternion(Quaternion::new(q("w")?, q("x")?, q("y")?, q("z")?));
             let orientation = Orientation { rotation, accuracy_rad: v["accuracy_rad"].as_f64() };
-            let port = if topic == c.orientation { ORIENTATION } else { TRUE_ORIENTATION };
+            let port = if topic == c.orientation { Out::Orientation } else { Out::TrueOrientation };
             (port, stamp_of(v["timestamp_ns"].as_i64().unwrap_or(log_stamp)), Payload::Orientation(orientation))
         } else if (topic == c.acceleration || topic == c.true_acceleration) && schema == "flow.LinearAcceleration" {
             let v: serde_json::Value = serde_json::from_slice(data)?;
             let a = |k: &str| v[k].as_f64().ok_or_else(|| format!("{topic}: `{k}` is missing"));
             let linear = Vector3::new(a("x")?, a("y")?, a("z")?);
-            let port = if topic == c.acceleration { ACCELERATION } else { TRUE_ACCELERATION };
+            let port = if topic == c.acceleration { Out::Acceleration } else { Out::TrueAcceleration };
             (
                 port,
                 stamp_of(v["timestamp_ns"].as_i64().unwrap_or(log_stamp)),
@@ -523,7 +516,7 @@ impl Replay {
             )
         } else if topic == c.gps || topic == c.true_gps {
             let (fix, header) = decode_gps(schema, data).ok_or_else(|| wrong("a GPS fix"))??;
-            let port = if topic == c.gps { GPS } else { TRUE_GPS };
+            let port = if topic == c.gps { Out::Gps } else { Out::TrueGps };
             (port, stamp_of(header.unwrap_or(message.log_time as i64)), Payload::Gps(Arc::new(fix)))
         } else if !c.imu.is_empty() && topic == c.imu {
             if schema != "sensor_msgs/msg/Imu" {
@@ -534,9 +527,9 @@ impl Replay {
             let a = &imu.linear_acceleration;
             let stamp = self.stamp(stamp_of(imu.header.stamp.nanos()));
             let rotation = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z));
-            out.send_at(ORIENTATION, stamp, Payload::Orientation(Orientation { rotation, accuracy_rad: None }))?;
+            out.send_at(Out::Orientation, stamp, Payload::Orientation(Orientation { rotation, accuracy_rad: None }))?;
             out.send_at(
-                ACCELERATION,
+                Out::Acceleration,
                 stamp,
                 Payload::Acceleration(Acceleration { linear: Vector3::new(a.x, a.y, a.z) }),
             )?;
@@ -575,7 +568,7 @@ impl Replay {
         // A pair is stamped with its left image's capture, as live capture stamps it.
         let stamp = self.stamp(left.stamp_ns);
         let pair = StereoPair { left: left.image, right: right.image, skew_ns: Some(skew), geometry: None };
-        out.send_at(STEREO, stamp, Payload::Stereo(Arc::new(pair)))?;
+        out.send_at(Out::Stereo, stamp, Payload::Stereo(Arc::new(pair)))?;
         Ok(SourceStatus::Continue)
     }
 }

@@ -13,18 +13,17 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use bytes::Bytes;
 use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
 use flow_engine::message::engine_now_ns;
-use flow_engine::payload::{Acceleration, Blob, GpsFix, Orientation};
+use flow_engine::payload::{Acceleration, GpsFix, Orientation};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Clock, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Source, SourceStatus, StopToken, Timestamp,
+    PortType, Ports, Source, SourceStatus, StopToken, Timestamp,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
+use super::messages::{Gyroscope, MagneticField, PhoneCounts, PhoneStatus};
 use super::protocol::{ParseError, Sample, SensorKind, parse_line};
 
 /// A TCP server for phone sensors: JSON lines (rotation vector, linear
@@ -79,27 +78,25 @@ impl Default for PhoneTcp {
     }
 }
 
-const ORIENTATION: usize = 0;
-const ACCELERATION: usize = 1;
-const ACCELEROMETER: usize = 2;
-const GPS: usize = 3;
-const STATUS: usize = 4;
-
-/// Schema of the status messages.
-pub const STATUS_SCHEMA: &str = "flow.PhoneStatus";
+flow_engine::ports! {
+    /// What `phone.tcp` sends.
+    enum Out {
+        Orientation => PortSpec::new("orientation", PortType::Orientation, "Rotation vector (device to ENU, magnetic north)"),
+        Acceleration => PortSpec::new("acceleration", PortType::Acceleration, "Linear acceleration (gravity removed), device axes"),
+        Accelerometer => PortSpec::new("accelerometer", PortType::Acceleration, "Raw accelerometer, device axes"),
+        Gps => PortSpec::new("gps", PortType::Gps, "Fixes (JSON or NMEA)"),
+        Status => PortSpec::new("status", PortType::of::<PhoneStatus>(), "Connections, clock offsets, counts"),
+        Gyroscope => PortSpec::new("gyroscope", PortType::of::<Gyroscope>(), "Angular velocity, device axes, rad/s"),
+        MagneticField => PortSpec::new("magnetic_field", PortType::of::<MagneticField>(), "Magnetic field, device axes, µT"),
+    }
+}
 
 impl BuiltinOperator for PhoneTcp {
     const NAME: &'static str = "phone.tcp";
     const KIND: NodeKind = NodeKind::Source { live: true };
 
     fn outputs() -> Vec<PortSpec> {
-        vec![
-            PortSpec::new("orientation", PortType::Orientation, "Rotation vector (device to ENU, magnetic north)"),
-            PortSpec::new("acceleration", PortType::Acceleration, "Linear acceleration (gravity removed), device axes"),
-            PortSpec::new("accelerometer", PortType::Acceleration, "Raw accelerometer, device axes"),
-            PortSpec::new("gps", PortType::Gps, "Fixes (JSON or NMEA)"),
-            PortSpec::new("status", PortType::Bytes, "flow.PhoneStatus JSON: connections, clock offsets, counts"),
-        ]
+        Out::specs()
     }
 
     fn check(&self, _ctx: &BuildContext) -> Result<(), BuildError> {
@@ -322,24 +319,23 @@ fn release(shared: &Shared, ip: IpAddr) {
 }
 
 impl PhoneServer {
-    fn status(&self, out: &mut Outputs, value: serde_json::Value) -> Result<(), NodeError> {
-        let blob = Blob { schema: STATUS_SCHEMA.into(), data: Bytes::from(value.to_string()) };
+    fn status(&self, out: &mut Outputs, status: PhoneStatus) -> Result<(), NodeError> {
         let stamp = Timestamp { nanos: self.last_stamp.max(engine_now_ns() as i64), clock: Clock::Host };
-        Ok(out.send_at(STATUS, stamp, Payload::Bytes(blob))?)
+        Ok(out.send_at(Out::Status, stamp, Payload::typed(status))?)
     }
 
-    fn counts(&self) -> serde_json::Value {
+    fn counts(&self) -> PhoneCounts {
         let s = &self.shared;
-        json!({
-            "connections": s.connections.load(Ordering::Relaxed),
-            "lines": s.lines.load(Ordering::Relaxed),
-            "malformed": s.malformed.load(Ordering::Relaxed),
-            "unsupported": s.unsupported.load(Ordering::Relaxed),
-            "oversize": s.oversize.load(Ordering::Relaxed),
-            "dropped": s.dropped.load(Ordering::Relaxed),
-            "refused": s.refused.load(Ordering::Relaxed),
-            "timed_out": s.timed_out.load(Ordering::Relaxed),
-        })
+        PhoneCounts {
+            connections: s.connections.load(Ordering::Relaxed),
+            lines: s.lines.load(Ordering::Relaxed),
+            malformed: s.malformed.load(Ordering::Relaxed),
+            unsupported: s.unsupported.load(Ordering::Relaxed),
+            oversize: s.oversize.load(Ordering::Relaxed),
+            dropped: s.dropped.load(Ordering::Relaxed),
+            refused: s.refused.load(Ordering::Relaxed),
+            timed_out: s.timed_out.load(Ordering::Relaxed),
+        }
     }
 
     /// The host-clock stamp of a sample taken at `device_ns` and received at `received_ns`.
@@ -360,7 +356,7 @@ impl PhoneServer {
                 let name = format!("phone{connection}");
                 tracing::info!(%peer, device = %name, "phone.tcp: connected");
                 self.devices.insert(connection, Device { name: name.clone(), offset_ns: None, reported: None });
-                self.status(out, json!({ "event": "connected", "device": name, "peer": peer }))
+                self.status(out, PhoneStatus::Connected { device: name, peer })
             }
             Event::Disconnected { connection, reason } => {
                 let name = self.devices.get(&connection).map_or_else(String::new, |d| d.name.clone());
@@ -368,10 +364,7 @@ impl PhoneServer {
                 if self.shared.connected.load(Ordering::SeqCst) == 0 {
                     self.idle_since = Instant::now();
                 }
-                self.status(
-                    out,
-                    json!({ "event": "disconnected", "device": name, "reason": reason, "counts": self.counts() }),
-                )
+                self.status(out, PhoneStatus::Disconnected { device: name, reason, counts: self.counts() })
             }
             Event::Line { connection, sample, received_ns } => {
                 let device_ns = match &sample {
@@ -379,7 +372,7 @@ impl PhoneServer {
                         if let Some(d) = self.devices.get_mut(&connection) {
                             d.name.clone_from(device);
                         }
-                        return self.status(out, json!({ "event": "hello", "device": device }));
+                        return self.status(out, PhoneStatus::Hello { device: device.clone() });
                     }
                     Sample::Sensor { device_ns, .. } => Some(*device_ns),
                     Sample::Fix { device_ns, .. } => *device_ns,
@@ -389,27 +382,33 @@ impl PhoneServer {
                     let device = self.devices.get_mut(&connection).expect("a connected device");
                     device.reported = Some((offset, Instant::now()));
                     let name = device.name.clone();
-                    self.status(out, json!({ "event": "clock", "device": name, "offset_ms": offset as f64 / 1e6 }))?;
+                    self.status(out, PhoneStatus::Clock { device: name, offset_ms: offset as f64 / 1e6 })?;
                 }
                 // Stamps must not go back: a late-estimated offset or another phone's clock could.
                 let stamp = Timestamp { nanos: stamp.max(self.last_stamp), clock: Clock::Host };
                 self.last_stamp = stamp.nanos;
                 let (port, payload) = match sample {
                     Sample::Sensor { kind: SensorKind::RotationVector, rotation: Some(rotation), accuracy, .. } => {
-                        (ORIENTATION, Payload::Orientation(Orientation { rotation, accuracy_rad: accuracy }))
+                        (Out::Orientation, Payload::Orientation(Orientation { rotation, accuracy_rad: accuracy }))
                     }
                     Sample::Sensor { kind: SensorKind::LinearAcceleration, values, .. } => {
-                        (ACCELERATION, Payload::Acceleration(Acceleration { linear: values }))
+                        (Out::Acceleration, Payload::Acceleration(Acceleration { linear: values }))
                     }
                     Sample::Sensor { kind: SensorKind::Accelerometer, values, .. } => {
-                        (ACCELEROMETER, Payload::Acceleration(Acceleration { linear: values }))
+                        (Out::Accelerometer, Payload::Acceleration(Acceleration { linear: values }))
                     }
-                    // Gyroscope and magnetometer samples are parsed and counted; no graph uses them yet.
+                    Sample::Sensor { kind: SensorKind::Gyroscope, values, .. } => {
+                        (Out::Gyroscope, Payload::typed(Gyroscope { x: values.x, y: values.y, z: values.z }))
+                    }
+                    Sample::Sensor { kind: SensorKind::Magnetometer, values, .. } => {
+                        (Out::MagneticField, Payload::typed(MagneticField { x: values.x, y: values.y, z: values.z }))
+                    }
+                    // A rotation vector without its quaternion; hellos were handled above.
                     Sample::Sensor { .. } | Sample::Hello { .. } => return Ok(()),
                     Sample::Fix {
                         latitude_deg, longitude_deg, altitude_m, accuracy_m, speed_mps, bearing_deg, ..
                     } => (
-                        GPS,
+                        Out::Gps,
                         Payload::Gps(Arc::new(GpsFix {
                             latitude_deg,
                             longitude_deg,
@@ -516,7 +515,7 @@ impl Source for PhoneServer {
                     && self.config.idle_exit_s > 0.0
                     && self.idle_since.elapsed().as_secs_f64() > self.config.idle_exit_s;
                 if idle {
-                    self.status(out, json!({ "event": "end", "counts": self.counts() }))?;
+                    self.status(out, PhoneStatus::End { counts: self.counts() })?;
                     return Ok(SourceStatus::End);
                 }
                 Ok(SourceStatus::Continue)
@@ -530,7 +529,7 @@ impl Source for PhoneServer {
             let _ = thread.join();
         }
         let counts = self.counts();
-        tracing::info!(%counts, "phone.tcp: stopped");
+        tracing::info!(?counts, "phone.tcp: stopped");
         Ok(())
     }
 }

@@ -17,7 +17,7 @@ use std::sync::Arc;
 use flow_engine::payload::{Acceleration, GpsFix, Image, Orientation, PixelFormat, Pose, StereoPair};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Clock, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Source, SourceStatus, Timestamp,
+    PortType, Ports, Source, SourceStatus, Timestamp,
 };
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::{RngExt, SeedableRng};
@@ -55,39 +55,30 @@ pub struct SimRig {
     pub max_skew_ms: Option<f64>,
 }
 
-/// Output ports, by index.
-const STEREO: usize = 0;
-const TRUTH: usize = 1;
-const ORIENTATION: usize = 2;
-const ACCELERATION: usize = 3;
-const GPS: usize = 4;
-const TRUE_ORIENTATION: usize = 5;
-const TRUE_ACCELERATION: usize = 6;
-const TRUE_GPS: usize = 7;
+flow_engine::ports! {
+    /// What `sim.rig` sends.
+    enum Out {
+        Stereo => PortSpec::new("stereo", PortType::Stereo, "Gray stereo pairs (distorted, unrectified), with their true skew"),
+        Truth => PortSpec::new("truth", PortType::Pose, "The left camera's true pose in the local east-north-up frame"),
+        Orientation => PortSpec::new(
+            "orientation",
+            PortType::Orientation,
+            "Rotation vector, heading relative to magnetic north (phone clock)",
+        ),
+        Acceleration => PortSpec::new("acceleration", PortType::Acceleration, "Linear acceleration, device axes (phone clock)"),
+        Gps => PortSpec::new("gps", PortType::Gps, "GPS fixes with their reported accuracy (phone clock)"),
+        TrueOrientation => PortSpec::new("true_orientation", PortType::Orientation, "The true device-to-world rotation (true north)"),
+        TrueAcceleration => PortSpec::new("true_acceleration", PortType::Acceleration, "The true linear acceleration, device axes"),
+        TrueGps => PortSpec::new("true_gps", PortType::Gps, "The phone's true position"),
+    }
+}
 
 impl BuiltinOperator for SimRig {
     const NAME: &'static str = "sim.rig";
     const KIND: NodeKind = NodeKind::Source { live: false };
 
     fn outputs() -> Vec<PortSpec> {
-        vec![
-            PortSpec::new(
-                "stereo",
-                PortType::Stereo,
-                "Gray stereo pairs (distorted, unrectified), with their true skew",
-            ),
-            PortSpec::new("truth", PortType::Pose, "The left camera's true pose in the local east-north-up frame"),
-            PortSpec::new(
-                "orientation",
-                PortType::Orientation,
-                "Rotation vector, heading relative to magnetic north (phone clock)",
-            ),
-            PortSpec::new("acceleration", PortType::Acceleration, "Linear acceleration, device axes (phone clock)"),
-            PortSpec::new("gps", PortType::Gps, "GPS fixes with their reported accuracy (phone clock)"),
-            PortSpec::new("true_orientation", PortType::Orientation, "The true device-to-world rotation (true north)"),
-            PortSpec::new("true_acceleration", PortType::Acceleration, "The true linear acceleration, device axes"),
-            PortSpec::new("true_gps", PortType::Gps, "The phone's true position"),
-        ]
+        Out::specs()
     }
 
     fn check(&self, _ctx: &BuildContext) -> Result<(), BuildError> {
@@ -144,6 +135,7 @@ pub struct RigTruth {
 
 impl RigTruth {
     /// The true rig as a rectified calibration (what a perfect `calibrate.stereo` would write).
+    #[cfg(feature = "opencv")]
     pub fn calibration(&self, scenario: &Scenario) -> opencv::Result<crate::calib::StereoCalibration> {
         let intrinsics = |[fx, fy, cx, cy]: [f64; 4]| vec![fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0];
         // OpenCV's R, T take left-camera coordinates to the right camera's: the inverse of its pose.
@@ -421,8 +413,12 @@ impl Source for Simulation {
             0 => {
                 let (pair, left_pose) = self.render_pair(frame_t)?;
                 let stamp = Timestamp::dataset(stamp);
-                out.send_at(STEREO, stamp, Payload::Stereo(Arc::new(pair)))?;
-                out.send_at(TRUTH, stamp, Payload::Pose(Arc::new(Pose { transform: left_pose, frame: "enu".into() })))?;
+                out.send_at(Out::Stereo, stamp, Payload::Stereo(Arc::new(pair)))?;
+                out.send_at(
+                    Out::Truth,
+                    stamp,
+                    Payload::Pose(Arc::new(Pose { transform: left_pose, frame: "enu".into() })),
+                )?;
                 self.frame += 1;
             }
             1 => {
@@ -433,10 +429,10 @@ impl Source for Simulation {
                 let accel = self.phone.acceleration(&body, world_acceleration);
                 let o = |rotation| Payload::Orientation(Orientation { rotation, accuracy_rad: None });
                 let a = |linear| Payload::Acceleration(Acceleration { linear });
-                out.send_at(ORIENTATION, stamp, o(orientation.measured))?;
-                out.send_at(ACCELERATION, stamp, a(accel.measured))?;
-                out.send_at(TRUE_ORIENTATION, stamp, o(orientation.truth))?;
-                out.send_at(TRUE_ACCELERATION, stamp, a(accel.truth))?;
+                out.send_at(Out::Orientation, stamp, o(orientation.measured))?;
+                out.send_at(Out::Acceleration, stamp, a(accel.measured))?;
+                out.send_at(Out::TrueOrientation, stamp, o(orientation.truth))?;
+                out.send_at(Out::TrueAcceleration, stamp, a(accel.truth))?;
                 self.imu_sample += 1;
             }
             _ => {
@@ -457,8 +453,8 @@ impl Source for Simulation {
                         bearing_deg: None,
                     }))
                 };
-                out.send_at(GPS, stamp, g(reading.measured))?;
-                out.send_at(TRUE_GPS, stamp, g(reading.truth))?;
+                out.send_at(Out::Gps, stamp, g(reading.measured))?;
+                out.send_at(Out::TrueGps, stamp, g(reading.truth))?;
                 self.gps_sample += 1;
             }
         }

@@ -99,7 +99,7 @@ fn summary(payload: &Payload) -> Value {
             "skew_ms": v.skew_ns.map(|s| s as f64 / 1e6),
         }),
         Payload::Bytes(blob) => {
-            // JSON payloads (e.g. flow.VoStatus) are shown as they are; others by digest.
+            // JSON payloads are shown as they are; others by digest.
             match serde_json::from_slice::<Value>(&blob.data) {
                 Ok(value) if value.is_object() => json!({ "schema": &*blob.schema, "json": value }),
                 _ => json!({ "schema": &*blob.schema, "len": blob.data.len(), "digest": digest(&blob.data) }),
@@ -119,6 +119,7 @@ fn summary(payload: &Payload) -> Value {
             "accuracy_m": g.accuracy_m, "speed_mps": g.speed_mps, "bearing_deg": g.bearing_deg,
         }),
         Payload::PointCloud(c) => json!({ "points": c.points.len() }),
+        Payload::Typed(typed) => json!({ "schema": typed.message_type().decl().schema_name, "json": typed.describe() }),
     }
 }
 

@@ -11,8 +11,8 @@ use nalgebra::{Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuat
 /// Something a dataset source emits at a stamp.
 #[derive(Debug, Clone)]
 pub(crate) enum Event {
-    /// A stereo pair to load from two image files.
-    Pair { left: PathBuf, right: PathBuf },
+    /// A stereo pair to load from two image files, for output `port`.
+    Pair { port: usize, left: PathBuf, right: PathBuf },
     /// A ready payload (IMU sample, ground-truth pose) on an output port.
     Ready { port: usize, payload: Payload },
 }
@@ -41,29 +41,26 @@ impl Timeline {
         self.events.len() as u64
     }
 
-    /// Emits the next event; pairs go to output [`STEREO`].
+    /// Emits the next event.
     fn emit_next(&mut self, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
         let Some((stamp, event)) = self.events.get(self.next).cloned() else { return Ok(SourceStatus::End) };
         self.next += 1;
         let stamp = Timestamp::dataset(stamp);
         match event {
-            Event::Pair { left, right } => {
+            Event::Pair { port, left, right } => {
                 let pair = StereoPair {
                     left: load_gray(&left)?,
                     right: load_gray(&right)?,
                     skew_ns: Some(0),
                     geometry: self.geometry,
                 };
-                out.send_at(STEREO, stamp, Payload::Stereo(Arc::new(pair)))?;
+                out.send_at(port, stamp, Payload::Stereo(Arc::new(pair)))?;
             }
             Event::Ready { port, payload } => out.send_at(port, stamp, payload)?,
         }
         Ok(SourceStatus::Continue)
     }
 }
-
-/// Every dataset source's output 0.
-const STEREO: usize = 0;
 
 /// Emits a dataset's timeline.
 pub(crate) struct DatasetSource(pub(crate) Timeline);

@@ -5,7 +5,8 @@ use std::sync::Arc;
 
 use flow_engine::payload::{Acceleration, Pose};
 use flow_engine::{
-    BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType, Problems,
+    BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType, Ports,
+    Problems,
 };
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use schemars::JsonSchema;
@@ -28,24 +29,25 @@ pub struct EurocReplay {
     pub truth: PathBuf,
 }
 
-/// Output indices (`stereo` is 0, as in every dataset source).
-const ACCELERATION: usize = 1;
-const TRUTH: usize = 2;
+flow_engine::ports! {
+    /// What `euroc.replay` sends.
+    enum Out {
+        Stereo => PortSpec::new("stereo", PortType::Stereo, "Raw (distorted, unrectified) gray stereo pairs"),
+        Acceleration => PortSpec::new(
+            "acceleration",
+            PortType::Acceleration,
+            "Accelerometer samples, m/s², IMU axes, gravity included",
+        ),
+        Truth => PortSpec::new("truth", PortType::Pose, "Ground-truth pose of the left camera in the world"),
+    }
+}
 
 impl BuiltinOperator for EurocReplay {
     const NAME: &'static str = "euroc.replay";
     const KIND: NodeKind = NodeKind::Source { live: false };
 
     fn outputs() -> Vec<PortSpec> {
-        vec![
-            PortSpec::new("stereo", PortType::Stereo, "Raw (distorted, unrectified) gray stereo pairs"),
-            PortSpec::new(
-                "acceleration",
-                PortType::Acceleration,
-                "Accelerometer samples, m/s², IMU axes, gravity included",
-            ),
-            PortSpec::new("truth", PortType::Pose, "Ground-truth pose of the left camera in the world"),
-        ]
+        Out::specs()
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
@@ -135,7 +137,7 @@ fn timeline(mav: &Path, truth: Option<&Path>) -> Result<Timeline, NodeError> {
     for (t, left) in left {
         // EuRoC triggers both cameras together: a pair shares its timestamp.
         if let Some(right) = right_at.get(&t) {
-            events.push((t, Event::Pair { left, right: right.clone() }));
+            events.push((t, Event::Pair { port: Out::Stereo.index(), left, right: right.clone() }));
         }
     }
     let (Some(first), Some(last)) = (events.first().map(|e| e.0), events.last().map(|e| e.0)) else {
@@ -148,7 +150,7 @@ fn timeline(mav: &Path, truth: Option<&Path>) -> Result<Timeline, NodeError> {
             let t = v[0] as i64;
             if v.len() == 7 && (first..=last).contains(&t) {
                 let payload = Payload::Acceleration(Acceleration { linear: Vector3::new(v[4], v[5], v[6]) });
-                events.push((t, Event::Ready { port: ACCELERATION, payload }));
+                events.push((t, Event::Ready { port: Out::Acceleration.index(), payload }));
             }
         }
     }
@@ -159,7 +161,7 @@ fn timeline(mav: &Path, truth: Option<&Path>) -> Result<Timeline, NodeError> {
         for (t, body) in body_poses(&file)? {
             if (first..=last).contains(&t) {
                 let pose = Pose { transform: body * body_to_camera, frame: "world".into() };
-                events.push((t, Event::Ready { port: TRUTH, payload: Payload::Pose(Arc::new(pose)) }));
+                events.push((t, Event::Ready { port: Out::Truth.index(), payload: Payload::Pose(Arc::new(pose)) }));
             }
         }
     }

@@ -89,7 +89,7 @@ impl BuiltinOperator for ImagesReplay {
             .pairs(ctx)?
             .into_iter()
             .enumerate()
-            .map(|(i, (left, right))| ((i as f64 * 1e9 / self.fps) as i64, Event::Pair { left, right }))
+            .map(|(i, (left, right))| ((i as f64 * 1e9 / self.fps) as i64, Event::Pair { port: 0, left, right }))
             .collect();
         Ok(NodeImpl::Source(Box::new(DatasetSource(Timeline::new(events)))))
     }

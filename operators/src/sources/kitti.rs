@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use flow_engine::payload::StereoGeometry;
 use flow_engine::{
-    BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType,
+    BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType, Ports,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -60,18 +60,20 @@ fn image_dirs(root: &Path) -> Option<(PathBuf, PathBuf)> {
         .find(|(l, r)| l.is_dir() && r.is_dir())
 }
 
-/// Output index of `truth` (`stereo` is 0, as in every dataset source).
-const TRUTH: usize = 1;
+flow_engine::ports! {
+    /// What `kitti.replay` sends.
+    enum Out {
+        Stereo => PortSpec::new("stereo", PortType::Stereo, "Rectified gray stereo pairs"),
+        Truth => PortSpec::new("truth", PortType::Pose, "Ground-truth pose of the left camera, in the first frame's axes"),
+    }
+}
 
 impl BuiltinOperator for KittiReplay {
     const NAME: &'static str = "kitti.replay";
     const KIND: NodeKind = NodeKind::Source { live: false };
 
     fn outputs() -> Vec<PortSpec> {
-        vec![
-            PortSpec::new("stereo", PortType::Stereo, "Rectified gray stereo pairs"),
-            PortSpec::new("truth", PortType::Pose, "Ground-truth pose of the left camera, in the first frame's axes"),
-        ]
+        Out::specs()
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
@@ -115,8 +117,12 @@ fn timeline(root: &Path, config: &KittiReplay, ctx: &BuildContext) -> Result<Tim
     if times.len() < left.len() {
         return Err(dataset_error(&times_file, format!("{} times for {} frames", times.len(), left.len())).into());
     }
-    let mut events: Vec<(i64, Event)> =
-        left.into_iter().zip(right).zip(&times).map(|((left, right), t)| (*t, Event::Pair { left, right })).collect();
+    let mut events: Vec<(i64, Event)> = left
+        .into_iter()
+        .zip(right)
+        .zip(&times)
+        .map(|((left, right), t)| (*t, Event::Pair { port: Out::Stereo.index(), left, right }))
+        .collect();
     let poses_file =
         if config.poses.as_os_str().is_empty() { root.join("poses.txt") } else { ctx.resolve(&config.poses) };
     if poses_file.is_file() {
@@ -127,7 +133,10 @@ fn timeline(root: &Path, config: &KittiReplay, ctx: &BuildContext) -> Result<Tim
             }
             events.push((
                 *t,
-                Event::Ready { port: TRUTH, payload: Payload::Pose(Arc::new(pose_from_3x4(&values, "world"))) },
+                Event::Ready {
+                    port: Out::Truth.index(),
+                    payload: Payload::Pose(Arc::new(pose_from_3x4(&values, "world"))),
+                },
             ));
         }
     }

@@ -1,80 +1,19 @@
 //! Stereo matching with OpenCV: `stereo.bm` and `stereo.sgbm`, and what they
-//! share — zero-copy views of images as `Mat`s and the density of a disparity map.
+//! share: the matcher node and the density of a disparity map.
 
 pub mod bm;
 pub mod pointcloud;
 pub mod rectify;
 pub mod sgbm;
 
-use std::ffi::c_void;
 use std::sync::Arc;
 
 use flow_engine::payload::{Disparity, Image, PixelFormat};
 use flow_engine::{BuildError, Message, NodeError, Outputs, Payload, PortSpec, PortType, Problems, Transform};
 use opencv::calib3d::StereoMatcherTrait;
-use opencv::core::{CV_8UC1, CV_16SC1, Mat};
+use opencv::core::CV_16SC1;
 
-/// A `Mat` header over an 8-bit gray image's pixels: no copy. Other formats are converted.
-pub(crate) fn gray_mat(image: &Image) -> Result<Mat, NodeError> {
-    let (rows, cols) = (image.height() as i32, image.width() as i32);
-    match image.format() {
-        // SAFETY: the Mat only reads the pixels, which `image` keeps alive for the call.
-        PixelFormat::Gray8 => Ok(unsafe {
-            Mat::new_rows_cols_with_data_unsafe(
-                rows,
-                cols,
-                CV_8UC1,
-                image.data().as_ptr() as *mut c_void,
-                image.stride(),
-            )?
-        }),
-        other => Err(format!("stereo matching takes gray 8-bit images, got {other:?} (convert it upstream)").into()),
-    }
-}
-
-/// Pixels an OpenCV call writes in full: allocated, not zeroed (zeroing a
-/// 720p map costs about as much as the copy we avoid).
-pub(crate) struct OutputPixels {
-    data: Vec<u8>,
-    width: u32,
-    height: u32,
-    bytes_per_pixel: usize,
-}
-
-impl OutputPixels {
-    pub(crate) fn new(width: u32, height: u32, bytes_per_pixel: usize) -> Self {
-        let data = Vec::with_capacity(width as usize * height as usize * bytes_per_pixel);
-        Self { data, width, height, bytes_per_pixel }
-    }
-
-    /// Lets `write` fill the pixels through a `Mat` header of type `mat_type`, then keeps them.
-    pub(crate) fn fill(
-        mut self,
-        mat_type: i32,
-        write: impl FnOnce(&mut Mat) -> opencv::Result<()>,
-    ) -> Result<Vec<u8>, NodeError> {
-        let stride = self.width as usize * self.bytes_per_pixel;
-        // SAFETY: the header spans exactly the allocated capacity and is dropped before the Vec is touched.
-        let mut mat = unsafe {
-            Mat::new_rows_cols_with_data_unsafe(
-                self.height as i32,
-                self.width as i32,
-                mat_type,
-                self.data.as_mut_ptr() as *mut c_void,
-                stride,
-            )?
-        };
-        write(&mut mat)?;
-        // OpenCV reallocates rather than write into a header of the wrong size or type.
-        if opencv::prelude::MatTraitConst::data(&mat) != self.data.as_ptr() {
-            return Err("OpenCV did not write the output in place".into());
-        }
-        drop(mat);
-        // SAFETY: the call wrote every pixel of the map (StereoBM, StereoSGBM and remap do).
-        unsafe { self.data.set_len(stride * self.height as usize) };
-        Ok(self.data)
-    }
-}
+use crate::cv::{OutputPixels, gray_mat};
 
 /// The part of the image a matcher can compute, and what counts as a match.
 #[derive(Debug, Clone, Copy)]
@@ -136,10 +75,7 @@ pub(crate) struct Matcher<M> {
     pub(crate) window: Window,
 }
 
-// OpenCV's matcher objects are used by one thread at a time; the engine never shares a node.
-unsafe impl<M> Send for Matcher<M> {}
-
-impl<M: StereoMatcherTrait> Transform for Matcher<M> {
+impl<M: StereoMatcherTrait + Send> Transform for Matcher<M> {
     fn process(&mut self, _input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
         let Payload::Stereo(pair) = &msg.payload else { return Err("stereo matching takes stereo pairs".into()) };
         let (left, right) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);

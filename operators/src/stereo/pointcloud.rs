@@ -6,7 +6,7 @@ use std::sync::Arc;
 use flow_engine::payload::{PixelFormat, PointCloud};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Transform,
+    PortType, Ports, Transform,
 };
 use nalgebra::{Isometry3, Point3};
 use schemars::JsonSchema;
@@ -63,17 +63,20 @@ fn default_step() -> u32 {
     2
 }
 
-const POSE: usize = 0;
+flow_engine::ports! {
+    /// What `pointcloud` takes.
+    enum In {
+        Pose => PortSpec::new("pose", PortType::Pose, "The left camera's pose per frame (camera to world)").optional(),
+        Disparity => PortSpec::new("disparity", PortType::Disparity, "Disparity maps with their left images"),
+    }
+}
 
 impl BuiltinOperator for Pointcloud {
     const NAME: &'static str = "pointcloud";
     const KIND: NodeKind = NodeKind::Transform;
 
     fn inputs() -> Vec<PortSpec> {
-        vec![
-            PortSpec::new("pose", PortType::Pose, "The left camera's pose per frame (camera to world)").optional(),
-            PortSpec::new("disparity", PortType::Disparity, "Disparity maps with their left images"),
-        ]
+        In::specs()
     }
 
     fn outputs() -> Vec<PortSpec> {
@@ -146,7 +149,7 @@ struct Reprojector {
 impl Transform for Reprojector {
     fn process(&mut self, input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
         match &msg.payload {
-            Payload::Pose(pose) if input == POSE => {
+            Payload::Pose(pose) if In::of(input)? == In::Pose => {
                 self.pose = Some(pose.transform);
                 Ok(())
             }

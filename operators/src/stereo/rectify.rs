@@ -13,8 +13,8 @@ use opencv::{calib3d, imgproc};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::{OutputPixels, gray_mat};
 use crate::calib::{StereoCalibration, matrix};
+use crate::cv::{OutputPixels, gray_mat};
 
 /// Interpolation of the remap.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
@@ -144,9 +144,6 @@ struct Rectifier {
     input_size: (u32, u32),
     geometry: StereoGeometry,
 }
-
-// The maps are read-only Mats, used by one thread at a time.
-unsafe impl Send for Rectifier {}
 
 impl Rectifier {
     fn remap(&self, image: &Image, (map1, map2): &(Mat, Mat)) -> Result<Image, NodeError> {

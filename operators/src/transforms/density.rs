@@ -6,7 +6,7 @@ use std::collections::VecDeque;
 use flow_engine::payload::FrameVerdict;
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Transform,
+    PortType, Ports, Transform,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -40,27 +40,33 @@ impl Default for DensityFilter {
     }
 }
 
-const STEREO: usize = 0;
-const DISPARITY: usize = 1;
-const VERDICT: usize = 2;
+flow_engine::ports! {
+    /// What `filter.density` takes.
+    enum In {
+        Stereo => PortSpec::new("stereo", PortType::Stereo, "The pairs the disparities were computed from"),
+        Disparity => PortSpec::new("disparity", PortType::Disparity, "StereoBM disparity maps with their density"),
+    }
+}
+
+flow_engine::ports! {
+    /// What it sends.
+    enum Out {
+        Stereo => PortSpec::new("stereo", PortType::Stereo, "Kept pairs"),
+        Disparity => PortSpec::new("disparity", PortType::Disparity, "Disparities of kept pairs"),
+        Verdict => PortSpec::new("verdict", PortType::Verdict, "Every frame's density and whether it was kept"),
+    }
+}
 
 impl BuiltinOperator for DensityFilter {
     const NAME: &'static str = "filter.density";
     const KIND: NodeKind = NodeKind::Transform;
 
     fn inputs() -> Vec<PortSpec> {
-        vec![
-            PortSpec::new("stereo", PortType::Stereo, "The pairs the disparities were computed from"),
-            PortSpec::new("disparity", PortType::Disparity, "StereoBM disparity maps with their density"),
-        ]
+        In::specs()
     }
 
     fn outputs() -> Vec<PortSpec> {
-        vec![
-            PortSpec::new("stereo", PortType::Stereo, "Kept pairs"),
-            PortSpec::new("disparity", PortType::Disparity, "Disparities of kept pairs"),
-            PortSpec::new("verdict", PortType::Verdict, "Every frame's density and whether it was kept"),
-        ]
+        Out::specs()
     }
 
     fn build(self, _ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
@@ -111,7 +117,7 @@ struct Filter {
 
 impl Transform for Filter {
     fn process(&mut self, input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
-        if input == STEREO {
+        if In::of(input)? == In::Stereo {
             self.pairs.push_back(msg.clone());
             // A pair whose disparity never comes (the matcher skipped it) is not kept for ever.
             while self.pairs.len() > 64 {
@@ -135,12 +141,12 @@ impl Transform for Filter {
         if kept {
             if let Some(pair) = pair {
                 self.pairs.pop_front();
-                out.send(STEREO, pair.payload)?;
+                out.send(Out::Stereo, pair.payload)?;
             }
-            out.send(DISPARITY, msg.payload.clone())?;
+            out.send(Out::Disparity, msg.payload.clone())?;
         }
         let verdict = FrameVerdict { frame_seq: msg.header.seq, density: disparity.density, kept, skew_ns };
-        out.send(VERDICT, Payload::Verdict(verdict))?;
+        out.send(Out::Verdict, Payload::Verdict(verdict))?;
         Ok(())
     }
 }

@@ -13,23 +13,21 @@ pub mod tracker;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use bytes::Bytes;
-use flow_engine::payload::{Blob, Pose, StereoGeometry};
+use flow_engine::payload::{Pose, StereoGeometry};
 use flow_engine::{
-    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Problems, Transform,
+    BuildContext, BuildError, BuiltinOperator, Message, MessageKind, NodeError, NodeImpl, NodeKind, Outputs, Payload,
+    PortSpec, PortType, Ports, Problems, Transform,
 };
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use opencv::core::Point2f;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use self::motion::{Camera, Correspondence, Estimator, Observation};
 use self::offset::OffsetEstimate;
 use self::tracker::{Pyramid, TrackerConfig};
 use crate::calib::StereoCalibration;
-use crate::stereo::gray_mat;
+use crate::cv::gray_mat;
 
 /// Stereo visual odometry in the manner of StereoScan (Geiger, Ziegler and
 /// Stiller 2011), written from the paper: corners spread over a grid, tracked
@@ -125,12 +123,43 @@ impl Default for StereoVo {
 /// and 460 px focal length, 0.1 ms is 0.02 px).
 const SYNCHRONISED_NS: i64 = 100_000;
 
-const POSE: usize = 0;
-const MOTION: usize = 1;
-const STATUS: usize = 2;
+flow_engine::ports! {
+    /// What `vo.stereo` sends.
+    enum Out {
+        Pose => PortSpec::new("pose", PortType::Pose, "The left camera's pose in the first frame's axes"),
+        Motion => PortSpec::new("motion", PortType::Pose, "This frame's motion: previous camera axes to current"),
+        Status => PortSpec::new("status", PortType::of::<VoStatus>(), "ok or lost (why), tracks, inliers"),
+    }
+}
 
-/// Schema name of the status messages.
-pub const STATUS_SCHEMA: &str = "flow.VoStatus";
+/// What `vo.stereo` says of each frame (its `status` output).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct VoStatus {
+    /// The frame's sequence number.
+    pub frame: u64,
+    /// `ok`, or `lost` when no motion was found.
+    pub status: String,
+    /// Why tracking was lost (or `first frame`).
+    pub reason: Option<String>,
+    /// Whether the pose moved on with the previous velocity.
+    pub coasting: bool,
+    /// Tracks followed from the previous frame.
+    pub tracked: usize,
+    /// Tracks matched left-right.
+    pub matched: usize,
+    /// RANSAC inliers.
+    pub inliers: usize,
+    /// Features carried to the next frame.
+    pub features: usize,
+    /// The disparity offset in use, px.
+    pub disparity_offset_px: f64,
+}
+
+impl MessageKind for VoStatus {
+    const NAME: &'static str = "vo.status";
+    const SCHEMA: &'static str = "flow.VoStatus";
+    const TOPIC: &'static str = "/vo/status";
+}
 
 impl BuiltinOperator for StereoVo {
     const NAME: &'static str = "vo.stereo";
@@ -141,11 +170,7 @@ impl BuiltinOperator for StereoVo {
     }
 
     fn outputs() -> Vec<PortSpec> {
-        vec![
-            PortSpec::new("pose", PortType::Pose, "The left camera's pose in the first frame's axes"),
-            PortSpec::new("motion", PortType::Pose, "This frame's motion: previous camera axes to current"),
-            PortSpec::new("status", PortType::Bytes, "flow.VoStatus JSON: ok or lost (why), tracks, inliers"),
-        ]
+        Out::specs()
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
@@ -250,7 +275,7 @@ impl Odometry {
         camera: &Camera,
         left: &Pyramid,
         right: &Pyramid,
-        left_mat: &opencv::core::Mat,
+        left_mat: &(impl opencv::core::ToInputArray + opencv::prelude::MatTraitConst),
     ) -> Result<(Outcome, Vec<Observation>), NodeError> {
         let mut outcome = Outcome { motion: None, lost: None, tracked: 0, matched: 0, inliers: 0 };
         let mut followed: Vec<(Observation, Point2f, f32)> = Vec::new();
@@ -370,21 +395,20 @@ impl Transform for Odometry {
         };
         self.pose *= motion.inverse();
         self.previous = Some(Previous { left, tracks });
-        let status = json!({
-            "frame": msg.header.seq,
-            "status": if outcome.lost.is_some() { "lost" } else { "ok" },
-            "reason": outcome.lost.or(first.then_some("first frame")),
-            "coasting": coasting,
-            "tracked": outcome.tracked,
-            "matched": outcome.matched,
-            "inliers": outcome.inliers,
-            "features": self.previous.as_ref().map_or(0, |p| p.tracks.len()),
-            "disparity_offset_px": self.offset.value(),
-        });
-        out.send(POSE, Payload::Pose(Arc::new(Pose { transform: self.pose, frame: "vo".into() })))?;
-        out.send(MOTION, Payload::Pose(Arc::new(Pose { transform: motion, frame: "previous".into() })))?;
-        let blob = Blob { schema: STATUS_SCHEMA.into(), data: Bytes::from(status.to_string()) };
-        Ok(out.send(STATUS, Payload::Bytes(blob))?)
+        let status = VoStatus {
+            frame: msg.header.seq,
+            status: if outcome.lost.is_some() { "lost" } else { "ok" }.into(),
+            reason: outcome.lost.or(first.then_some("first frame")).map(Into::into),
+            coasting,
+            tracked: outcome.tracked,
+            matched: outcome.matched,
+            inliers: outcome.inliers,
+            features: self.previous.as_ref().map_or(0, |p| p.tracks.len()),
+            disparity_offset_px: self.offset.value(),
+        };
+        out.send(Out::Pose, Payload::Pose(Arc::new(Pose { transform: self.pose, frame: "vo".into() })))?;
+        out.send(Out::Motion, Payload::Pose(Arc::new(Pose { transform: motion, frame: "previous".into() })))?;
+        Ok(out.send(Out::Status, Payload::typed(status))?)
     }
 
     fn finish(&mut self, _out: &mut Outputs) -> Result<(), NodeError> {

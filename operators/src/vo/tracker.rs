@@ -2,7 +2,7 @@
 //! tracked into the next frame and across to the right image with
 //! pyramidal Lucas-Kanade (OpenCV), each track checked both ways.
 
-use opencv::core::{KeyPoint, Mat, Point2f, Size, TermCriteria, TermCriteria_Type, Vector};
+use opencv::core::{KeyPoint, Mat, Point2f, Size, TermCriteria, TermCriteria_Type, ToInputArray, Vector};
 use opencv::prelude::*;
 use opencv::{features2d, video};
 
@@ -34,12 +34,9 @@ pub struct TrackerConfig {
 /// An image pyramid for Lucas-Kanade, kept for the next frame.
 pub struct Pyramid(Vector<Mat>);
 
-// The pyramid's Mats are owned here and used by one thread at a time.
-unsafe impl Send for Pyramid {}
-
 impl TrackerConfig {
     /// Builds the pyramid of a gray image.
-    pub fn pyramid(&self, image: &Mat) -> opencv::Result<Pyramid> {
+    pub fn pyramid(&self, image: &(impl ToInputArray + MatTraitConst)) -> opencv::Result<Pyramid> {
         let mut levels = Vector::<Mat>::new();
         let size = Size::new(self.window_px, self.window_px);
         video::build_optical_flow_pyramid(
@@ -151,7 +148,11 @@ impl TrackerConfig {
     /// few corners above the threshold: while fewer than a quarter of
     /// `max_features` would be tracked, the threshold is halved (down to 3),
     /// since weak corners track better than none.
-    pub fn detect(&self, image: &Mat, existing: &[Point2f]) -> opencv::Result<Vec<Point2f>> {
+    pub fn detect(
+        &self,
+        image: &(impl ToInputArray + MatTraitConst),
+        existing: &[Point2f],
+    ) -> opencv::Result<Vec<Point2f>> {
         let mut threshold = self.fast_threshold;
         loop {
             let found = self.corners(image, existing, threshold)?;
@@ -163,7 +164,12 @@ impl TrackerConfig {
     }
 
     /// [`TrackerConfig::detect`] at one FAST threshold.
-    fn corners(&self, image: &Mat, existing: &[Point2f], threshold: i32) -> opencv::Result<Vec<Point2f>> {
+    fn corners(
+        &self,
+        image: &(impl ToInputArray + MatTraitConst),
+        existing: &[Point2f],
+        threshold: i32,
+    ) -> opencv::Result<Vec<Point2f>> {
         let (width, height) = (image.cols() as u32, image.rows() as u32);
         let cell = self.cell_px(width, height);
         let (cols, rows) = (width.div_ceil(cell) as usize, height.div_ceil(cell) as usize);

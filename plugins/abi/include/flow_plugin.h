@@ -23,7 +23,7 @@
 extern "C" {
 #endif
 
-#define FLOW_PLUGIN_ABI_VERSION 1u
+#define FLOW_PLUGIN_ABI_VERSION 2u
 
 /* Port types. */
 #define FLOW_PORT_STEREO 0u
@@ -38,6 +38,9 @@ extern "C" {
 #define FLOW_PORT_BYTES 9u
 #define FLOW_PORT_SCALAR 10u
 #define FLOW_PORT_ANY 11u
+/* A declared type (flow's or a plugin's), named by type_name; its data are
+   bytes in the type's message encoding (JSON for flow's own types). */
+#define FLOW_PORT_TYPED 12u
 
 /* Pixel formats. */
 #define FLOW_PIXEL_GRAY8 0u
@@ -86,7 +89,20 @@ typedef struct FlowPortDecl {
     uint32_t required;   /* inputs: 1 if the graph must feed it */
     const char *same_as; /* outputs of type ANY: the input whose type it carries, or NULL */
     const char *doc;
+    const char *type_name; /* FLOW_PORT_TYPED: the type's name; else NULL */
 } FlowPortDecl;
+
+/* A message type the plugin declares. One name is one type: flow refuses a
+   second declaration of a name with a different schema. */
+typedef struct FlowTypeDecl {
+    const char *name;             /* as ports name it */
+    const char *schema_name;      /* in recordings, e.g. "example.Brightness" */
+    const char *schema_encoding;  /* MCAP's names: "jsonschema", "protobuf", ... */
+    const uint8_t *schema;        /* schema_len bytes */
+    uint64_t schema_len;
+    const char *message_encoding; /* MCAP's names: "json", "protobuf", ... */
+    const char *topic;            /* where mcap.record writes it; NULL: "/" + name */
+} FlowTypeDecl;
 
 typedef struct FlowParamDecl {
     const char *name;
@@ -122,12 +138,20 @@ typedef struct FlowImage {
     uint64_t len;
 } FlowImage;
 
+typedef struct FlowStereoGeometry {
+    double focal_px;
+    double cu; /* principal point, px */
+    double cv;
+    double baseline_m;
+} FlowStereoGeometry;
+
 typedef struct FlowStereo {
     FlowImage left;
     FlowImage right;
     uint32_t has_skew;
-    uint32_t reserved;
+    uint32_t has_geometry; /* 1 for rectified pairs */
     int64_t skew_ns; /* right capture time minus left */
+    FlowStereoGeometry geometry;
 } FlowStereo;
 
 typedef struct FlowDisparity {
@@ -169,6 +193,9 @@ typedef struct FlowVerdict {
     uint64_t frame_seq;
     float density;
     uint32_t kept;
+    uint32_t has_skew;
+    uint32_t reserved;
+    int64_t skew_ns;
 } FlowVerdict;
 
 typedef struct FlowBytes {
@@ -176,6 +203,12 @@ typedef struct FlowBytes {
     const uint8_t *data;
     uint64_t len;
 } FlowBytes;
+
+typedef struct FlowTyped {
+    const char *type_name;
+    const uint8_t *data;
+    uint64_t len;
+} FlowTyped;
 
 typedef union FlowPayload {
     FlowStereo stereo;
@@ -189,6 +222,7 @@ typedef union FlowPayload {
     FlowVerdict verdict;
     FlowBytes bytes;
     double scalar;
+    FlowTyped typed;
 } FlowPayload;
 
 typedef struct FlowMessage {
@@ -229,8 +263,9 @@ typedef struct FlowOperatorDecl {
 typedef struct FlowPluginDecl {
     const char *name;
     uint32_t operator_count;
-    uint32_t reserved;
+    uint32_t type_count;
     const FlowOperatorDecl *operators;
+    const FlowTypeDecl *types; /* may be NULL when type_count is 0 */
 } FlowPluginDecl;
 
 #ifdef __cplusplus

@@ -21,14 +21,14 @@
 use std::ffi::{c_char, c_void};
 
 /// The ABI version this crate describes; bump on any incompatible change.
-pub const ABI_VERSION: u32 = 1;
+pub const ABI_VERSION: u32 = 2;
 
 /// Name of the exported version symbol.
 pub const VERSION_SYMBOL: &[u8] = b"flow_plugin_abi_version\0";
 /// Name of the exported declaration symbol.
 pub const DECLARE_SYMBOL: &[u8] = b"flow_plugin_declare\0";
 
-/// Port types; the numbers are the ABI.
+/// Port types; the numbers are the ABI and never change (a test holds them).
 pub mod port_type {
     /// A stereo pair.
     pub const STEREO: u32 = 0;
@@ -54,9 +54,12 @@ pub mod port_type {
     pub const SCALAR: u32 = 10;
     /// Any type (inputs only, or outputs with `same_as`).
     pub const ANY: u32 = 11;
+    /// A declared type (flow's own or a plugin's), named by the port's or
+    /// the payload's `type_name`; its data are bytes in the type's encoding.
+    pub const TYPED: u32 = 12;
 }
 
-/// Pixel formats; the numbers are the ABI.
+/// Pixel formats; the numbers are the ABI and never change (a test holds them).
 pub mod pixel_format {
     /// 8-bit gray.
     pub const GRAY8: u32 = 0;
@@ -128,6 +131,29 @@ pub struct FlowPortDecl {
     pub same_as: *const c_char,
     /// What it is for.
     pub doc: *const c_char,
+    /// `TYPED` ports: the type's name (declared by this plugin or by flow); else null.
+    pub type_name: *const c_char,
+}
+
+/// A message type a plugin declares, so its messages can cross between
+/// plugins and be recorded. A name is one type: flow refuses a second
+/// declaration of a name with a different schema.
+#[repr(C)]
+pub struct FlowTypeDecl {
+    /// The type's name, as ports name it (NUL-terminated).
+    pub name: *const c_char,
+    /// The schema's name in recordings, e.g. `example.Brightness`.
+    pub schema_name: *const c_char,
+    /// How the schema is written (MCAP's names: `jsonschema`, `protobuf`, ...).
+    pub schema_encoding: *const c_char,
+    /// The schema, `schema_len` bytes.
+    pub schema: *const u8,
+    /// Its length.
+    pub schema_len: u64,
+    /// How each message is encoded (MCAP's names: `json`, `protobuf`, ...).
+    pub message_encoding: *const c_char,
+    /// The MCAP topic `mcap.record` writes it to.
+    pub topic: *const c_char,
 }
 
 /// A parameter of an operator.
@@ -227,10 +253,26 @@ pub struct FlowStereo {
     pub right: FlowImage,
     /// 1 if `skew_ns` is known.
     pub has_skew: u32,
-    /// Padding, zero.
-    pub reserved: u32,
+    /// 1 if `geometry` is set (rectified pairs).
+    pub has_geometry: u32,
     /// Right capture time minus left, ns.
     pub skew_ns: i64,
+    /// What depth from disparity needs.
+    pub geometry: FlowStereoGeometry,
+}
+
+/// The geometry of a rectified pair.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlowStereoGeometry {
+    /// Focal length, px.
+    pub focal_px: f64,
+    /// Principal point column, px.
+    pub cu: f64,
+    /// Principal point row, px.
+    pub cv: f64,
+    /// Baseline, m.
+    pub baseline_m: f64,
 }
 
 /// A disparity map.
@@ -313,6 +355,12 @@ pub struct FlowVerdict {
     pub density: f32,
     /// 1 if kept.
     pub kept: u32,
+    /// 1 if `skew_ns` is known.
+    pub has_skew: u32,
+    /// Padding, zero.
+    pub reserved: u32,
+    /// The pair's skew, ns.
+    pub skew_ns: i64,
 }
 
 /// Bytes with a schema name.
@@ -321,6 +369,18 @@ pub struct FlowVerdict {
 pub struct FlowBytes {
     /// Schema name (NUL-terminated).
     pub schema: *const c_char,
+    /// First byte.
+    pub data: *const u8,
+    /// Length.
+    pub len: u64,
+}
+
+/// A message of a declared type: bytes in the type's message encoding.
+#[repr(C)]
+#[derive(Clone, Copy)]
+pub struct FlowTyped {
+    /// The type's name (NUL-terminated).
+    pub type_name: *const c_char,
     /// First byte.
     pub data: *const u8,
     /// Length.
@@ -353,6 +413,8 @@ pub union FlowPayload {
     pub bytes: FlowBytes,
     /// `SCALAR`.
     pub scalar: f64,
+    /// `TYPED`.
+    pub typed: FlowTyped,
 }
 
 /// A message.
@@ -444,10 +506,12 @@ pub struct FlowPluginDecl {
     pub name: *const c_char,
     /// Number of operators.
     pub operator_count: u32,
-    /// Padding, zero.
-    pub reserved: u32,
+    /// Number of message types.
+    pub type_count: u32,
     /// The operators.
     pub operators: *const FlowOperatorDecl,
+    /// The message types it declares (may be null when `type_count` is 0).
+    pub types: *const FlowTypeDecl,
 }
 
 /// The signature of `flow_plugin_abi_version`.
@@ -455,8 +519,38 @@ pub type VersionFn = unsafe extern "C" fn() -> u32;
 /// The signature of `flow_plugin_declare`.
 pub type DeclareFn = unsafe extern "C" fn() -> *const FlowPluginDecl;
 
-// The declarations are immutable statics shared by every thread that uses the plugin.
+// Declarations are immutable statics whose pointers lead only to more
+// immutable static data, shared by every thread that uses the plugin.
+// SAFETY: never written after the library is loaded (see above).
 unsafe impl Sync for FlowPluginDecl {}
+// SAFETY: as above.
 unsafe impl Sync for FlowOperatorDecl {}
+// SAFETY: as above.
 unsafe impl Sync for FlowPortDecl {}
+// SAFETY: as above.
 unsafe impl Sync for FlowParamDecl {}
+// SAFETY: as above.
+unsafe impl Sync for FlowTypeDecl {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The numbers are the ABI: a plugin built against any v2 header must
+    /// keep meaning what it meant. Changing one is a new ABI version.
+    #[test]
+    fn codes_are_frozen() {
+        use port_type::*;
+        let ports = [STEREO, IMAGE, DISPARITY, POSE, ORIENTATION, ACCELERATION, GPS, POINTCLOUD, VERDICT, BYTES];
+        assert_eq!(ports, [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]);
+        assert_eq!([SCALAR, ANY, TYPED], [10, 11, 12]);
+        use pixel_format::*;
+        assert_eq!([GRAY8, GRAY16, RGB8, BGR8], [0, 1, 2, 3]);
+        assert_eq!([kind::TRANSFORM, kind::SINK], [1, 2]);
+        use param_type::*;
+        assert_eq!([BOOL, INTEGER, NUMBER, STRING], [0, 1, 2, 3]);
+        assert_eq!([clock::HOST, clock::UNIX, clock::DATASET, clock::DEVICE], [0, 1, 2, 16]);
+        assert_eq!([status::OK, status::ERROR, header_flags::EXPLICIT_STAMP as i32], [0, 1, 1]);
+        assert_eq!(ABI_VERSION, 2);
+    }
+}

@@ -8,32 +8,92 @@ use crate::Error;
 
 /// What a port carries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
 pub enum PortType {
     /// A stereo pair.
-    Stereo = abi::port_type::STEREO,
+    Stereo,
     /// An image.
-    Image = abi::port_type::IMAGE,
+    Image,
     /// A disparity map.
-    Disparity = abi::port_type::DISPARITY,
+    Disparity,
     /// A pose.
-    Pose = abi::port_type::POSE,
+    Pose,
     /// An orientation.
-    Orientation = abi::port_type::ORIENTATION,
+    Orientation,
     /// An acceleration.
-    Acceleration = abi::port_type::ACCELERATION,
+    Acceleration,
     /// A GPS fix.
-    Gps = abi::port_type::GPS,
+    Gps,
     /// A point cloud.
-    PointCloud = abi::port_type::POINTCLOUD,
+    PointCloud,
     /// A frame verdict.
-    Verdict = abi::port_type::VERDICT,
+    Verdict,
     /// Bytes with a schema name.
-    Bytes = abi::port_type::BYTES,
+    Bytes,
     /// A number.
-    Scalar = abi::port_type::SCALAR,
+    Scalar,
     /// Anything (inputs; outputs made with [`Port::like`]).
-    Any = abi::port_type::ANY,
+    Any,
+    /// A declared message type, by name: one of flow's (`gyroscope`,
+    /// `vo.status`, ... as `flow list` shows them) or one the plugin declares
+    /// with [`TypeDecl`].
+    Typed(&'static str),
+}
+
+impl PortType {
+    /// The ABI code (and, for declared types, the type's name).
+    pub(crate) fn code(self) -> (u32, Option<&'static str>) {
+        use abi::port_type as c;
+        let code = match self {
+            PortType::Stereo => c::STEREO,
+            PortType::Image => c::IMAGE,
+            PortType::Disparity => c::DISPARITY,
+            PortType::Pose => c::POSE,
+            PortType::Orientation => c::ORIENTATION,
+            PortType::Acceleration => c::ACCELERATION,
+            PortType::Gps => c::GPS,
+            PortType::PointCloud => c::POINTCLOUD,
+            PortType::Verdict => c::VERDICT,
+            PortType::Bytes => c::BYTES,
+            PortType::Scalar => c::SCALAR,
+            PortType::Any => c::ANY,
+            PortType::Typed(name) => return (c::TYPED, Some(name)),
+        };
+        (code, None)
+    }
+}
+
+/// A message type the plugin declares: its messages are bytes in
+/// `message_encoding`, described by `schema`, recorded on `topic`.
+#[derive(Debug, Clone)]
+pub struct TypeDecl {
+    pub(crate) name: &'static str,
+    pub(crate) schema_name: &'static str,
+    pub(crate) schema_encoding: &'static str,
+    pub(crate) schema: &'static [u8],
+    pub(crate) message_encoding: &'static str,
+    pub(crate) topic: &'static str,
+}
+
+impl TypeDecl {
+    /// A type whose messages are JSON, described by a JSON schema; it
+    /// records on topic `/NAME`. Another plugin declaring the same name must
+    /// declare the same schema.
+    pub fn json(name: &'static str, schema_name: &'static str, json_schema: &'static str) -> Self {
+        Self {
+            name,
+            schema_name,
+            schema_encoding: "jsonschema",
+            schema: json_schema.as_bytes(),
+            message_encoding: "json",
+            topic: "",
+        }
+    }
+
+    /// Records on `topic` instead of `/NAME`.
+    pub fn topic(mut self, topic: &'static str) -> Self {
+        self.topic = topic;
+        self
+    }
 }
 
 /// Transform or sink.

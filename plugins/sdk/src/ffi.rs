@@ -7,7 +7,7 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use flow_plugin_abi as abi;
 
-use crate::declare::{Default, Param, Params, Port};
+use crate::declare::{Default, Param, Params, Port, TypeDecl};
 use crate::message::{Message, Payload};
 use crate::{Error, Operator};
 
@@ -52,6 +52,7 @@ impl<'call> Emitter<'call> {
 /// # Safety
 /// `error` must be null or point to a writable [`abi::FlowError`].
 unsafe fn report(error: *mut abi::FlowError, text: &str) {
+    // SAFETY: the caller passes null or a writable error.
     let Some(error) = (unsafe { error.as_mut() }) else { return };
     let mut end = text.len().min(error.message.len() - 1);
     while !text.is_char_boundary(end) {
@@ -82,6 +83,7 @@ unsafe fn guarded(error: *mut abi::FlowError, f: impl FnOnce() -> Result<(), Err
         Ok(Err(err)) => err.to_string(),
         Err(panic) => panic_text(panic),
     };
+    // SAFETY: the caller passes null or a writable error.
     unsafe { report(error, &text) };
     abi::status::ERROR
 }
@@ -151,12 +153,16 @@ fn leak_slice<T>(items: Vec<T>) -> *const T {
 fn port_decls(ports: &[Port]) -> (*const abi::FlowPortDecl, u32) {
     let decls: Vec<abi::FlowPortDecl> = ports
         .iter()
-        .map(|p| abi::FlowPortDecl {
-            name: leak(p.name),
-            port_type: p.ty as u32,
-            required: p.required as u32,
-            same_as: p.same_as.map_or(std::ptr::null(), leak),
-            doc: leak(p.doc),
+        .map(|p| {
+            let (code, type_name) = p.ty.code();
+            abi::FlowPortDecl {
+                name: leak(p.name),
+                port_type: code,
+                required: p.required as u32,
+                same_as: p.same_as.map_or(std::ptr::null(), leak),
+                doc: leak(p.doc),
+                type_name: type_name.map_or(std::ptr::null(), leak),
+            }
         })
         .collect();
     (leak_slice(decls), ports.len() as u32)
@@ -222,20 +228,36 @@ pub struct PluginDecl {
     decl: abi::FlowPluginDecl,
 }
 
-// Immutable after construction, and its pointers are to leaked, never-freed data.
+// SAFETY: immutable after construction, and its pointers are to leaked,
+// never-freed data, so any thread may read it.
 unsafe impl Send for PluginDecl {}
+// SAFETY: as for Send.
 unsafe impl Sync for PluginDecl {}
 
+fn type_decl(t: &TypeDecl) -> abi::FlowTypeDecl {
+    abi::FlowTypeDecl {
+        name: leak(t.name),
+        schema_name: leak(t.schema_name),
+        schema_encoding: leak(t.schema_encoding),
+        schema: t.schema.as_ptr(),
+        schema_len: t.schema.len() as u64,
+        message_encoding: leak(t.message_encoding),
+        topic: leak(t.topic),
+    }
+}
+
 impl PluginDecl {
-    /// Declares a plugin called `name` with `operators`.
-    pub fn new(name: &str, operators: Vec<abi::FlowOperatorDecl>) -> Self {
+    /// Declares a plugin called `name` with `operators` and the message `types` they use.
+    pub fn new(name: &str, operators: Vec<abi::FlowOperatorDecl>, types: &[TypeDecl]) -> Self {
         let operator_count = operators.len() as u32;
+        let types: Vec<abi::FlowTypeDecl> = types.iter().map(type_decl).collect();
         Self {
             decl: abi::FlowPluginDecl {
                 name: leak(name),
                 operator_count,
-                reserved: 0,
+                type_count: types.len() as u32,
                 operators: leak_slice(operators),
+                types: leak_slice(types),
             },
         }
     }
@@ -298,18 +320,18 @@ mod tests {
             value: abi::FlowParamValue { boolean: 0, integer: 1, number: 0.0, string: std::ptr::null() },
         }];
         let mut error = abi::FlowError { message: [0; 512] };
+        // SAFETY: the arguments are what the host passes, alive for the call.
         let state = unsafe { (decl.create.unwrap())(params.as_ptr(), 1, &mut error) };
         assert!(!state.is_null());
         let mut emitter = abi::FlowEmitter { context: std::ptr::null_mut(), emit: refuse, alloc: no_alloc };
-        assert_eq!(
-            unsafe { (decl.process.unwrap())(state, 0, &message(1.0), &mut emitter, &mut error) },
-            abi::status::OK
-        );
-        assert_eq!(
-            unsafe { (decl.process.unwrap())(state, 0, &message(2.0), &mut emitter, &mut error) },
-            abi::status::ERROR
-        );
+        // SAFETY: as above.
+        let first = unsafe { (decl.process.unwrap())(state, 0, &message(1.0), &mut emitter, &mut error) };
+        assert_eq!(first, abi::status::OK);
+        // SAFETY: as above.
+        let second = unsafe { (decl.process.unwrap())(state, 0, &message(2.0), &mut emitter, &mut error) };
+        assert_eq!(second, abi::status::ERROR);
         assert_eq!(error_text(&error), "panicked: too big: 2");
+        // SAFETY: `state` came from `create` and is destroyed once.
         unsafe { (decl.destroy.unwrap())(state) };
     }
 
@@ -322,13 +344,16 @@ mod tests {
             value: abi::FlowParamValue { boolean: 0, integer: -1, number: 0.0, string: std::ptr::null() },
         }];
         let mut error = abi::FlowError { message: [0; 512] };
-        assert!(unsafe { (decl.create.unwrap())(params.as_ptr(), 1, &mut error) }.is_null());
+        // SAFETY: the arguments are what the host passes, alive for the call.
+        let state = unsafe { (decl.create.unwrap())(params.as_ptr(), 1, &mut error) };
+        assert!(state.is_null());
         assert_eq!(error_text(&error), "limit must not be negative");
     }
 
     #[test]
     fn long_errors_are_truncated_on_a_character_boundary() {
         let mut error = abi::FlowError { message: [0; 512] };
+        // SAFETY: a writable error.
         unsafe { report(&mut error, &"é".repeat(600)) };
         let text = error_text(&error);
         assert_eq!(text.len(), 510);

@@ -42,7 +42,7 @@ mod declare;
 mod ffi;
 mod message;
 
-pub use declare::{Kind, Param, Params, Port, PortType};
+pub use declare::{Kind, Param, Params, Port, PortType, TypeDecl};
 pub use ffi::{Emitter, PluginDecl, operator_decl};
 pub use flow_plugin_abi as abi;
 pub use message::{Image, Message, Payload, PixelFormat};
@@ -84,10 +84,14 @@ pub trait Operator: Send + Sized + 'static {
     }
 }
 
-/// Exports the plugin's two ABI symbols for the listed operator types.
+/// Exports the plugin's two ABI symbols for the listed operator types, and
+/// the message types they declare (`types = [TypeDecl::json(...), ...]`).
 #[macro_export]
 macro_rules! export_plugin {
     ($name:literal, [$($op:ty),+ $(,)?]) => {
+        $crate::export_plugin!($name, [$($op),+], types = []);
+    };
+    ($name:literal, [$($op:ty),+ $(,)?], types = [$($ty:expr),* $(,)?]) => {
         /// The flow plugin ABI version this library speaks.
         #[unsafe(no_mangle)]
         pub extern "C" fn flow_plugin_abi_version() -> u32 {
@@ -98,7 +102,10 @@ macro_rules! export_plugin {
         #[unsafe(no_mangle)]
         pub extern "C" fn flow_plugin_declare() -> *const $crate::abi::FlowPluginDecl {
             static DECL: ::std::sync::OnceLock<$crate::PluginDecl> = ::std::sync::OnceLock::new();
-            DECL.get_or_init(|| $crate::PluginDecl::new($name, vec![$($crate::operator_decl::<$op>()),+])).as_ptr()
+            DECL.get_or_init(|| {
+                $crate::PluginDecl::new($name, vec![$($crate::operator_decl::<$op>()),+], &[$($ty),*])
+            })
+            .as_ptr()
         }
     };
 }

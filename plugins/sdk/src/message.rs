@@ -137,6 +137,8 @@ pub enum Payload<'a> {
         right: Image<'a>,
         /// Skew, where known.
         skew_ns: Option<i64>,
+        /// Rectified pairs: focal length, principal point and baseline.
+        geometry: Option<abi::FlowStereoGeometry>,
     },
     /// An image.
     Image(Image<'a>),
@@ -184,6 +186,8 @@ pub enum Payload<'a> {
         density: f32,
         /// Kept or dropped.
         kept: bool,
+        /// The pair's skew, ns, where known.
+        skew_ns: Option<i64>,
     },
     /// Bytes with a schema name.
     Bytes {
@@ -194,6 +198,14 @@ pub enum Payload<'a> {
     },
     /// A number.
     Scalar(f64),
+    /// A message of a declared type: bytes in that type's encoding (JSON
+    /// for flow's own types).
+    Typed {
+        /// The type's name.
+        type_name: &'a str,
+        /// Its encoded bytes.
+        data: &'a [u8],
+    },
 }
 
 /// A message, borrowed for the duration of a call.
@@ -210,13 +222,21 @@ pub struct Message<'a> {
 /// # Safety
 /// `ptr` must be null or NUL-terminated and outlive `'a`.
 unsafe fn text<'a>(ptr: *const c_char) -> &'a str {
-    if ptr.is_null() { "" } else { unsafe { CStr::from_ptr(ptr) }.to_str().unwrap_or("") }
+    if ptr.is_null() {
+        return "";
+    }
+    // SAFETY: the caller promises a NUL-terminated string outliving 'a.
+    unsafe { CStr::from_ptr(ptr) }.to_str().unwrap_or("")
 }
 
 /// # Safety
 /// `ptr` must point to `count` items outliving `'a` (anything if `count` is 0).
 unsafe fn items<'a, T>(ptr: *const T, count: usize) -> &'a [T] {
-    if count == 0 || ptr.is_null() { &[] } else { unsafe { std::slice::from_raw_parts(ptr, count) } }
+    if count == 0 || ptr.is_null() {
+        return &[];
+    }
+    // SAFETY: the caller promises `count` items outliving 'a.
+    unsafe { std::slice::from_raw_parts(ptr, count) }
 }
 
 impl<'a> Message<'a> {
@@ -226,13 +246,15 @@ impl<'a> Message<'a> {
     /// `raw` must be a valid message whose pointers outlive `'a`.
     pub(crate) unsafe fn from_abi(raw: &'a abi::FlowMessage) -> Result<Self, Error> {
         let p = &raw.payload;
-        // SAFETY (each arm): the host sets the field named by payload_type.
+        // SAFETY: the host sets the union field payload_type names, and its
+        // pointers outlive 'a (the caller promises a valid message).
         let payload = unsafe {
             match raw.payload_type {
                 abi::port_type::STEREO => Payload::Stereo {
                     left: Image::from_abi(p.stereo.left)?,
                     right: Image::from_abi(p.stereo.right)?,
                     skew_ns: (p.stereo.has_skew != 0).then_some(p.stereo.skew_ns),
+                    geometry: (p.stereo.has_geometry != 0).then_some(p.stereo.geometry),
                 },
                 abi::port_type::IMAGE => Payload::Image(Image::from_abi(p.image)?),
                 abi::port_type::DISPARITY => Payload::Disparity {
@@ -262,11 +284,16 @@ impl<'a> Message<'a> {
                     frame_seq: p.verdict.frame_seq,
                     density: p.verdict.density,
                     kept: p.verdict.kept != 0,
+                    skew_ns: (p.verdict.has_skew != 0).then_some(p.verdict.skew_ns),
                 },
                 abi::port_type::BYTES => {
                     Payload::Bytes { schema: text(p.bytes.schema), data: items(p.bytes.data, p.bytes.len as usize) }
                 }
                 abi::port_type::SCALAR => Payload::Scalar(p.scalar),
+                abi::port_type::TYPED => Payload::Typed {
+                    type_name: text(p.typed.type_name),
+                    data: items(p.typed.data, p.typed.len as usize),
+                },
                 other => return Err(format!("unknown payload type {other}").into()),
             }
         };
@@ -287,15 +314,21 @@ impl Payload<'_> {
             ptr
         };
         let (ty, payload) = match self {
-            Payload::Stereo { left, right, skew_ns } => (
+            Payload::Stereo { left, right, skew_ns, geometry } => (
                 abi::port_type::STEREO,
                 abi::FlowPayload {
                     stereo: abi::FlowStereo {
                         left: left.raw(),
                         right: right.raw(),
                         has_skew: skew_ns.is_some() as u32,
-                        reserved: 0,
+                        has_geometry: geometry.is_some() as u32,
                         skew_ns: skew_ns.unwrap_or(0),
+                        geometry: geometry.unwrap_or(abi::FlowStereoGeometry {
+                            focal_px: 0.0,
+                            cu: 0.0,
+                            cv: 0.0,
+                            baseline_m: 0.0,
+                        }),
                     },
                 },
             ),
@@ -338,9 +371,18 @@ impl Payload<'_> {
                     },
                 },
             ),
-            Payload::Verdict { frame_seq, density, kept } => (
+            Payload::Verdict { frame_seq, density, kept, skew_ns } => (
                 abi::port_type::VERDICT,
-                abi::FlowPayload { verdict: abi::FlowVerdict { frame_seq, density, kept: kept as u32 } },
+                abi::FlowPayload {
+                    verdict: abi::FlowVerdict {
+                        frame_seq,
+                        density,
+                        kept: kept as u32,
+                        has_skew: skew_ns.is_some() as u32,
+                        reserved: 0,
+                        skew_ns: skew_ns.unwrap_or(0),
+                    },
+                },
             ),
             Payload::Bytes { schema, data } => (
                 abi::port_type::BYTES,
@@ -349,6 +391,12 @@ impl Payload<'_> {
                 },
             ),
             Payload::Scalar(v) => (abi::port_type::SCALAR, abi::FlowPayload { scalar: v }),
+            Payload::Typed { type_name, data } => (
+                abi::port_type::TYPED,
+                abi::FlowPayload {
+                    typed: abi::FlowTyped { type_name: keep(type_name), data: data.as_ptr(), len: data.len() as u64 },
+                },
+            ),
         };
         abi::FlowMessage {
             header: abi::FlowHeader { stamp_ns: 0, clock: 0, flags: 0, seq: 0 },

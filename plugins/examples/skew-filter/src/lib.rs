@@ -5,13 +5,16 @@
 //!   a third of a frame apart misleads stereo matching and odometry.
 //! - `example.forward` forwards anything unchanged; it measures what crossing
 //!   the plugin boundary costs (`cargo bench --bench plugin`).
+//! - `brightness.scalar` reads `example.brightness`, a message type declared
+//!   by plugins (this one and the C example, which sends it), and sends its
+//!   mean as a number.
 //!
 //! Build with `cargo build --release -p flow-plugin-skew-filter`; the library
 //! is `target/release/libflow_skew_filter.so`.
 
 #![warn(missing_docs)]
 
-use flow_plugin_sdk::{Emitter, Error, Message, Operator, Param, Params, Payload, Port, PortType};
+use flow_plugin_sdk::{Emitter, Error, Message, Operator, Param, Params, Payload, Port, PortType, TypeDecl};
 
 /// Drops stereo pairs taken too far apart.
 struct SkewFilter {
@@ -90,4 +93,47 @@ impl Operator for Forward {
     }
 }
 
-flow_plugin_sdk::export_plugin!("skew-filter", [SkewFilter, Forward]);
+/// The name of the plugin-declared type, and its schema: the same bytes as
+/// the C example's, since one name is one type.
+const BRIGHTNESS: &str = "example.brightness";
+const BRIGHTNESS_SCHEMA: &str = r#"{"type":"object","properties":{"frame":{"type":"integer"},"mean":{"type":"number"}},"required":["frame","mean"]}"#;
+
+/// An `example.brightness` message.
+#[derive(serde::Deserialize)]
+struct Brightness {
+    mean: f64,
+}
+
+/// Turns `example.brightness` messages into numbers.
+struct BrightnessScalar;
+
+impl Operator for BrightnessScalar {
+    const NAME: &'static str = "brightness.scalar";
+    const DOC: &'static str = "Sends the mean of each example.brightness message as a number (plugin example).";
+
+    fn inputs() -> Vec<Port> {
+        vec![Port::new("brightness", PortType::Typed(BRIGHTNESS), "Mean gray levels")]
+    }
+
+    fn outputs() -> Vec<Port> {
+        vec![Port::new("mean", PortType::Scalar, "The mean")]
+    }
+
+    fn new(_params: &Params) -> Result<Self, Error> {
+        Ok(BrightnessScalar)
+    }
+
+    fn process(&mut self, _input: usize, msg: &Message<'_>, out: &mut Emitter<'_>) -> Result<(), Error> {
+        let Payload::Typed { type_name: BRIGHTNESS, data } = msg.payload else {
+            return Err("brightness.scalar takes example.brightness messages".into());
+        };
+        let brightness: Brightness = serde_json::from_slice(data)?;
+        out.send(0, &Payload::Scalar(brightness.mean))
+    }
+}
+
+flow_plugin_sdk::export_plugin!(
+    "skew-filter",
+    [SkewFilter, Forward, BrightnessScalar],
+    types = [TypeDecl::json(BRIGHTNESS, "example.Brightness", BRIGHTNESS_SCHEMA).topic("/example/brightness")]
+);
