@@ -5,7 +5,10 @@ use std::process::ExitCode;
 
 use anyhow::{Context, bail};
 use clap::Args;
-use flow_engine::{GraphSpec, Registry, RunOptions, SourceFile, compile};
+use flow_engine::operator::config_of;
+use flow_engine::{GraphBuilder, Registry, RunOptions, compile};
+use flow_operators::mcap::replay::McapReplay;
+use flow_operators::phone::send::PhoneSend;
 
 /// Options of `flow phone-replay`.
 #[derive(Debug, Args)]
@@ -33,13 +36,15 @@ pub fn phone_replay(registry: &Registry, args: &PhoneReplayArgs) -> anyhow::Resu
     }
     let recording =
         std::path::absolute(&args.recording).with_context(|| format!("resolving {}", args.recording.display()))?;
-    let graph = format!(
-        "[graph]\nname = \"phone-replay\"\n[nodes.replay]\nop = \"mcap.replay\"\npath = {path}\n[nodes.phone]\nop = \"phone.send\"\nto = {to}\ninputs.orientation = \"replay.orientation\"\ninputs.acceleration = \"replay.acceleration\"\ninputs.gps = \"replay.gps\"\n",
-        path = toml::Value::from(recording.display().to_string()),
-        to = toml::Value::from(args.to.clone()),
-    );
-    let spec =
-        GraphSpec::parse(SourceFile { path: "<flow phone-replay>".into(), text: graph }).map_err(anyhow::Error::new)?;
+    let replay: McapReplay =
+        config_of(&toml::Table::from_iter([("path".to_string(), recording.display().to_string().into())]))?;
+    let send: PhoneSend = config_of(&toml::Table::from_iter([("to".to_string(), args.to.clone().into())]))?;
+    let mut graph = GraphBuilder::new("phone-replay");
+    graph.node("replay", &replay)?.node("phone", &send)?;
+    for port in ["orientation", "acceleration", "gps"] {
+        graph.edge(&format!("replay.{port}"), "phone", port);
+    }
+    let spec = graph.spec("<flow phone-replay>")?;
     let plan = compile(spec, registry).map_err(anyhow::Error::new)?;
     let speed = (!args.fast).then_some(args.speed);
     let how = super::run::How::new(RunOptions { speed, workers: None }, args.quiet);

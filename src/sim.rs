@@ -5,8 +5,9 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Args;
-use flow_engine::{GraphSpec, Registry, RunOptions, SourceFile, compile};
-use flow_operators::mcap::record::ImageEncoding;
+use flow_engine::operator::config_of;
+use flow_engine::{GraphBuilder, Registry, RunOptions, compile};
+use flow_operators::mcap::record::{ImageEncoding, McapRecord};
 use flow_operators::sim::SimRig;
 use flow_operators::sim::scenario::SkewMode;
 
@@ -64,40 +65,16 @@ pub fn sim(registry: &Registry, args: &SimArgs) -> anyhow::Result<ExitCode> {
     }
     let images = if args.images == "raw" { ImageEncoding::Raw } else { ImageEncoding::Png };
     let output = std::path::absolute(&args.output).with_context(|| format!("resolving {}", args.output.display()))?;
-    let mut sim = toml::Table::try_from(&config)?;
-    sim.insert("op".into(), "sim.rig".into());
-    let mut record = toml::Table::new();
-    record.insert("op".into(), "mcap.record".into());
-    record.insert("path".into(), output.display().to_string().into());
-    record.insert("images".into(), toml::Value::try_from(images)?);
-    record.insert("rig".into(), toml::Value::try_from(truth.metadata(&scenario))?);
-    let inputs: toml::Table = [
-        ("stereo", "stereo"),
-        ("truth", "truth"),
-        ("orientation", "orientation"),
-        ("acceleration", "acceleration"),
-        ("gps", "gps"),
-        ("true_orientation", "true_orientation"),
-        ("true_acceleration", "true_acceleration"),
-        ("true_gps", "true_gps"),
-    ]
-    .into_iter()
-    .map(|(input, output)| (input.to_string(), toml::Value::from(format!("sim.{output}"))))
-    .collect();
-    record.insert("inputs".into(), inputs.into());
-    let mut nodes = toml::Table::new();
-    nodes.insert("sim".into(), sim.into());
-    nodes.insert("record".into(), record.into());
-    let mut graph = toml::Table::new();
-    graph.insert(
-        "graph".into(),
-        toml::Value::Table(
-            [("name".to_string(), toml::Value::from(format!("sim {}", args.scenario)))].into_iter().collect(),
-        ),
-    );
-    graph.insert("nodes".into(), nodes.into());
-    let text = toml::to_string(&graph)?;
-    let spec = GraphSpec::parse(SourceFile { path: "<flow sim>".into(), text }).map_err(anyhow::Error::new)?;
+    let path = toml::Table::from_iter([("path".to_string(), output.display().to_string().into())]);
+    let record = McapRecord { images, rig: truth.metadata(&scenario), ..config_of::<McapRecord>(&path)? };
+    let mut graph = GraphBuilder::new(format!("sim {}", args.scenario));
+    graph.node("sim", &config)?.node("record", &record)?;
+    for port in
+        ["stereo", "truth", "orientation", "acceleration", "gps", "true_orientation", "true_acceleration", "true_gps"]
+    {
+        graph.edge(&format!("sim.{port}"), "record", port);
+    }
+    let spec = graph.spec("<flow sim>")?;
     let plan = compile(spec, registry).map_err(anyhow::Error::new)?;
     let how = super::run::How::new(RunOptions::default(), args.quiet);
     let code = super::run::execute(&plan, &how)?;

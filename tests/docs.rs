@@ -93,3 +93,24 @@ fn crates_keep_their_layers() {
         }
     }
 }
+
+/// Without its `opencv` feature the operators crate, and the CLI built
+/// without default features, reach no OpenCV crate (and no v4l, no plotters).
+#[test]
+fn a_build_without_default_features_has_no_opencv() {
+    for package in ["flow-operators", "flow"] {
+        let output = std::process::Command::new(env!("CARGO"))
+            .args(["tree", "-p", package, "--no-default-features", "-e", "normal", "--prefix", "none", "--offline"])
+            .current_dir(root())
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+        let tree = String::from_utf8(output.stdout).unwrap();
+        for forbidden in ["opencv", "v4l", "plotters"] {
+            assert!(
+                !tree.lines().any(|l| l.starts_with(forbidden)),
+                "{package} without default features depends on {forbidden}:\n{tree}"
+            );
+        }
+    }
+}

@@ -8,27 +8,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{flow_in, root, stderr, stdout};
-
-/// Whether the official Python MCAP packages are installed (scripts/setup installs them).
-fn python_mcap() -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import mcap, mcap_protobuf, mcap_ros2"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        eprintln!(
-            "skipped: the Python mcap packages are missing (pip install mcap mcap-protobuf-support mcap-ros2-support)"
-        );
-    }
-    ok
-}
-
-fn python(script: &str, args: &[&Path]) -> String {
-    let output = Command::new("python3").arg(root().join("tests/mcap").join(script)).args(args).output().unwrap();
-    assert!(output.status.success(), "{script} failed: {}", String::from_utf8_lossy(&output.stderr));
-    String::from_utf8(output.stdout).unwrap()
-}
+use common::{flow_in, python, python_mcap, stderr, stdout};
 
 fn write(dir: &Path, name: &str, text: &str) {
     std::fs::write(dir.join(name), text).unwrap();

@@ -97,7 +97,6 @@ fn the_c_header_matches_the_rust_abi() {
     layout!(rust, FlowOrientation, has_accuracy, accuracy_rad);
     layout!(rust, FlowGps, bearing_deg);
     layout!(rust, FlowPointCloud, colors, count);
-    layout!(rust, FlowVerdict, density, kept, has_skew, skew_ns);
     layout!(rust, FlowTyped, type_name, data, len);
     layout!(rust, FlowBytes, data, len);
     layout!(rust, FlowPayload);
@@ -217,16 +216,29 @@ fn recorder(name: &str, seen: &Arc<Mutex<Vec<Message>>>) -> OperatorDescriptor {
     }
 }
 
-#[test]
-fn images_cross_without_copies_and_nothing_leaks() {
-    let dir = tempfile::tempdir().unwrap();
-    let c = c_plugin(dir.path(), "plugins/examples/c-invert/invert.c", "libinvert.so");
+/// What two recording sinks of a run saw.
+type Seen = Arc<Mutex<Vec<Message>>>;
+
+/// Runs `graph` in `dir` with both example plugins loaded and two recording
+/// sinks, `record.<first>` and `record.<second>`; returns what each saw.
+fn run_with_plugins(dir: &Path, graph: &str, [first, second]: [&str; 2]) -> (Seen, Seen) {
+    let c = c_plugin(dir, "plugins/examples/c-invert/invert.c", "libinvert.so");
     let mut registry = flow_operators::builtin_registry();
     flow_engine::plugin::load_into(&mut registry, &rust_plugin()).unwrap();
     flow_engine::plugin::load_into(&mut registry, &c).unwrap();
-    let (seen_before, seen_inverted) = (Arc::default(), Arc::default());
-    registry.add(recorder("record.before", &seen_before)).unwrap();
-    registry.add(recorder("record.inverted", &seen_inverted)).unwrap();
+    let seen: (Seen, Seen) = (Arc::default(), Arc::default());
+    registry.add(recorder(&format!("record.{first}"), &seen.0)).unwrap();
+    registry.add(recorder(&format!("record.{second}"), &seen.1)).unwrap();
+    let spec = GraphSpec::parse(SourceFile { path: dir.join("g.toml"), text: graph.into() }).unwrap();
+    let plan = compile(spec, &registry).unwrap_or_else(|e| panic!("{e}"));
+    let report = flow_engine::run(&plan, &RunOptions::default()).unwrap();
+    assert!(report.failures.is_empty(), "{:?}", report.failures);
+    seen
+}
+
+#[test]
+fn images_cross_without_copies_and_nothing_leaks() {
+    let dir = tempfile::tempdir().unwrap();
     let graph = r#"
         [nodes.cam]
         op = "test.pattern"
@@ -252,12 +264,9 @@ fn images_cross_without_copies_and_nothing_leaks() {
         op = "record.before"
         inputs.in = "synced.stereo"
     "#;
-    let spec = GraphSpec::parse(SourceFile { path: "g.toml".into(), text: graph.into() }).unwrap();
-    let plan = compile(spec, &registry).unwrap_or_else(|e| panic!("{e}"));
-    let report = flow_engine::run(&plan, &RunOptions::default()).unwrap();
-    assert!(report.failures.is_empty(), "{:?}", report.failures);
+    let (seen_before, seen_inverted) = run_with_plugins(dir.path(), graph, ["before", "inverted"]);
 
-    let pairs = |seen: &Arc<Mutex<Vec<Message>>>| -> Vec<(i64, Arc<flow_engine::payload::StereoPair>)> {
+    let pairs = |seen: &Seen| -> Vec<(i64, Arc<flow_engine::payload::StereoPair>)> {
         seen.lock()
             .unwrap()
             .iter()
@@ -284,7 +293,7 @@ fn images_cross_without_copies_and_nothing_leaks() {
         }
         assert_eq!(pair.skew_ns, originals[0].skew_ns, "other fields pass through");
     }
-    drop((before, inverted, seen_before, seen_inverted, plan, registry));
+    drop((before, inverted, seen_before, seen_inverted));
     assert_eq!(flow_engine::plugin::live_counts(), (0, 0), "plugin states and lent buffers are all released");
 }
 
@@ -347,13 +356,6 @@ inputs.in2 = "{status}"
 #[test]
 fn a_c_and_a_rust_plugin_exchange_a_type_they_declare() {
     let dir = tempfile::tempdir().unwrap();
-    let c = c_plugin(dir.path(), "plugins/examples/c-invert/invert.c", "libinvert.so");
-    let mut registry = flow_operators::builtin_registry();
-    flow_engine::plugin::load_into(&mut registry, &rust_plugin()).unwrap();
-    flow_engine::plugin::load_into(&mut registry, &c).unwrap();
-    let (seen_pairs, seen_means) = (Arc::default(), Arc::default());
-    registry.add(recorder("record.pairs", &seen_pairs)).unwrap();
-    registry.add(recorder("record.means", &seen_means)).unwrap();
     let graph = r#"
         [nodes.cam]
         op = "test.pattern"
@@ -377,10 +379,7 @@ fn a_c_and_a_rust_plugin_exchange_a_type_they_declare() {
         path = "typed.mcap"
         inputs.messages = "measure.brightness"
     "#;
-    let spec = GraphSpec::parse(SourceFile { path: dir.path().join("g.toml"), text: graph.into() }).unwrap();
-    let plan = compile(spec, &registry).unwrap_or_else(|e| panic!("{e}"));
-    let report = flow_engine::run(&plan, &RunOptions::default()).unwrap();
-    assert!(report.failures.is_empty(), "{:?}", report.failures);
+    let (seen_pairs, seen_means) = run_with_plugins(dir.path(), graph, ["pairs", "means"]);
     let pairs = seen_pairs.lock().unwrap();
     let means = seen_means.lock().unwrap();
     assert_eq!((pairs.len(), means.len()), (20, 20));
@@ -391,17 +390,14 @@ fn a_c_and_a_rust_plugin_exchange_a_type_they_declare() {
         assert_eq!(mean.payload, Payload::Scalar(expected), "C's mean, through JSON, read in Rust, exactly");
     }
     // The type a plugin declared is recorded with its schema, on its topic.
-    let file = dir.path().join("typed.mcap");
-    let summary = Command::new("python3").arg(root().join("tests/mcap/read_mcap.py")).arg(&file).output().unwrap();
-    if summary.status.success() {
-        let summary: serde_json::Value = serde_json::from_slice(&summary.stdout).unwrap();
+    if common::python_mcap() {
+        let summary = common::python("read_mcap.py", &[&dir.path().join("typed.mcap")]);
+        let summary: serde_json::Value = serde_json::from_str(&summary).unwrap();
         let topic = &summary["topics"]["/example/brightness"];
         assert_eq!(topic["schema"], "example.Brightness");
         assert_eq!(topic["encoding"], "json");
         assert_eq!(topic["count"], 20);
         assert_eq!(topic["first"]["frame"], 0);
-    } else {
-        eprintln!("skipped the MCAP check: {}", String::from_utf8_lossy(&summary.stderr));
     }
 }
 

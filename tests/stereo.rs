@@ -199,10 +199,14 @@ fn the_density_filter_drops_the_more_skewed_pairs() {
         records.iter().filter(|r| r["input"] == "in2").map(|r| r["value"]["skew_ns"].as_i64().unwrap()).collect();
     assert_eq!(verdicts.len(), 120, "a verdict for every frame");
     let kept = records.iter().filter(|r| r["input"] == "in1").count();
-    assert_eq!(kept, verdicts.iter().filter(|v| v["value"]["kept"] == true).count(), "kept pairs are passed on");
+    assert_eq!(
+        kept,
+        verdicts.iter().filter(|v| v["value"]["json"]["kept"] == true).count(),
+        "kept pairs are passed on"
+    );
     let mean = |keep: bool| {
         let s: Vec<i64> =
-            verdicts.iter().zip(&skews).filter(|(v, _)| v["value"]["kept"] == keep).map(|(_, s)| *s).collect();
+            verdicts.iter().zip(&skews).filter(|(v, _)| v["value"]["json"]["kept"] == keep).map(|(_, s)| *s).collect();
         s.iter().sum::<i64>() as f64 / s.len().max(1) as f64 / 1e6
     };
     assert!(kept > 10 && kept < 120, "{kept} kept");

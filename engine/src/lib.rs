@@ -11,6 +11,7 @@
 
 #![warn(missing_docs)]
 
+pub mod builder;
 pub mod diagnostic;
 pub mod dot;
 pub mod files;
@@ -31,6 +32,7 @@ pub mod spec;
 mod task;
 pub mod types;
 
+pub use builder::GraphBuilder;
 pub use diagnostic::{Diagnostic, Diagnostics, SourceFile};
 pub use message::{Clock, Header, Message, Timestamp};
 pub use node::{NodeError, NodeImpl, Outputs, Sink, Source, SourceStatus, StopToken, Transform};

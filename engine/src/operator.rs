@@ -14,7 +14,7 @@ use serde::de::DeserializeOwned;
 
 use crate::diagnostic::nearest;
 use crate::node::{NodeImpl, StopToken};
-use crate::params::{ParamSpec, from_schema};
+use crate::params::{ParamSpec, from_schema, schema_of};
 use crate::payload::PortType;
 use crate::ports::PortIndex;
 use crate::spec::Step;
@@ -285,21 +285,21 @@ fn describe_steps(steps: &[Step]) -> String {
         .collect()
 }
 
-struct BuiltinFactory<O>(PhantomData<fn() -> O>);
-
-impl<O: BuiltinOperator> BuiltinFactory<O> {
-    fn config(params: &toml::Table) -> Result<O, BuildError> {
-        serde_path_to_error::deserialize(toml::Value::Table(params.clone())).map_err(BuildError::config)
-    }
+/// Reads operator `O`'s config from a node's parameters, defaults filled in
+/// as a graph file's are (so code that builds a graph names only what it sets).
+pub fn config_of<O: BuiltinOperator>(params: &toml::Table) -> Result<O, BuildError> {
+    serde_path_to_error::deserialize(toml::Value::Table(params.clone())).map_err(BuildError::config)
 }
+
+struct BuiltinFactory<O>(PhantomData<fn() -> O>);
 
 impl<O: BuiltinOperator> Factory for BuiltinFactory<O> {
     fn check(&self, params: &toml::Table, ctx: &BuildContext) -> Result<(), BuildError> {
-        Self::config(params)?.check(ctx)
+        config_of::<O>(params)?.check(ctx)
     }
 
     fn build(&self, params: &toml::Table, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
-        let config = Self::config(params)?;
+        let config = config_of::<O>(params)?;
         config.check(ctx)?;
         config.build(ctx)
     }
@@ -307,11 +307,7 @@ impl<O: BuiltinOperator> Factory for BuiltinFactory<O> {
 
 /// Describes a built-in operator from its config type.
 pub fn describe<O: BuiltinOperator>() -> OperatorDescriptor {
-    let schema = schemars::generate::SchemaSettings::draft2020_12()
-        .with(|s| s.inline_subschemas = true)
-        .into_generator()
-        .into_root_schema_for::<O>();
-    let (doc, params) = from_schema(schema.as_value());
+    let (doc, params) = from_schema(schema_of::<O>().as_value());
     OperatorDescriptor {
         name: O::NAME.to_string(),
         doc,

@@ -88,6 +88,15 @@ impl ParamSpec {
     }
 }
 
+/// The JSON schema of `T` (draft 2020-12, subschemas inline), as configs
+/// and message types are described.
+pub fn schema_of<T: schemars::JsonSchema>() -> schemars::Schema {
+    schemars::generate::SchemaSettings::draft2020_12()
+        .with(|s| s.inline_subschemas = true)
+        .into_generator()
+        .into_root_schema_for::<T>()
+}
+
 /// Reads the parameter list and the top-level doc out of a config's JSON schema.
 pub fn from_schema(schema: &Json) -> (String, Vec<ParamSpec>) {
     let doc = schema.get("description").and_then(Json::as_str).unwrap_or_default().to_string();
@@ -340,11 +349,7 @@ mod tests {
     }
 
     fn specs() -> Vec<ParamSpec> {
-        let schema = schemars::generate::SchemaSettings::draft2020_12()
-            .with(|s| s.inline_subschemas = true)
-            .into_generator()
-            .into_root_schema_for::<Example>();
-        from_schema(schema.as_value()).1
+        from_schema(schema_of::<Example>().as_value()).1
     }
 
     #[test]

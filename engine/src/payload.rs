@@ -32,8 +32,6 @@ pub enum PortType {
     Gps,
     /// A coloured 3D point cloud.
     PointCloud,
-    /// A keep/drop decision about a frame.
-    Verdict,
     /// Opaque bytes with a schema name.
     Bytes,
     /// A single number.
@@ -52,7 +50,7 @@ impl Serialize for PortType {
 
 impl PortType {
     /// The engine's own port types (declared types come and go with operators and plugins).
-    pub const ALL: [PortType; 12] = [
+    pub const ALL: [PortType; 11] = [
         PortType::Stereo,
         PortType::Image,
         PortType::Disparity,
@@ -61,7 +59,6 @@ impl PortType {
         PortType::Acceleration,
         PortType::Gps,
         PortType::PointCloud,
-        PortType::Verdict,
         PortType::Bytes,
         PortType::Scalar,
         PortType::Any,
@@ -78,7 +75,6 @@ impl PortType {
             PortType::Acceleration => "acceleration",
             PortType::Gps => "gps",
             PortType::PointCloud => "pointcloud",
-            PortType::Verdict => "verdict",
             PortType::Bytes => "bytes",
             PortType::Scalar => "scalar",
             PortType::Any => "any",
@@ -102,12 +98,7 @@ impl PortType {
             | PortType::PointCloud
             | PortType::Bytes
             | PortType::Any => 8,
-            PortType::Pose
-            | PortType::Orientation
-            | PortType::Acceleration
-            | PortType::Gps
-            | PortType::Verdict
-            | PortType::Scalar => 256,
+            PortType::Pose | PortType::Orientation | PortType::Acceleration | PortType::Gps | PortType::Scalar => 256,
             PortType::Typed(ty) => ty.decl().capacity,
         }
     }
@@ -318,19 +309,6 @@ pub struct PointCloud {
     pub colors: Vec<[u8; 3]>,
 }
 
-/// The density filter's decision about one frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FrameVerdict {
-    /// Sequence number of the frame judged.
-    pub frame_seq: u64,
-    /// The frame's disparity density, percent.
-    pub density: f32,
-    /// Whether the frame was kept.
-    pub kept: bool,
-    /// The pair's skew (right minus left capture time), ns, where known.
-    pub skew_ns: Option<i64>,
-}
-
 /// Opaque bytes tagged with the name of their schema.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Blob {
@@ -359,8 +337,6 @@ pub enum Payload {
     Gps(Arc<GpsFix>),
     /// See [`PointCloud`].
     PointCloud(Arc<PointCloud>),
-    /// See [`FrameVerdict`].
-    Verdict(FrameVerdict),
     /// See [`Blob`].
     Bytes(Blob),
     /// A single number.
@@ -386,7 +362,6 @@ impl Payload {
             Payload::Acceleration(_) => PortType::Acceleration,
             Payload::Gps(_) => PortType::Gps,
             Payload::PointCloud(_) => PortType::PointCloud,
-            Payload::Verdict(_) => PortType::Verdict,
             Payload::Bytes(_) => PortType::Bytes,
             Payload::Scalar(_) => PortType::Scalar,
             Payload::Typed(typed) => PortType::Typed(typed.message_type()),

@@ -165,12 +165,8 @@ fn decode_as<T: MessageKind>(bytes: &[u8]) -> Result<Arc<AnyValue>, String> {
 }
 
 /// The JSON schema of `T`, as recordings carry it.
-fn json_schema_of<T: JsonSchema>() -> Vec<u8> {
-    let schema = schemars::generate::SchemaSettings::draft2020_12()
-        .with(|s| s.inline_subschemas = true)
-        .into_generator()
-        .into_root_schema_for::<T>();
-    serde_json::to_vec(&schema).unwrap_or_default()
+pub fn json_schema_of<T: JsonSchema>() -> Vec<u8> {
+    serde_json::to_vec(&crate::params::schema_of::<T>()).unwrap_or_default()
 }
 
 impl MessageType {

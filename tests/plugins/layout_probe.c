@@ -23,7 +23,6 @@ int main(void) {
     SIZE(FlowOrientation); FIELD(FlowOrientation, has_accuracy); FIELD(FlowOrientation, accuracy_rad);
     SIZE(FlowGps); FIELD(FlowGps, bearing_deg);
     SIZE(FlowPointCloud); FIELD(FlowPointCloud, colors); FIELD(FlowPointCloud, count);
-    SIZE(FlowVerdict); FIELD(FlowVerdict, density); FIELD(FlowVerdict, kept); FIELD(FlowVerdict, has_skew); FIELD(FlowVerdict, skew_ns);
     SIZE(FlowTyped); FIELD(FlowTyped, type_name); FIELD(FlowTyped, data); FIELD(FlowTyped, len);
     SIZE(FlowBytes); FIELD(FlowBytes, data); FIELD(FlowBytes, len);
     SIZE(FlowPayload);

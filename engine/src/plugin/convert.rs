@@ -11,8 +11,8 @@ use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vect
 
 use crate::message::{Clock, Message};
 use crate::payload::{
-    Acceleration, Blob, Disparity, FrameVerdict, GpsFix, Image, Orientation, Payload, PixelFormat, PointCloud,
-    PortType, Pose, StereoGeometry, StereoPair,
+    Acceleration, Blob, Disparity, GpsFix, Image, Orientation, Payload, PixelFormat, PointCloud, PortType, Pose,
+    StereoGeometry, StereoPair,
 };
 use crate::types::{MessageType, Typed};
 
@@ -29,7 +29,6 @@ pub(super) fn port_code(ty: PortType) -> u32 {
         PortType::Acceleration => code::ACCELERATION,
         PortType::Gps => code::GPS,
         PortType::PointCloud => code::POINTCLOUD,
-        PortType::Verdict => code::VERDICT,
         PortType::Bytes => code::BYTES,
         PortType::Scalar => code::SCALAR,
         PortType::Any => code::ANY,
@@ -49,7 +48,9 @@ pub(super) fn port_from_code(code: u32, type_name: Option<&str>) -> Result<PortT
         c::ACCELERATION => PortType::Acceleration,
         c::GPS => PortType::Gps,
         c::POINTCLOUD => PortType::PointCloud,
-        c::VERDICT => PortType::Verdict,
+        c::VERDICT => {
+            return Err("port type 8 is ABI v1's verdict: ABI v2 carries verdicts as the TYPED `verdict`".into());
+        }
         c::BYTES => PortType::Bytes,
         c::SCALAR => PortType::Scalar,
         c::ANY => PortType::Any,
@@ -213,16 +214,6 @@ pub(super) fn to_abi(msg: &Message, kept: &mut Kept) -> Result<abi::FlowMessage,
                 count: c.points.len().min(c.colors.len()) as u64,
             },
         },
-        Payload::Verdict(v) => abi::FlowPayload {
-            verdict: abi::FlowVerdict {
-                frame_seq: v.frame_seq,
-                density: v.density,
-                kept: v.kept as u32,
-                has_skew: v.skew_ns.is_some() as u32,
-                reserved: 0,
-                skew_ns: v.skew_ns.unwrap_or(0),
-            },
-        },
         Payload::Bytes(b) => abi::FlowPayload {
             bytes: abi::FlowBytes { schema: keep(&b.schema), data: b.data.as_ptr(), len: b.data.len() as u64 },
         },
@@ -377,15 +368,6 @@ pub(super) unsafe fn payload_from_abi(raw: &abi::FlowMessage, buffers: &mut dyn 
                     )
                 };
                 Payload::PointCloud(Arc::new(PointCloud { points, colors }))
-            }
-            PortType::Verdict => {
-                let v = &p.verdict;
-                Payload::Verdict(FrameVerdict {
-                    frame_seq: v.frame_seq,
-                    density: v.density,
-                    kept: v.kept != 0,
-                    skew_ns: (v.has_skew != 0).then_some(v.skew_ns),
-                })
             }
             PortType::Bytes => {
                 let b = &p.bytes;

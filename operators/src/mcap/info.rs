@@ -53,9 +53,14 @@ impl FileInfo {
         }
         out += "\n";
         let mut table = comfy_table::Table::new();
-        table
-            .load_preset(comfy_table::presets::UTF8_BORDERS_ONLY)
-            .set_header(["topic", "schema", "encoding", "messages", "rate Hz"]);
+        table.load_preset(comfy_table::presets::UTF8_BORDERS_ONLY).set_header([
+            "topic",
+            "schema",
+            "encoding",
+            "messages",
+            "rate Hz",
+            "mcap.replay reads it as",
+        ]);
         for (name, t) in &self.topics {
             let rate = match t.span {
                 Some((a, b)) if b > a && t.messages > 1 => {
@@ -63,11 +68,29 @@ impl FileInfo {
                 }
                 _ => "-".into(),
             };
-            table.add_row([name.clone(), t.schema.clone(), t.encoding.clone(), t.messages.to_string(), rate]);
+            let read_as = super::topics::by_name(name).map_or("-", replay_output);
+            table.add_row([
+                name.clone(),
+                t.schema.clone(),
+                t.encoding.clone(),
+                t.messages.to_string(),
+                rate,
+                read_as.to_string(),
+            ]);
         }
         out += &format!("{table}\n");
         out += &loss_report(self.size, self.complete, &self.damage, &self.unread);
         out
+    }
+}
+
+/// The `mcap.replay` output a topic of flow's table feeds by default.
+fn replay_output(topic: &super::topics::Topic) -> &'static str {
+    use super::topics::{Carries, LEFT, RIGHT};
+    match topic.carries {
+        _ if *topic == LEFT || *topic == RIGHT => "stereo",
+        Carries::Transform | Carries::Verdict => "-",
+        _ => topic.param,
     }
 }
 

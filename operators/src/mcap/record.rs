@@ -20,9 +20,9 @@ use foxglove::messages::{
 use mcap::records::{MessageHeader, Metadata};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use super::foxglove_time;
+use super::topics::{JsonRecord, LEFT, LinearAcceleration, POSE, RIGHT, RotationVector, TF, TOPICS, Topic};
 use crate::output::OutputFile;
 
 /// The largest file `attach` takes.
@@ -99,43 +99,51 @@ fn default_chunk_kib() -> u64 {
     1024
 }
 
-/// Each input: its name, type, topic and doc.
-const INPUTS: [(&str, PortType, &str, &str); 12] = [
-    ("stereo", PortType::Stereo, super::LEFT, "Stereo pairs: /camera/left/image and /camera/right/image"),
-    ("image", PortType::Image, super::IMAGE, "Images: /camera/image"),
-    ("pose", PortType::Pose, super::POSE, "Estimated poses: /pose and /tf"),
-    ("truth", PortType::Pose, super::TRUTH, "Ground-truth poses: /ground_truth/pose"),
-    ("orientation", PortType::Orientation, super::ORIENTATION, "Rotation vector: /phone/rotation_vector"),
-    ("acceleration", PortType::Acceleration, super::ACCELERATION, "Linear acceleration: /phone/linear_acceleration"),
-    ("gps", PortType::Gps, super::GPS, "GPS fixes: /phone/gps"),
-    ("verdict", PortType::Verdict, super::VERDICT, "Density filter verdicts: /filter/verdict"),
-    (
-        "true_orientation",
-        PortType::Orientation,
-        super::TRUE_ORIENTATION,
-        "True rotation: /ground_truth/rotation_vector",
-    ),
-    (
-        "true_acceleration",
-        PortType::Acceleration,
-        super::TRUE_ACCELERATION,
-        "True acceleration: /ground_truth/linear_acceleration",
-    ),
-    ("true_gps", PortType::Gps, super::TRUE_GPS, "True position: /ground_truth/gps"),
-    (
+/// What an input records to.
+#[derive(Debug, Clone, Copy)]
+enum Records {
+    /// Stereo pairs: the left and right image topics.
+    Pairs,
+    /// One topic of the table.
+    Topic(&'static Topic),
+    /// Messages of declared types, each on its type's own topic.
+    Declared,
+}
+
+/// The inputs, in order: pairs, every topic of the table that is not part
+/// of another (the images of a pair, the transforms written with poses), and
+/// declared types.
+fn inputs() -> Vec<(PortSpec, Records)> {
+    let pairs = PortSpec::new("stereo", PortType::Stereo, "Stereo pairs: /camera/left/image and /camera/right/image");
+    let own = TOPICS.iter().filter(|t| ![LEFT.name, RIGHT.name, TF.name].contains(&t.name)).map(|topic| {
+        let also = if topic.name == POSE.name { " and /tf" } else { "" };
+        let spec = PortSpec {
+            name: topic.param.into(),
+            ty: topic.carries.port_type(),
+            required: false,
+            same_as: None,
+            doc: format!("{}: {}{also}", topic.doc, topic.name).into(),
+        };
+        (spec, Records::Topic(topic))
+    });
+    let declared = PortSpec::new(
         "messages",
         PortType::Any,
-        "",
         "Messages of declared types (statuses, gyroscope, magnetic field, plugins' types), each on its type's topic with its schema",
-    ),
-];
+    );
+    std::iter::once((pairs, Records::Pairs))
+        .chain(own)
+        .chain(std::iter::once((declared, Records::Declared)))
+        .map(|(spec, records)| (spec.optional(), records))
+        .collect()
+}
 
 impl BuiltinOperator for McapRecord {
     const NAME: &'static str = "mcap.record";
     const KIND: NodeKind = NodeKind::Sink;
 
     fn inputs() -> Vec<PortSpec> {
-        INPUTS.iter().map(|(name, ty, _, doc)| PortSpec::new(name, *ty, doc).optional()).collect()
+        inputs().into_iter().map(|(spec, _)| spec).collect()
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
@@ -194,7 +202,8 @@ impl BuiltinOperator for McapRecord {
             WhenFull::Drop => true,
         };
         let (tx, rx) = crossbeam_channel::bounded::<(usize, Message)>(self.buffer);
-        let mut topics = TopicWriter { writer, channels: HashMap::new(), images: self.images, written: 0 };
+        let records = inputs().into_iter().map(|(_, records)| records).collect();
+        let mut topics = TopicWriter { writer, channels: HashMap::new(), images: self.images, written: 0, records };
         let thread = std::thread::Builder::new()
             .name(format!("flow:{}:writer", ctx.node))
             .spawn(move || {
@@ -273,6 +282,8 @@ struct TopicWriter {
     channels: HashMap<&'static str, u16>,
     images: ImageEncoding,
     written: u64,
+    /// What each input records to.
+    records: Vec<Records>,
 }
 
 impl TopicWriter {
@@ -319,15 +330,14 @@ impl TopicWriter {
         self.raw(id, log_ns, publish_ns, &data)
     }
 
-    fn put_json(
+    fn put_json<T: JsonRecord>(
         &mut self,
         topic: &'static str,
-        schema: (&str, &str),
         log_ns: i64,
-        value: serde_json::Value,
+        record: &T,
     ) -> Result<(), Box<dyn std::error::Error>> {
-        let id = self.channel(topic, (schema.0.into(), "jsonschema".into(), schema.1.as_bytes().to_vec()), "json")?;
-        self.raw(id, log_ns, log_ns, &serde_json::to_vec(&value)?)
+        let id = self.channel(topic, (T::SCHEMA.into(), "jsonschema".into(), T::schema()), "json")?;
+        self.raw(id, log_ns, log_ns, &serde_json::to_vec(record)?)
     }
 
     fn raw(
@@ -355,7 +365,7 @@ impl TopicWriter {
         capture_ns: i64,
         image: &Image,
     ) -> Result<(), Box<dyn std::error::Error>> {
-        let frame_id = if topic == super::RIGHT { "camera_right" } else { "camera_left" }.to_string();
+        let frame_id = if topic == RIGHT.name { "camera_right" } else { "camera_left" }.to_string();
         match self.images {
             ImageEncoding::Raw => {
                 let encoding = match image.format() {
@@ -404,7 +414,7 @@ impl TopicWriter {
             pose: Some(Pose { position: Some(position), orientation: Some(orientation) }),
         };
         self.put(topic, stamp, stamp, &in_frame)?;
-        if topic == super::POSE {
+        if topic == POSE.name {
             let transform = FrameTransform {
                 timestamp: Some(foxglove_time(stamp)),
                 parent_frame_id: pose.frame.to_string(),
@@ -412,7 +422,7 @@ impl TopicWriter {
                 translation: Some(position),
                 rotation: Some(orientation),
             };
-            self.put(super::TF, stamp, stamp, &transform)?;
+            self.put(TF.name, stamp, stamp, &transform)?;
         }
         Ok(())
     }
@@ -427,22 +437,33 @@ impl TopicWriter {
 
     fn write(&mut self, input: usize, msg: &Message) -> Result<(), Box<dyn std::error::Error>> {
         let stamp = msg.header.stamp.nanos;
-        let (port, _, topic, _) = INPUTS[input];
+        let records = self.records.get(input).copied().ok_or("a message on an input mcap.record lacks")?;
+        let topic = match records {
+            Records::Topic(topic) => topic.name,
+            Records::Pairs | Records::Declared => "",
+        };
         match &msg.payload {
             Payload::Stereo(pair) => {
-                self.image(super::LEFT, stamp, stamp, &pair.left)?;
-                self.image(super::RIGHT, stamp, stamp + pair.skew_ns.unwrap_or(0), &pair.right)
+                self.image(LEFT.name, stamp, stamp, &pair.left)?;
+                self.image(RIGHT.name, stamp, stamp + pair.skew_ns.unwrap_or(0), &pair.right)
             }
             Payload::Image(image) => self.image(topic, stamp, stamp, image),
             Payload::Pose(pose) => self.pose(topic, stamp, pose),
             Payload::Orientation(o) => {
                 let q = o.rotation;
-                let value = json!({ "timestamp_ns": stamp, "x": q.i, "y": q.j, "z": q.k, "w": q.w, "accuracy_rad": o.accuracy_rad });
-                self.put_json(topic, ("flow.RotationVector", super::ROTATION_VECTOR_SCHEMA), stamp, value)
+                let record = RotationVector {
+                    timestamp_ns: Some(stamp),
+                    x: q.i,
+                    y: q.j,
+                    z: q.k,
+                    w: q.w,
+                    accuracy_rad: o.accuracy_rad,
+                };
+                self.put_json(topic, stamp, &record)
             }
             Payload::Acceleration(a) => {
-                let value = json!({ "timestamp_ns": stamp, "x": a.linear.x, "y": a.linear.y, "z": a.linear.z });
-                self.put_json(topic, ("flow.LinearAcceleration", super::LINEAR_ACCELERATION_SCHEMA), stamp, value)
+                let a = a.linear;
+                self.put_json(topic, stamp, &LinearAcceleration { timestamp_ns: Some(stamp), x: a.x, y: a.y, z: a.z })
             }
             Payload::Gps(fix) => {
                 // LocationFix covariance: diagonal, from the reported accuracy (1 sigma).
@@ -465,17 +486,8 @@ impl TopicWriter {
                 };
                 self.put(topic, stamp, stamp, &location)
             }
-            Payload::Verdict(v) => {
-                let value = json!({
-                    "frame_seq": v.frame_seq,
-                    "density": v.density,
-                    "kept": v.kept,
-                    "skew_ms": v.skew_ns.map(|s| s as f64 / 1e6),
-                });
-                self.put_json(topic, ("flow.FrameVerdict", super::VERDICT_SCHEMA), stamp, value)
-            }
             Payload::Typed(typed) => self.typed(stamp, typed),
-            other => Err(format!("input `{port}` cannot record a {} message", other.port_type()).into()),
+            other => Err(format!("input {input} cannot record a {} message", other.port_type()).into()),
         }
     }
 }

@@ -1,8 +1,7 @@
 //! `mcap.replay`: plays an MCAP recording (ours, or a ROS 2 bag) into a graph.
 
 use std::cmp::{Ordering, Reverse};
-use std::collections::BTreeMap;
-use std::collections::BinaryHeap;
+use std::collections::{BTreeMap, BinaryHeap, HashMap};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -19,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use super::info::loss_report;
 use super::read::{Located, McapReader, ReadOptions};
+use super::topics::{self as table, Carries, JsonRecord, LinearAcceleration, RotationVector};
 use super::{nanos, ros2};
 use flow_engine::diagnostic::nearest;
 
@@ -123,7 +123,7 @@ mod topics {
     macro_rules! defaults {
         ($($name:ident = $topic:ident),* $(,)?) => {$(
             pub fn $name() -> String {
-                super::super::$topic.into()
+                super::super::topics::$topic.name.into()
             }
         )*};
     }
@@ -214,6 +214,7 @@ impl BuiltinOperator for McapReplay {
         let expected = expected_messages(&reader, &self);
         Ok(NodeImpl::Source(Box::new(Replay {
             path,
+            routes: self.routes(),
             config: self,
             reader: None,
             loop_index: 0,
@@ -233,21 +234,42 @@ impl BuiltinOperator for McapReplay {
 
 impl McapReplay {
     /// The topic parameters, with their defaults.
-    fn topic_params(&self) -> [(&'static str, &str, String); 12] {
+    fn topic_params<'a>(&'a self) -> [(&'static str, &'a str, &'static str); 12] {
+        let param = |field: &'static str, topic: &'a str| (field, topic, table::by_param(field).map_or("", |t| t.name));
         [
-            ("left", &self.left, topics::left()),
-            ("right", &self.right, topics::right()),
-            ("image", &self.image, topics::image()),
-            ("pose", &self.pose, topics::pose()),
-            ("truth", &self.truth, topics::truth()),
-            ("orientation", &self.orientation, topics::orientation()),
-            ("acceleration", &self.acceleration, topics::acceleration()),
-            ("gps", &self.gps, topics::gps()),
-            ("true_orientation", &self.true_orientation, topics::true_orientation()),
-            ("true_acceleration", &self.true_acceleration, topics::true_acceleration()),
-            ("true_gps", &self.true_gps, topics::true_gps()),
-            ("imu", &self.imu, String::new()),
+            param("left", &self.left),
+            param("right", &self.right),
+            param("image", &self.image),
+            param("pose", &self.pose),
+            param("truth", &self.truth),
+            param("orientation", &self.orientation),
+            param("acceleration", &self.acceleration),
+            param("gps", &self.gps),
+            param("true_orientation", &self.true_orientation),
+            param("true_acceleration", &self.true_acceleration),
+            param("true_gps", &self.true_gps),
+            param("imu", &self.imu),
         ]
+    }
+
+    /// Where each topic this replay reads goes; the first parameter naming a topic wins.
+    fn routes(&self) -> HashMap<String, Route> {
+        let mut routes = HashMap::new();
+        for (param, topic, _) in self.topic_params() {
+            let route = match param {
+                "left" => Route::Left,
+                "right" => Route::Right,
+                "imu" => Route::Imu,
+                _ => match (Out::ALL.iter().find(|o| o.spec().name == param), table::by_param(param)) {
+                    (Some(out), Some(entry)) => Route::Read(*out, entry.carries),
+                    _ => continue,
+                },
+            };
+            if !topic.is_empty() {
+                routes.entry(topic.to_owned()).or_insert(route);
+            }
+        }
+        routes
     }
 
     /// A topic the graph names that the recording lacks is a mistake (a run
@@ -262,7 +284,7 @@ impl McapReplay {
         let names = || known.keys().map(String::as_str);
         let params = self.topic_params();
         for (param, topic, default) in &params {
-            if !topic.is_empty() && *topic != default && !known.contains_key(*topic) {
+            if !topic.is_empty() && topic != default && !known.contains_key(*topic) {
                 problems.push(BuildError::param(param, format!("the recording has no topic `{topic}`")).help(
                     match nearest(topic, names()) {
                         Some(near) => format!("did you mean `{near}`? The recording's topics: {}", listing()),
@@ -286,19 +308,19 @@ impl McapReplay {
 /// How many messages a finished recording will give, from its summary.
 fn expected_messages(reader: &McapReader, config: &McapReplay) -> Option<u64> {
     let counts = reader.summary_counts()?;
-    let count = |topic: &str| counts.get(topic).copied().unwrap_or(0);
-    let topics = [
-        &config.image,
-        &config.pose,
-        &config.truth,
-        &config.orientation,
-        &config.acceleration,
-        &config.gps,
-        &config.true_orientation,
-        &config.true_acceleration,
-        &config.true_gps,
-    ];
-    let per_loop = count(&config.left) + topics.iter().map(|t| count(t)).sum::<u64>() + 2 * count(&config.imu);
+    let per_loop: u64 = config
+        .routes()
+        .iter()
+        .map(|(topic, route)| {
+            let count = counts.get(topic).copied().unwrap_or(0);
+            match route {
+                // A pair is one message; an IMU sample two.
+                Route::Right => 0,
+                Route::Imu => 2 * count,
+                Route::Left | Route::Read(..) => count,
+            }
+        })
+        .sum();
     Some(per_loop * config.loops as u64)
 }
 
@@ -311,9 +333,24 @@ struct Captured {
     log_time: u64,
 }
 
+/// Where a topic's messages go.
+#[derive(Debug, Clone, Copy)]
+enum Route {
+    /// Left images, paired into `stereo`.
+    Left,
+    /// Right images, likewise.
+    Right,
+    /// ROS 2 Imu samples: `orientation` and `acceleration`.
+    Imu,
+    /// Decoded as the table says, on this output.
+    Read(Out, Carries),
+}
+
 struct Replay {
     path: PathBuf,
     config: McapReplay,
+    /// Topic → where its messages go.
+    routes: HashMap<String, Route>,
     reader: Option<McapReader>,
     loop_index: u32,
     /// Added to stamps so they keep increasing across loops.
@@ -475,67 +512,77 @@ impl Replay {
         };
         let wrong =
             |output: &str| format!("topic `{topic}` has schema `{schema}`, which mcap.replay cannot read as {output}");
-        let c = &self.config;
-        if topic == c.left || topic == c.right {
-            let (image, capture_ns) = decode_image(schema, data).ok_or_else(|| wrong("an image"))??;
-            let captured = Captured { image, capture_ns, stamp_ns: stamp_of(capture_ns), log_time: message.log_time };
-            if topic == c.left {
-                self.pending_left = Some(captured);
-            } else {
-                self.pending_right = Some(captured);
+        let Some(route) = self.routes.get(topic).copied() else { return Ok(SourceStatus::Continue) };
+        let (port, carries) = match route {
+            Route::Left | Route::Right => {
+                let (image, capture_ns) = decode_image(schema, data).ok_or_else(|| wrong("an image"))??;
+                let captured =
+                    Captured { image, capture_ns, stamp_ns: stamp_of(capture_ns), log_time: message.log_time };
+                match route {
+                    Route::Left => self.pending_left = Some(captured),
+                    _ => self.pending_right = Some(captured),
+                }
+                return self.pair(out);
             }
-            return self.pair(out);
-        }
-        let (port, stamp, payload) = if topic == c.image {
-            let (image, capture_ns) = decode_image(schema, data).ok_or_else(|| wrong("an image"))??;
-            (Out::Image, stamp_of(capture_ns), Payload::Image(image))
-        } else if topic == c.pose || topic == c.truth {
-            if schema != "foxglove.PoseInFrame" {
-                return Err(wrong("a pose").into());
+            Route::Imu => {
+                if schema != "sensor_msgs/msg/Imu" {
+                    return Err(wrong("an IMU sample").into());
+                }
+                let imu: ros2::Imu = ros2::decode(data)?;
+                let q = &imu.orientation;
+                let a = &imu.linear_acceleration;
+                let stamp = self.stamp(stamp_of(imu.header.stamp.nanos()));
+                let rotation = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z));
+                out.send_at(
+                    Out::Orientation,
+                    stamp,
+                    Payload::Orientation(Orientation { rotation, accuracy_rad: None }),
+                )?;
+                out.send_at(
+                    Out::Acceleration,
+                    stamp,
+                    Payload::Acceleration(Acceleration { linear: Vector3::new(a.x, a.y, a.z) }),
+                )?;
+                return Ok(SourceStatus::Continue);
             }
-            let pose = PoseInFrame::decode(data)?;
-            let port = if topic == c.pose { Out::Pose } else { Out::Truth };
-            let header = pose.timestamp.as_ref().map_or(message.log_time as i64, nanos);
-            (port, stamp_of(header), Payload::Pose(Arc::new(pose_from(&pose))))
-        } else if (topic == c.orientation || topic == c.true_orientation) && schema == "flow.RotationVector" {
-            let v: serde_json::Value = serde_json::from_slice(data)?;
-            let q = |k: &str| v[k].as_f64().ok_or_else(|| format!("{topic}: `{k}` is missing"));
-            let rotation = UnitQuaternion::from_quaternion(Quaternion::new(q("w")?, q("x")?, q("y")?, q("z")?));
-            let orientation = Orientation { rotation, accuracy_rad: v["accuracy_rad"].as_f64() };
-            let port = if topic == c.orientation { Out::Orientation } else { Out::TrueOrientation };
-            (port, stamp_of(v["timestamp_ns"].as_i64().unwrap_or(log_stamp)), Payload::Orientation(orientation))
-        } else if (topic == c.acceleration || topic == c.true_acceleration) && schema == "flow.LinearAcceleration" {
-            let v: serde_json::Value = serde_json::from_slice(data)?;
-            let a = |k: &str| v[k].as_f64().ok_or_else(|| format!("{topic}: `{k}` is missing"));
-            let linear = Vector3::new(a("x")?, a("y")?, a("z")?);
-            let port = if topic == c.acceleration { Out::Acceleration } else { Out::TrueAcceleration };
-            (
-                port,
-                stamp_of(v["timestamp_ns"].as_i64().unwrap_or(log_stamp)),
-                Payload::Acceleration(Acceleration { linear }),
-            )
-        } else if topic == c.gps || topic == c.true_gps {
-            let (fix, header) = decode_gps(schema, data).ok_or_else(|| wrong("a GPS fix"))??;
-            let port = if topic == c.gps { Out::Gps } else { Out::TrueGps };
-            (port, stamp_of(header.unwrap_or(message.log_time as i64)), Payload::Gps(Arc::new(fix)))
-        } else if !c.imu.is_empty() && topic == c.imu {
-            if schema != "sensor_msgs/msg/Imu" {
-                return Err(wrong("an IMU sample").into());
+            Route::Read(port, carries) => (port, carries),
+        };
+        let (stamp, payload) = match carries {
+            Carries::Image => {
+                let (image, capture_ns) = decode_image(schema, data).ok_or_else(|| wrong("an image"))??;
+                (stamp_of(capture_ns), Payload::Image(image))
             }
-            let imu: ros2::Imu = ros2::decode(data)?;
-            let q = &imu.orientation;
-            let a = &imu.linear_acceleration;
-            let stamp = self.stamp(stamp_of(imu.header.stamp.nanos()));
-            let rotation = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z));
-            out.send_at(Out::Orientation, stamp, Payload::Orientation(Orientation { rotation, accuracy_rad: None }))?;
-            out.send_at(
-                Out::Acceleration,
-                stamp,
-                Payload::Acceleration(Acceleration { linear: Vector3::new(a.x, a.y, a.z) }),
-            )?;
-            return Ok(SourceStatus::Continue);
-        } else {
-            return Ok(SourceStatus::Continue);
+            Carries::Pose => {
+                if schema != "foxglove.PoseInFrame" {
+                    return Err(wrong("a pose").into());
+                }
+                let pose = PoseInFrame::decode(data)?;
+                let header = pose.timestamp.as_ref().map_or(message.log_time as i64, nanos);
+                (stamp_of(header), Payload::Pose(Arc::new(pose_from(&pose))))
+            }
+            Carries::RotationVector => {
+                if schema != RotationVector::SCHEMA {
+                    return Err(wrong("a rotation vector").into());
+                }
+                let v: RotationVector = serde_json::from_slice(data)?;
+                let rotation = UnitQuaternion::from_quaternion(Quaternion::new(v.w, v.x, v.y, v.z));
+                let orientation = Orientation { rotation, accuracy_rad: v.accuracy_rad };
+                (stamp_of(v.timestamp_ns.unwrap_or(log_stamp)), Payload::Orientation(orientation))
+            }
+            Carries::LinearAcceleration => {
+                if schema != LinearAcceleration::SCHEMA {
+                    return Err(wrong("a linear acceleration").into());
+                }
+                let v: LinearAcceleration = serde_json::from_slice(data)?;
+                let linear = Vector3::new(v.x, v.y, v.z);
+                (stamp_of(v.timestamp_ns.unwrap_or(log_stamp)), Payload::Acceleration(Acceleration { linear }))
+            }
+            Carries::Fix => {
+                let (fix, header) = decode_gps(schema, data).ok_or_else(|| wrong("a GPS fix"))??;
+                (stamp_of(header.unwrap_or(message.log_time as i64)), Payload::Gps(Arc::new(fix)))
+            }
+            // Not replayed: transforms follow the poses, and verdicts are a run's result.
+            Carries::Transform | Carries::Verdict => return Ok(SourceStatus::Continue),
         };
         let stamp = self.stamp(stamp);
         out.send_at(port, stamp, payload)?;

@@ -92,12 +92,6 @@ fn summary(payload: &Payload) -> Value {
             json!({ "left": image_summary(&pair.left), "right": image_summary(&pair.right), "skew_ns": pair.skew_ns })
         }
         Payload::Disparity(d) => json!({ "map": image_summary(&d.map), "density": d.density }),
-        Payload::Verdict(v) => json!({
-            "frame_seq": v.frame_seq,
-            "density": v.density,
-            "kept": v.kept,
-            "skew_ms": v.skew_ns.map(|s| s as f64 / 1e6),
-        }),
         Payload::Bytes(blob) => {
             // JSON payloads are shown as they are; others by digest.
             match serde_json::from_slice::<Value>(&blob.data) {

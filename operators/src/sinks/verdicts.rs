@@ -11,6 +11,8 @@ use flow_engine::{
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::transforms::density::FrameVerdict;
+
 use crate::output::OutputFile;
 
 use crate::eval::filter::CSV_HEADER;
@@ -29,7 +31,7 @@ impl BuiltinOperator for VerdictWrite {
     const KIND: NodeKind = NodeKind::Sink;
 
     fn inputs() -> Vec<PortSpec> {
-        vec![PortSpec::new("verdict", PortType::Verdict, "The density filter's verdicts")]
+        vec![PortSpec::new("verdict", PortType::of::<FrameVerdict>(), "The density filter's verdicts")]
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
@@ -51,8 +53,9 @@ struct VerdictWriter {
 
 impl Sink for VerdictWriter {
     fn consume(&mut self, _input: usize, msg: &Message) -> Result<(), NodeError> {
-        let Payload::Verdict(v) = &msg.payload else { return Err("verdict.write takes verdicts".into()) };
-        let skew = v.skew_ns.map(|s| format!("{:.3}", s as f64 / 1e6)).unwrap_or_default();
+        let Payload::Typed(typed) = &msg.payload else { return Err("verdict.write takes verdicts".into()) };
+        let v = typed.get::<FrameVerdict>()?;
+        let skew = v.skew_ms.map(|s| format!("{s:.3}")).unwrap_or_default();
         let stamp = msg.header.stamp.nanos as f64 / 1e9;
         writeln!(self.out, "{stamp:.9},{},{:.4},{},{skew}", v.frame_seq, v.density, v.kept as u8)?;
         Ok(())

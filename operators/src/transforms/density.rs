@@ -3,10 +3,9 @@
 
 use std::collections::VecDeque;
 
-use flow_engine::payload::FrameVerdict;
 use flow_engine::{
-    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Ports, Transform,
+    BuildContext, BuildError, BuiltinOperator, Message, MessageKind, NodeError, NodeImpl, NodeKind, Outputs, Payload,
+    PortSpec, PortType, Ports, Transform,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -40,6 +39,25 @@ impl Default for DensityFilter {
     }
 }
 
+/// The filter's decision about one frame (its `verdict` output).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct FrameVerdict {
+    /// Sequence number of the frame judged.
+    pub frame_seq: u64,
+    /// The frame's disparity density, percent.
+    pub density: f32,
+    /// Whether the frame was kept.
+    pub kept: bool,
+    /// The pair's skew (right minus left capture time), ms, where known.
+    pub skew_ms: Option<f64>,
+}
+
+impl MessageKind for FrameVerdict {
+    const NAME: &'static str = "verdict";
+    const SCHEMA: &'static str = "flow.FrameVerdict";
+    const TOPIC: &'static str = "/filter/verdict";
+}
+
 flow_engine::ports! {
     /// What `filter.density` takes.
     enum In {
@@ -53,7 +71,7 @@ flow_engine::ports! {
     enum Out {
         Stereo => PortSpec::new("stereo", PortType::Stereo, "Kept pairs"),
         Disparity => PortSpec::new("disparity", PortType::Disparity, "Disparities of kept pairs"),
-        Verdict => PortSpec::new("verdict", PortType::Verdict, "Every frame's density and whether it was kept"),
+        Verdict => PortSpec::new("verdict", PortType::of::<FrameVerdict>(), "Every frame's density and whether it was kept"),
     }
 }
 
@@ -145,8 +163,9 @@ impl Transform for Filter {
             }
             out.send(Out::Disparity, msg.payload.clone())?;
         }
-        let verdict = FrameVerdict { frame_seq: msg.header.seq, density: disparity.density, kept, skew_ns };
-        out.send(Out::Verdict, Payload::Verdict(verdict))?;
+        let skew_ms = skew_ns.map(|s| s as f64 / 1e6);
+        let verdict = FrameVerdict { frame_seq: msg.header.seq, density: disparity.density, kept, skew_ms };
+        out.send(Out::Verdict, Payload::typed(verdict))?;
         Ok(())
     }
 }

@@ -68,12 +68,7 @@ mod tests {
         assert_eq!(out.captured()[0].1.payload, Payload::Scalar(7.0));
         assert_eq!(out.captured()[0].1.header.stamp, msg.header.stamp, "the stamp travels with the data");
         let wrong = Message {
-            payload: Payload::Verdict(flow_engine::payload::FrameVerdict {
-                frame_seq: 0,
-                density: 1.0,
-                kept: true,
-                skew_ns: None,
-            }),
+            payload: Payload::Bytes(flow_engine::payload::Blob { schema: "x".into(), data: bytes::Bytes::new() }),
             ..msg
         };
         assert!(scale.process(0, &wrong, &mut out).is_err());

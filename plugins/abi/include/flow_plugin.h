@@ -34,7 +34,7 @@ extern "C" {
 #define FLOW_PORT_ACCELERATION 5u
 #define FLOW_PORT_GPS 6u
 #define FLOW_PORT_POINTCLOUD 7u
-#define FLOW_PORT_VERDICT 8u
+#define FLOW_PORT_VERDICT 8u /* reserved: ABI v1's verdicts; since v2 a TYPED "verdict" */
 #define FLOW_PORT_BYTES 9u
 #define FLOW_PORT_SCALAR 10u
 #define FLOW_PORT_ANY 11u
@@ -189,15 +189,6 @@ typedef struct FlowPointCloud {
     uint64_t count;
 } FlowPointCloud;
 
-typedef struct FlowVerdict {
-    uint64_t frame_seq;
-    float density;
-    uint32_t kept;
-    uint32_t has_skew;
-    uint32_t reserved;
-    int64_t skew_ns;
-} FlowVerdict;
-
 typedef struct FlowBytes {
     const char *schema;
     const uint8_t *data;
@@ -219,7 +210,6 @@ typedef union FlowPayload {
     double acceleration[3];
     FlowGps gps;
     FlowPointCloud pointcloud;
-    FlowVerdict verdict;
     FlowBytes bytes;
     double scalar;
     FlowTyped typed;

@@ -46,7 +46,8 @@ pub mod port_type {
     pub const GPS: u32 = 6;
     /// A point cloud.
     pub const POINTCLOUD: u32 = 7;
-    /// A frame verdict.
+    /// Reserved: ABI v1's frame verdicts. Verdicts are a declared type since
+    /// v2 (`TYPED`, type name `verdict`); the host refuses this code.
     pub const VERDICT: u32 = 8;
     /// Bytes with a schema name.
     pub const BYTES: u32 = 9;
@@ -345,24 +346,6 @@ pub struct FlowPointCloud {
     pub count: u64,
 }
 
-/// A frame verdict.
-#[repr(C)]
-#[derive(Clone, Copy)]
-pub struct FlowVerdict {
-    /// Sequence number of the frame judged.
-    pub frame_seq: u64,
-    /// Density, percent.
-    pub density: f32,
-    /// 1 if kept.
-    pub kept: u32,
-    /// 1 if `skew_ns` is known.
-    pub has_skew: u32,
-    /// Padding, zero.
-    pub reserved: u32,
-    /// The pair's skew, ns.
-    pub skew_ns: i64,
-}
-
 /// Bytes with a schema name.
 #[repr(C)]
 #[derive(Clone, Copy)]
@@ -407,8 +390,6 @@ pub union FlowPayload {
     pub gps: FlowGps,
     /// `POINTCLOUD`.
     pub pointcloud: FlowPointCloud,
-    /// `VERDICT`.
-    pub verdict: FlowVerdict,
     /// `BYTES`.
     pub bytes: FlowBytes,
     /// `SCALAR`.

@@ -25,8 +25,6 @@ pub enum PortType {
     Gps,
     /// A point cloud.
     PointCloud,
-    /// A frame verdict.
-    Verdict,
     /// Bytes with a schema name.
     Bytes,
     /// A number.
@@ -52,7 +50,6 @@ impl PortType {
             PortType::Acceleration => c::ACCELERATION,
             PortType::Gps => c::GPS,
             PortType::PointCloud => c::POINTCLOUD,
-            PortType::Verdict => c::VERDICT,
             PortType::Bytes => c::BYTES,
             PortType::Scalar => c::SCALAR,
             PortType::Any => c::ANY,

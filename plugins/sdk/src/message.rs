@@ -178,17 +178,6 @@ pub enum Payload<'a> {
         /// r, g, b.
         colors: &'a [[u8; 3]],
     },
-    /// A frame verdict.
-    Verdict {
-        /// The frame judged.
-        frame_seq: u64,
-        /// Its density, percent.
-        density: f32,
-        /// Kept or dropped.
-        kept: bool,
-        /// The pair's skew, ns, where known.
-        skew_ns: Option<i64>,
-    },
     /// Bytes with a schema name.
     Bytes {
         /// Schema.
@@ -280,12 +269,6 @@ impl<'a> Message<'a> {
                         colors: items(p.pointcloud.colors.cast(), n),
                     }
                 }
-                abi::port_type::VERDICT => Payload::Verdict {
-                    frame_seq: p.verdict.frame_seq,
-                    density: p.verdict.density,
-                    kept: p.verdict.kept != 0,
-                    skew_ns: (p.verdict.has_skew != 0).then_some(p.verdict.skew_ns),
-                },
                 abi::port_type::BYTES => {
                     Payload::Bytes { schema: text(p.bytes.schema), data: items(p.bytes.data, p.bytes.len as usize) }
                 }
@@ -368,19 +351,6 @@ impl Payload<'_> {
                         points: points.as_ptr().cast(),
                         colors: colors.as_ptr().cast(),
                         count: points.len().min(colors.len()) as u64,
-                    },
-                },
-            ),
-            Payload::Verdict { frame_seq, density, kept, skew_ns } => (
-                abi::port_type::VERDICT,
-                abi::FlowPayload {
-                    verdict: abi::FlowVerdict {
-                        frame_seq,
-                        density,
-                        kept: kept as u32,
-                        has_skew: skew_ns.is_some() as u32,
-                        reserved: 0,
-                        skew_ns: skew_ns.unwrap_or(0),
                     },
                 },
             ),
