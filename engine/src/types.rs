@@ -13,10 +13,10 @@
 //! [`MessageType`] is a copyable pointer and two declarations of one name are
 //! one type (and must agree on its schema).
 
-use std::any::Any;
+use std::any::{Any, TypeId};
 use std::collections::HashMap;
 use std::fmt;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 
 use bytes::Bytes;
 use schemars::JsonSchema;
@@ -60,7 +60,8 @@ pub struct TypeDecl {
 /// to encode, decode and print a value.
 pub struct TypeInfo {
     decl: TypeDecl,
-    codec: Option<Codec>,
+    /// Set once a Rust type declares it (before any plugin does, for flow's own).
+    codec: OnceLock<Codec>,
 }
 
 /// A Rust message value of any declared type.
@@ -68,6 +69,7 @@ type AnyValue = dyn Any + Send + Sync;
 
 /// Type-erased serde for one Rust [`MessageKind`].
 struct Codec {
+    rust: TypeId,
     encode: fn(&AnyValue) -> Result<Vec<u8>, String>,
     decode: fn(&[u8]) -> Result<Arc<AnyValue>, String>,
 }
@@ -130,7 +132,7 @@ fn describe_schema(decl: &TypeDecl) -> String {
     format!("`{}` ({} schema, {} messages)", decl.schema_name, decl.schema_encoding, decl.message_encoding)
 }
 
-fn intern(decl: TypeDecl, codec: Option<Codec>) -> Result<MessageType, TypeConflict> {
+fn intern(decl: TypeDecl) -> Result<MessageType, TypeConflict> {
     let mut types = TYPES.lock().unwrap_or_else(|p| p.into_inner());
     let types = types.get_or_insert_with(HashMap::new);
     if let Some(existing) = types.get(&decl.name) {
@@ -149,7 +151,7 @@ fn intern(decl: TypeDecl, codec: Option<Codec>) -> Result<MessageType, TypeConfl
         }
         return Ok(MessageType(existing));
     }
-    let info: &'static TypeInfo = Box::leak(Box::new(TypeInfo { decl, codec }));
+    let info: &'static TypeInfo = Box::leak(Box::new(TypeInfo { decl, codec: OnceLock::new() }));
     types.insert(info.decl.name.clone(), info);
     Ok(MessageType(info))
 }
@@ -174,9 +176,16 @@ impl MessageType {
     ///
     /// # Panics
     /// If a plugin declared `T::NAME` with another schema before any Rust
-    /// code used `T`: built-in types are used when operators register, before
-    /// plugins load, so that is a bug in flow.
+    /// code used `T` (built-in types are used when operators register, before
+    /// plugins load), or two Rust types share a name: bugs in flow.
     pub fn of<T: MessageKind>() -> Self {
+        // Every message sent calls this: after the first, a lookup.
+        if let Some(ty) = Self::named(T::NAME)
+            && let Some(codec) = ty.0.codec.get()
+        {
+            assert!(codec.rust == TypeId::of::<T>(), "two Rust types declare the message type `{}`", T::NAME);
+            return ty;
+        }
         let decl = TypeDecl {
             name: T::NAME.into(),
             schema_name: T::SCHEMA.into(),
@@ -187,17 +196,20 @@ impl MessageType {
             capacity: T::CAPACITY,
             origin: "built-in".into(),
         };
-        let codec = Codec { encode: encode_as::<T>, decode: decode_as::<T> };
-        match intern(decl, Some(codec)) {
-            Ok(ty) => ty,
-            Err(conflict) => panic!("{conflict}"),
-        }
+        let ty = intern(decl).unwrap_or_else(|conflict| panic!("{conflict}"));
+        let codec = ty.0.codec.get_or_init(|| Codec {
+            rust: TypeId::of::<T>(),
+            encode: encode_as::<T>,
+            decode: decode_as::<T>,
+        });
+        assert!(codec.rust == TypeId::of::<T>(), "two Rust types declare the message type `{}`", T::NAME);
+        ty
     }
 
     /// Declares a type known only by its schema (a plugin's), or finds the
     /// one already declared with that name and schema.
     pub fn declare(decl: TypeDecl) -> Result<Self, TypeConflict> {
-        intern(decl, None)
+        intern(decl)
     }
 
     /// The type declared as `name`, if any.
@@ -297,7 +309,7 @@ impl Typed {
         match &self.repr {
             Repr::Encoded(bytes) => Ok(bytes.clone()),
             Repr::Value(value) => {
-                let codec = self.ty.0.codec.as_ref().ok_or("a value of a type without a codec")?;
+                let codec = self.ty.0.codec.get().ok_or("a value of a type without a codec")?;
                 (codec.encode)(value.as_ref()).map(Bytes::from)
             }
         }
@@ -318,7 +330,7 @@ impl Typed {
 
     /// Checks that encoded bytes decode as the type's Rust value, where it has one.
     pub fn validate(&self) -> Result<(), String> {
-        match (&self.repr, &self.ty.0.codec) {
+        match (&self.repr, self.ty.0.codec.get()) {
             (Repr::Encoded(bytes), Some(codec)) => (codec.decode)(bytes).map(|_| ()),
             _ => Ok(()),
         }
