@@ -1,13 +1,17 @@
 //! # flow-engine
 //!
-//! The core of flow: graph files ([`spec`]), their checking against the
-//! operators ([`plan`]), typed messages ([`payload`], [`message`]), bounded
-//! edge queues ([`queue`]), the timestamp-ordered input merge, the
-//! thread-per-node [`scheduler`], and the [`metrics`] every run reports.
+//! The core of flow: graph files ([`spec`]) and graphs built in code
+//! ([`builder`]), their checking against the operators ([`plan`]), typed
+//! messages ([`payload`], [`message`]) and the types operators and plugins
+//! declare ([`types`]), named ports ([`ports`]), bounded edge queues
+//! ([`queue`]), the timestamp-ordered input merge, the thread-per-node
+//! [`scheduler`], the plugin host ([`plugin`]) and the [`metrics`] every run
+//! reports.
 //!
 //! It knows no concrete operator and never depends on OpenCV: built-in
 //! operators live in `flow-operators`, custom ones in plugins; both register
-//! an [`operator::OperatorDescriptor`] in a [`operator::Registry`].
+//! an [`operator::OperatorDescriptor`] in a [`operator::Registry`], and
+//! declare the message types they add where they live.
 
 #![warn(missing_docs)]
 

@@ -32,6 +32,11 @@
 //! flow_plugin_sdk::export_plugin!("example", [AtLeast]);
 //! ```
 //!
+//! Ports of flow's declared message types (`vo.status`, `gyroscope`, ...)
+//! and of types the plugin declares itself are `PortType::Typed(name)`; their
+//! messages arrive as `Payload::Typed` bytes (JSON for flow's own). Declare
+//! the plugin's types in [`export_plugin!`] with [`TypeDecl`].
+//!
 //! Panics inside an operator are caught at the boundary and become that
 //! node's error. Messages are borrowed views: forwarding an input image, or
 //! emitting one built in [`Emitter::alloc`]'s buffer, copies no pixels.
