@@ -111,3 +111,15 @@ fn checking_a_long_chain_needs_no_deep_stack() {
         .expect("no stack overflow");
     assert_eq!(checked.unwrap(), 20_000);
 }
+
+#[test]
+fn an_error_inside_a_parameter_points_at_the_element() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = "[nodes.cam]\nop = \"test.pattern\"\n[nodes.fuse]\nop = \"fusion\"\nmode = \"vo\"\norigin = [1.0, \"north\", 3.0]\ninputs.motion = \"vo.motion\"\n[nodes.vo]\nop = \"vo.stereo\"\ncalibration = \"none.yaml\"\ninputs.stereo = \"cam.stereo\"\n";
+    std::fs::write(dir.path().join("g.toml"), graph).unwrap();
+    let output = common::flow_in(dir.path(), &["check", "g.toml"]);
+    assert_eq!(output.status.code(), Some(1));
+    let text = common::stderr(&output);
+    assert!(text.contains("`origin[1]`: invalid type: string \"north\", expected f64"), "{text}");
+    assert!(text.contains("g.toml:6:16"), "the element, not the `op` line:\n{text}");
+}

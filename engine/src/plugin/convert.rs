@@ -392,7 +392,11 @@ pub(super) unsafe fn payload_from_abi(raw: &abi::FlowMessage, buffers: &mut dyn 
 /// # Safety
 /// `data` must point to `len` readable bytes for the call.
 unsafe fn emitted_bytes(data: *const u8, len: u64, buffers: &mut dyn Buffers) -> Result<Bytes, String> {
-    let len = usize::try_from(len).map_err(|_| "an emitted length does not fit in memory")?;
+    // A corrupt length must not become a read across the plugin's memory.
+    let len = usize::try_from(len)
+        .ok()
+        .filter(|&len| len <= super::MAX_ALLOC)
+        .ok_or_else(|| format!("an emitted length of {len} bytes is beyond the 1 GiB limit"))?;
     if len == 0 {
         return Ok(Bytes::new());
     }

@@ -74,6 +74,10 @@ pub fn live_counts() -> (usize, usize) {
     (LIVE_STATES.load(Ordering::SeqCst), LIVE_BUFFERS.load(Ordering::SeqCst))
 }
 
+/// The largest buffer a plugin may ask the host for in one `alloc`, and the
+/// longest byte run it may emit: 1 GiB, far more than any frame.
+const MAX_ALLOC: usize = 1 << 30;
+
 /// The most operators one library may declare, and ports and parameters one
 /// operator may: far above any real plugin, and a bound on what a corrupt
 /// declaration can make the host read.

@@ -10,11 +10,8 @@ use flow_plugin_abi as abi;
 use libloading::Library;
 
 use super::convert::{Buffers, Kept, buffers_of, clock_from_code, payload_from_abi, slice_of, to_abi};
-use super::{EntryPoints, LIVE_BUFFERS, LIVE_STATES};
+use super::{EntryPoints, LIVE_BUFFERS, LIVE_STATES, MAX_ALLOC};
 
-/// The largest buffer a plugin may ask the host for in one `alloc`: 1 GiB,
-/// far more than any frame.
-const MAX_ALLOC: usize = 1 << 30;
 use crate::message::{Message, Timestamp};
 use crate::node::{NodeError, NodeImpl, Outputs, Sink, Transform};
 use crate::operator::BuildError;
