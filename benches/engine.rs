@@ -30,7 +30,7 @@ fn run(graph: &str, speed: Option<f64>) -> RunReport {
     let registry = flow_operators::builtin_registry();
     let spec = GraphSpec::parse(SourceFile { path: "bench.toml".into(), text: graph.into() }).unwrap();
     let plan = compile(spec, &registry).unwrap_or_else(|e| panic!("{e}"));
-    flow_engine::run(&plan, &RunOptions { speed, workers: None }).unwrap()
+    flow_engine::run(&plan, &RunOptions { speed, ..RunOptions::default() }).unwrap()
 }
 
 /// The same shape with nothing but threads and bounded channels.

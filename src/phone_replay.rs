@@ -47,6 +47,6 @@ pub fn phone_replay(registry: &Registry, args: &PhoneReplayArgs) -> anyhow::Resu
     let spec = graph.spec("<flow phone-replay>")?;
     let plan = compile(spec, registry).map_err(anyhow::Error::new)?;
     let speed = (!args.fast).then_some(args.speed);
-    let how = super::run::How::new(RunOptions { speed, workers: None }, args.quiet);
+    let how = super::run::How::new(RunOptions { speed, ..RunOptions::default() }, args.quiet);
     super::run::execute(&plan, &how)
 }

@@ -60,7 +60,7 @@ pub fn run(registry: &Registry, args: &RunArgs) -> anyhow::Result<ExitCode> {
     }
     let plan = super::load_plan(&args.graph, registry)?;
     let how = How {
-        options: RunOptions { speed, workers: args.workers },
+        options: RunOptions { speed, workers: args.workers, ..RunOptions::default() },
         quiet: args.quiet,
         metrics: args.metrics.clone(),
         stall: Duration::from_secs(args.stall_s),

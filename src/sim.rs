@@ -7,9 +7,10 @@ use anyhow::Context;
 use clap::Args;
 use flow_engine::operator::config_of;
 use flow_engine::{GraphBuilder, Registry, RunOptions, compile};
-use flow_operators::mcap::record::{ImageEncoding, McapRecord};
+use flow_operators::mcap::record::McapRecord;
 use flow_operators::sim::SimRig;
 use flow_operators::sim::scenario::SkewMode;
+use flow_operators::view::encode::ImageEncoding;
 
 /// Options of `flow sim`.
 #[derive(Debug, Args)]

@@ -232,7 +232,10 @@ fn with_fake_rig(graph: &str, port: u16, seconds: f64) -> String {
     let cams = &text[start..end];
     assert!(cams.contains("op = \"v4l2.stereo\""), "{graph}: {cams}");
     let fake = format!("[nodes.cams]\nop = \"test.cameras\"\nduration_s = {seconds}\n");
-    text.replace(cams, &fake).replace("port = 5555", &format!("port = {port}\nidle_exit_s = 1.0"))
+    // The live view on any free port, so parallel tests do not collide on 8765.
+    text.replace(cams, &fake)
+        .replace("port = 5555", &format!("port = {port}\nidle_exit_s = 1.0"))
+        .replace("op = \"foxglove.live\"", "op = \"foxglove.live\"\nport = 0")
 }
 
 #[test]

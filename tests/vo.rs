@@ -83,27 +83,7 @@ fn evo_reads(dir: &Path) {
 /// Simulates `seconds` of `scenario` with hardware-synchronised cameras and returns the VO's accuracy.
 fn simulated_without_skew(scenario: &str, seconds: &str) -> serde_json::Value {
     let dir = tempfile::tempdir().unwrap();
-    let sim = flow_in(
-        dir.path(),
-        &[
-            "sim",
-            scenario,
-            "--seconds",
-            seconds,
-            "--width",
-            "640",
-            "--height",
-            "360",
-            "--sync",
-            "hardware",
-            "--calibration",
-            "rig.yaml",
-            "-o",
-            "walk.mcap",
-            "-q",
-        ],
-    );
-    assert!(sim.status.success(), "{}", stderr(&sim));
+    common::simulate(dir.path(), scenario, seconds, (640, 360), &["--sync", "hardware"]);
     let graph = format!(
         "[nodes.replay]\nop = \"mcap.replay\"\npath = \"walk.mcap\"\n[nodes.rectify]\nop = \"rectify\"\ncalibration = \"rig.yaml\"\ninputs.stereo = \"replay.stereo\"\n{}",
         SINKS.replace("STEREO", "rectify.stereo").replace("TRUTH", "replay.truth")

@@ -19,6 +19,7 @@ pub mod builder;
 pub mod diagnostic;
 pub mod dot;
 pub mod files;
+pub mod live;
 mod merge;
 pub mod message;
 pub mod metrics;

@@ -25,6 +25,8 @@ pub(crate) struct MergeInput {
     /// The producing node's largest sent stamp.
     watermark: Arc<AtomicI64>,
     lateness: Option<Duration>,
+    /// Delivered as it arrives, outside the timestamp order (see `PortSpec::unordered`).
+    unordered: bool,
     /// Messages taken from the edge in one go, not yet looked at.
     buffer: VecDeque<Message>,
     head: Option<Message>,
@@ -33,7 +35,13 @@ pub(crate) struct MergeInput {
 
 impl MergeInput {
     pub(crate) fn new(port: usize, edge: Arc<Edge>, watermark: Arc<AtomicI64>, lateness: Option<Duration>) -> Self {
-        Self { port, edge, watermark, lateness, buffer: VecDeque::new(), head: None, done: false }
+        Self { port, edge, watermark, lateness, unordered: false, buffer: VecDeque::new(), head: None, done: false }
+    }
+
+    /// An input delivered as it arrives, never waited for.
+    pub(crate) fn unordered(mut self) -> Self {
+        self.unordered = true;
+        self
     }
 
     fn refill(&mut self) {
@@ -61,7 +69,7 @@ impl MergeInput {
     /// candidate (`stamp`, on port `index`); it may take a head meanwhile.
     fn may_precede(&mut self, stamp: i64, index: usize) -> bool {
         let my_index = self.port;
-        if self.head.is_some() || self.done {
+        if self.head.is_some() || self.done || self.unordered {
             return false;
         }
         // Ask to be woken by the producer's next watermark, then read it, then
@@ -114,6 +122,10 @@ impl Merge {
     pub(crate) fn poll(&mut self) -> Poll {
         loop {
             self.inputs.iter_mut().for_each(MergeInput::refill);
+            if let Some(index) = self.inputs.iter().position(|i| i.unordered && i.head.is_some()) {
+                let msg = self.inputs[index].head.take().expect("has a head");
+                return Poll::Ready(self.inputs[index].port, msg);
+            }
             let candidate = self
                 .inputs
                 .iter()
@@ -210,6 +222,22 @@ mod tests {
         .collect();
         assert_eq!(order, [(0, 1), (1, 2), (0, 3), (1, 3), (1, 4), (0, 5)]);
         assert!(matches!(merge.poll(), Poll::Ended));
+    }
+
+    #[test]
+    fn unordered_inputs_are_delivered_as_they_come_and_never_waited_for() {
+        let (a, b) = (edge(), edge());
+        a.push(msg(10));
+        b.push(msg(20));
+        let mut merge = Merge::new(vec![
+            MergeInput::new(0, a, watermark(i64::MIN), None).unordered(),
+            MergeInput::new(1, b.clone(), watermark(i64::MIN), None).unordered(),
+        ]);
+        assert!(matches!(merge.poll(), Poll::Ready(0, m) if m.header.stamp.nanos == 10));
+        assert!(matches!(merge.poll(), Poll::Ready(1, m) if m.header.stamp.nanos == 20));
+        b.push(msg(5));
+        assert!(matches!(merge.poll(), Poll::Ready(1, m) if m.header.stamp.nanos == 5), "older, still delivered");
+        assert!(matches!(merge.poll(), Poll::Pending(None)));
     }
 
     #[test]

@@ -13,7 +13,8 @@ use crate::payload::Payload;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Clock {
-    /// The host's monotonic clock (CLOCK_MONOTONIC), for live capture.
+    /// The engine's monotonic clock ([`engine_now_ns`]), for live capture;
+    /// recordings store it as Unix time ([`Timestamp::recorded_ns`]).
     Host,
     /// Unix time (CLOCK_REALTIME).
     Unix,
@@ -67,4 +68,31 @@ pub struct Message {
 pub fn engine_now_ns() -> u64 {
     static EPOCH: OnceLock<Instant> = OnceLock::new();
     EPOCH.get_or_init(Instant::now).elapsed().as_nanos() as u64
+}
+
+/// Unix time (CLOCK_REALTIME), ns, of an engine-clock reading: the wall
+/// clock read once, at the first call, plus the engine clock since. So a
+/// run's stamps keep their spacing even if the wall clock is stepped, and
+/// recordings made on one machine line up.
+pub fn engine_to_unix_ns(engine_ns: i64) -> i64 {
+    static OFFSET: OnceLock<i64> = OnceLock::new();
+    let offset = *OFFSET.get_or_init(|| {
+        let engine = engine_now_ns() as i64;
+        let unix =
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64);
+        unix - engine
+    });
+    engine_ns + offset
+}
+
+impl Timestamp {
+    /// The stamp as recordings and viewers show it: host-clock stamps as
+    /// Unix time ([`engine_to_unix_ns`]), others (datasets, replays,
+    /// devices) as they are.
+    pub fn recorded_ns(&self) -> i64 {
+        match self.clock {
+            Clock::Host => engine_to_unix_ns(self.nanos),
+            _ => self.nanos,
+        }
+    }
 }

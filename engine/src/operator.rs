@@ -13,6 +13,7 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 
 use crate::diagnostic::nearest;
+use crate::live::LiveMetrics;
 use crate::node::{NodeImpl, StopToken};
 use crate::params::{ParamSpec, from_schema, schema_of};
 use crate::payload::PortType;
@@ -49,12 +50,21 @@ pub struct PortSpec {
     pub same_as: Option<Cow<'static, str>>,
     /// What it is for.
     pub doc: Cow<'static, str>,
+    /// For inputs: delivered as they arrive, not in timestamp order with the
+    /// node's other inputs, and never waited for (viewers, monitors).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub unordered: bool,
 }
 
 impl PortSpec {
     /// A port of a fixed type (required, if an input).
     pub fn new(name: &'static str, ty: PortType, doc: &'static str) -> Self {
-        Self { name: name.into(), ty, required: true, same_as: None, doc: doc.into() }
+        Self::named(name.into(), ty, doc.into())
+    }
+
+    /// [`PortSpec::new`] with a name and doc made at run time.
+    pub fn named(name: Cow<'static, str>, ty: PortType, doc: Cow<'static, str>) -> Self {
+        Self { name, ty, required: true, same_as: None, doc, unordered: false }
     }
 
     /// An input the graph may leave unfed.
@@ -63,9 +73,15 @@ impl PortSpec {
         self
     }
 
+    /// An input taken as it arrives: see [`PortSpec::unordered`].
+    pub fn unordered(mut self) -> Self {
+        self.unordered = true;
+        self
+    }
+
     /// An output that carries whatever type input `input` receives.
     pub fn like_input(name: &'static str, input: &'static str, doc: &'static str) -> Self {
-        Self { name: name.into(), ty: PortType::Any, required: true, same_as: Some(input.into()), doc: doc.into() }
+        Self { same_as: Some(input.into()), ..Self::new(name, PortType::Any, doc) }
     }
 }
 
@@ -84,6 +100,8 @@ pub struct BuildContext {
     pub wired_inputs: Vec<bool>,
     /// The run's stop token: sinks ask it at the end whether the run failed.
     pub stop: StopToken,
+    /// The run's live counters, for sinks that show them while it runs.
+    pub metrics: LiveMetrics,
 }
 
 impl BuildContext {
@@ -95,6 +113,7 @@ impl BuildContext {
             live: false,
             wired_inputs: vec![true; 16],
             stop: StopToken::default(),
+            metrics: LiveMetrics::default(),
         }
     }
 

@@ -11,6 +11,7 @@ use petgraph::algo::kosaraju_scc;
 use petgraph::graph::DiGraph;
 
 use crate::diagnostic::{Diagnostic, Diagnostics, suggestion};
+use crate::live::LiveMetrics;
 use crate::node::{NodeImpl, StopToken};
 use crate::operator::{BuildContext, BuildError, NodeKind, OperatorDescriptor, Registry};
 use crate::params::{check_params, well_typed};
@@ -408,19 +409,23 @@ impl Plan {
     /// The context tier of `flow check`: every node's operator checks what
     /// its parameters refer to (files, devices), without starting anything.
     pub fn check_context(&self) -> Result<(), Diagnostics> {
-        self.each_node(&StopToken::default(), |node, ctx| node.op.factory.check(&node.params, ctx)).map(|_| ())
+        self.each_node(&StopToken::default(), &LiveMetrics::default(), |node, ctx| {
+            node.op.factory.check(&node.params, ctx)
+        })
+        .map(|_| ())
     }
 
     /// Builds every node, after checking them all: no node opens an output
     /// while another's parameters are still wrong. `stop` is the run's token.
-    pub fn build_nodes(&self, stop: &StopToken) -> Result<Vec<NodeImpl>, Diagnostics> {
+    pub fn build_nodes(&self, stop: &StopToken, metrics: &LiveMetrics) -> Result<Vec<NodeImpl>, Diagnostics> {
         self.check_context()?;
-        self.each_node(stop, |node, ctx| node.op.factory.build(&node.params, ctx))
+        self.each_node(stop, metrics, |node, ctx| node.op.factory.build(&node.params, ctx))
     }
 
     fn each_node<T>(
         &self,
         stop: &StopToken,
+        metrics: &LiveMetrics,
         mut f: impl FnMut(&PlannedNode, &BuildContext) -> Result<T, BuildError>,
     ) -> Result<Vec<T>, Diagnostics> {
         let mut wired: Vec<Vec<bool>> = self.nodes.iter().map(|n| vec![false; n.op.inputs.len()]).collect();
@@ -436,6 +441,7 @@ impl Plan {
                 live: node.live,
                 wired_inputs,
                 stop: stop.clone(),
+                metrics: metrics.clone(),
             };
             match f(node, &ctx) {
                 Ok(value) => built.push(value),

@@ -327,6 +327,11 @@ impl Edge {
         self.wants_watermark.load(Ordering::SeqCst)
     }
 
+    /// Messages queued or in the consumer's buffer now.
+    pub(crate) fn queued(&self) -> usize {
+        self.len.load(Ordering::Relaxed)
+    }
+
     /// What the edge has seen so far.
     pub(crate) fn counters(&self) -> EdgeCounters {
         self.lock().counters

@@ -13,6 +13,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use crate::diagnostic::Diagnostics;
+use crate::live::{LiveMetrics, NodeCounters};
 use crate::merge::{Merge, MergeInput, Poll};
 use crate::message::{Message, engine_now_ns};
 use crate::metrics::{EdgeReport, NodeFailure, NodeMetrics, NodeReport, RunReport};
@@ -26,6 +27,8 @@ use crate::task::{BUDGET, Pool, RunResult, TaskBody, Timers};
 /// How a run is paced and how many threads run its tasks.
 #[derive(Debug, Clone, Default)]
 pub struct RunOptions {
+    /// The handle the run's live counters are read through (nodes get it too).
+    pub metrics: LiveMetrics,
     /// Replay at this multiple of real time; `None` runs as fast as possible.
     /// Live sources are paced by their devices and ignore it.
     pub speed: Option<f64>,
@@ -86,7 +89,7 @@ pub enum StartError {
 /// Builds every node of `plan` and starts them.
 pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, StartError> {
     let stop = StopToken::default();
-    let built = plan.build_nodes(&stop)?;
+    let built = plan.build_nodes(&stop, &options.metrics)?;
     stop.mark_started();
     let watermarks: Vec<Arc<AtomicI64>> = plan.nodes.iter().map(|_| Arc::new(AtomicI64::new(i64::MIN))).collect();
 
@@ -125,8 +128,24 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, StartError> {
         let edge = Arc::new(Edge::new(e.capacity, e.policy, consumer, producer));
         outputs[e.from.0][e.from.1].edges.push((id, edge.clone()));
         queues.push(edge.clone());
-        inputs[e.to.0].push(MergeInput::new(e.to.1, edge, watermarks[e.from.0].clone(), e.lateness));
+        let input = MergeInput::new(e.to.1, edge, watermarks[e.from.0].clone(), e.lateness);
+        let unordered = plan.nodes[e.to.0].op.inputs[e.to.1].unordered;
+        inputs[e.to.0].push(if unordered { input.unordered() } else { input });
     }
+
+    let node_names: Vec<(String, String)> = plan.nodes.iter().map(|n| (n.name.clone(), n.op.name.clone())).collect();
+    let names = |(node, port): (usize, usize), outputs: bool| {
+        let n = &plan.nodes[node];
+        let ports = if outputs { &n.op.outputs } else { &n.op.inputs };
+        format!("{}.{}", n.name, ports[port].name)
+    };
+    let live_edges = plan
+        .edges
+        .iter()
+        .zip(&queues)
+        .map(|(e, q)| (names(e.from, true), names(e.to, false), e.capacity, q.clone()))
+        .collect();
+    let mut counters = options.metrics.register(node_names.clone(), live_edges).into_iter();
 
     let expected = built
         .iter()
@@ -144,6 +163,7 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, StartError> {
             on_error: planned.on_error,
             stop: stop.clone(),
             metrics: NodeMetrics::default(),
+            live: counters.next().expect("one per node"),
             failure: None,
         };
         let slot = OutcomeSlot::default();
@@ -181,11 +201,6 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, StartError> {
         }
     }
 
-    let names = |(node, port): (usize, usize), outputs: bool| {
-        let n = &plan.nodes[node];
-        let ports = if outputs { &n.op.outputs } else { &n.op.inputs };
-        format!("{}.{}", n.name, ports[port].name)
-    };
     let edge_reports = plan
         .edges
         .iter()
@@ -205,7 +220,7 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, StartError> {
         expected,
         started: Instant::now(),
         graph: plan.spec.settings.name.clone(),
-        node_names: plan.nodes.iter().map(|n| (n.name.clone(), n.op.name.clone())).collect(),
+        node_names,
         edge_reports,
         queues,
     })
@@ -326,6 +341,8 @@ struct NodeRunner {
     on_error: OnError,
     stop: StopToken,
     metrics: NodeMetrics,
+    /// The same, as the live view reads it.
+    live: Arc<NodeCounters>,
     failure: Option<String>,
 }
 
@@ -343,11 +360,15 @@ impl NodeRunner {
         let started = quanta::Instant::now();
         let result = catch_unwind(AssertUnwindSafe(|| f(outputs)));
         let blocked = outputs.blocked_ns - blocked_before;
-        self.metrics.processing.record((started.elapsed().as_nanos() as u64).saturating_sub(blocked));
+        let busy = (started.elapsed().as_nanos() as u64).saturating_sub(blocked);
+        self.metrics.processing.record(busy);
+        self.live.busy(busy);
+        self.live.sent_total(outputs.sent);
         match result {
             Ok(Ok(value)) => Some(Some(value)),
             Ok(Err(err)) if self.on_error == OnError::Skip => {
                 self.metrics.errors_skipped += 1;
+                self.live.error();
                 if self.metrics.errors_skipped <= 3 {
                     tracing::warn!(error = %error_chain(&*err), "skipped an operator error");
                 }
@@ -443,6 +464,7 @@ impl NodeTask {
     /// Hands one message to the operator; `false` when the node must stop.
     fn handle(&mut self, port: usize, msg: &Message) -> bool {
         self.runner.metrics.messages_in += 1;
+        self.runner.live.received();
         let (runner, outputs) = (&mut self.runner, &mut self.outputs);
         match &mut self.node {
             NodeImpl::Transform(transform) => {
@@ -450,7 +472,9 @@ impl NodeTask {
                 runner.call(outputs, |out| transform.process(port, msg, out)).is_some()
             }
             NodeImpl::Sink(sink) => {
-                runner.metrics.latency.record(engine_now_ns().saturating_sub(msg.header.origin_ns));
+                let latency = engine_now_ns().saturating_sub(msg.header.origin_ns);
+                runner.metrics.latency.record(latency);
+                runner.live.latency(latency);
                 runner.call(outputs, |_| sink.consume(port, msg)).is_some()
             }
             NodeImpl::Source(_) => unreachable!("sources run on threads"),
@@ -481,6 +505,7 @@ impl NodeTask {
                 on_error: OnError::Stop,
                 stop: StopToken::default(),
                 metrics: NodeMetrics::default(),
+                live: Arc::default(),
                 failure: None,
             },
         );

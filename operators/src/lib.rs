@@ -11,6 +11,7 @@
 pub mod calib;
 #[cfg(feature = "opencv")]
 pub mod capture;
+pub mod clock;
 #[cfg(feature = "opencv")]
 mod cv;
 pub mod eval;
@@ -25,6 +26,7 @@ pub mod sources;
 #[cfg(feature = "opencv")]
 pub mod stereo;
 pub mod transforms;
+pub mod view;
 #[cfg(feature = "opencv")]
 pub mod vo;
 
@@ -59,6 +61,7 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sinks::json::Json>();
     registry.register::<mcap::record::McapRecord>();
     registry.register::<mcap::replay::McapReplay>();
+    registry.register::<view::live::FoxgloveLive>();
 }
 
 /// The operators that need OpenCV.

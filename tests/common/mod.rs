@@ -15,6 +15,17 @@ pub fn sim_recording(width: u32, height: u32, duration_s: f64) -> String {
     )
 }
 
+/// `flow sim SCENARIO --seconds S --width W --height H --calibration rig.yaml -o walk.mcap -q EXTRA`
+/// in `dir`, which must succeed.
+pub fn simulate(dir: &Path, scenario: &str, seconds: &str, size: (u32, u32), extra: &[&str]) {
+    let (width, height) = (size.0.to_string(), size.1.to_string());
+    let mut args = vec!["sim", scenario, "--seconds", seconds, "--width", &width, "--height", &height];
+    args.extend(["--calibration", "rig.yaml", "-o", "walk.mcap", "-q"]);
+    args.extend(extra);
+    let sim = flow_in(dir, &args);
+    assert!(sim.status.success(), "{}", stderr(&sim));
+}
+
 /// The repository root (tests run the binary from here, so paths in messages are relative).
 pub fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

@@ -297,11 +297,9 @@ fn ports(ptr: *const abi::FlowPortDecl, count: u32, op: &str, what: &str) -> Res
             let ty = convert::port_from_code(p.port_type, Some(&type_name))
                 .map_err(|e| format!("port `{name}` of `{op}`: {e}"))?;
             Ok(PortSpec {
-                name: name.into(),
-                ty,
                 required: p.required != 0,
                 same_as: same_as.map(Into::into),
-                doc: optional_text(p.doc, "a port doc")?.into(),
+                ..PortSpec::named(name.into(), ty, optional_text(p.doc, "a port doc")?.into())
             })
         })
         .collect::<Result<Vec<_>, String>>()?;

@@ -220,6 +220,21 @@ impl StereoCalibration {
         }
     }
 
+    /// Both cameras as viewers take them (camera_info's K, D, R, P).
+    pub fn rig_model(&self) -> crate::view::calibration::RigModel {
+        use crate::view::calibration::{CameraModel, RigModel};
+        let array = |v: &[f64]| -> [f64; 9] { std::array::from_fn(|i| v.get(i).copied().unwrap_or(0.0)) };
+        let projection = |v: &[f64]| -> [f64; 12] { std::array::from_fn(|i| v.get(i).copied().unwrap_or(0.0)) };
+        let c = &self.cameras;
+        RigModel {
+            width: c.image_size.0,
+            height: c.image_size.1,
+            left: CameraModel { k: array(&c.m1), d: c.d1.clone(), r: array(&self.r1), p: projection(&self.p1) },
+            right: CameraModel { k: array(&c.m2), d: c.d2.clone(), r: array(&self.r2), p: projection(&self.p2) },
+            baseline_m: self.rectified().3,
+        }
+    }
+
     /// The rectified geometry: focal length, principal point (px) and baseline (m), from P1 and P2.
     pub fn rectified(&self) -> (f64, f64, f64, f64) {
         let f = self.p1[0];

@@ -12,7 +12,7 @@ pub mod heading;
 use std::collections::VecDeque;
 use std::sync::Arc;
 
-use flow_engine::payload::Pose;
+use flow_engine::payload::{GpsFix, Pose};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
     PortType, Ports, Problems, Timestamp, Transform,
@@ -104,6 +104,22 @@ flow_engine::ports! {
     }
 }
 
+flow_engine::ports! {
+    /// What `fusion` emits.
+    enum Out {
+        Pose => PortSpec::new(
+            "pose",
+            PortType::Pose,
+            "The camera's pose in the local ENU frame (per frame; per fix in `gps` mode)",
+        ),
+        Fix => PortSpec::new(
+            "fix",
+            PortType::Gps,
+            "The same position as latitude, longitude and altitude (for maps), once the frame is placed",
+        ),
+    }
+}
+
 impl BuiltinOperator for Fusion {
     const NAME: &'static str = "fusion";
     const KIND: NodeKind = NodeKind::Transform;
@@ -113,11 +129,7 @@ impl BuiltinOperator for Fusion {
     }
 
     fn outputs() -> Vec<PortSpec> {
-        vec![PortSpec::new(
-            "pose",
-            PortType::Pose,
-            "The camera's pose in the local ENU frame (per frame; per fix in `gps` mode)",
-        )]
+        Out::specs()
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
@@ -159,7 +171,7 @@ impl BuiltinOperator for Fusion {
             longitude_deg,
             altitude_m,
         });
-        let date = if self.date.is_empty() { today() } else { self.date.clone() };
+        let date = if self.date.is_empty() { crate::clock::today() } else { self.date.clone() };
         // With a configured origin the declination is known before any fix.
         let declination = match (self.declination_deg, frame) {
             (Some(d), _) => Some(d.to_radians()),
@@ -232,13 +244,32 @@ impl Fuser {
             altitude_m: altitude,
         });
         if self.declination.is_none() {
-            let date = if self.config.date.is_empty() { today() } else { self.config.date.clone() };
+            let date = if self.config.date.is_empty() { crate::clock::today() } else { self.config.date.clone() };
             let degrees = declination_deg(frame.latitude_deg, frame.longitude_deg, frame.altitude_m, &date)
                 .map_err(|e| e.to_string())?;
             tracing::info!(declination_deg = degrees, "magnetic declination from the World Magnetic Model");
             self.declination = Some(degrees.to_radians());
         }
         Ok(frame)
+    }
+
+    /// Emits a fused pose, and where the local frame is placed, its position as a fix.
+    fn send(&self, out: &mut Outputs, stamp: Timestamp, pose: Isometry3<f64>) -> Result<(), NodeError> {
+        out.send_at(Out::Pose, stamp, Payload::Pose(Arc::new(Pose { transform: pose, frame: "enu".into() })))?;
+        if let Some(frame) = &self.frame {
+            let t = pose.translation.vector;
+            let (latitude_deg, longitude_deg, altitude_m) = frame.to_geodetic(t.x, t.y, t.z);
+            let fix = GpsFix {
+                latitude_deg,
+                longitude_deg,
+                altitude_m: Some(altitude_m),
+                accuracy_m: None,
+                speed_mps: None,
+                bearing_deg: None,
+            };
+            out.send_at(Out::Fix, stamp, Payload::Gps(Arc::new(fix)))?;
+        }
+        Ok(())
     }
 
     /// Emits every waiting frame the phone has caught up with (all of them when `flush`).
@@ -257,7 +288,7 @@ impl Fuser {
             }
             let input = FrameInput { motion, phone: self.phone_at(stamp.nanos), fix };
             let pose = self.estimator.frame(&input);
-            out.send_at(0, stamp, Payload::Pose(Arc::new(Pose { transform: pose, frame: "enu".into() })))?;
+            self.send(out, stamp, pose)?;
             // Orientations older than this frame's neighbours are no longer needed.
             while self.orientations.len() > 2 && self.orientations[1].0 <= stamp.nanos {
                 self.orientations.pop_front();
@@ -273,14 +304,6 @@ fn mount(pitch_deg: f64, yaw_deg: f64, roll_deg: f64) -> UnitQuaternion<f64> {
     UnitQuaternion::from_euler_angles(0.0, 0.0, -yaw_deg.to_radians())
         * camera_in_device(pitch_deg)
         * UnitQuaternion::from_euler_angles(0.0, 0.0, roll_deg.to_radians())
-}
-
-/// Today's date (UTC), YYYY-MM-DD.
-fn today() -> String {
-    let seconds = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs() as i64);
-    let now = world_magnetic_model::time::OffsetDateTime::from_unix_timestamp(seconds)
-        .unwrap_or(world_magnetic_model::time::OffsetDateTime::UNIX_EPOCH);
-    format!("{:04}-{:02}-{:02}", now.year(), u8::from(now.month()), now.day())
 }
 
 impl Transform for Fuser {
@@ -300,7 +323,7 @@ impl Transform for Fuser {
                     let rotation = self.phone_at(t).unwrap_or_else(UnitQuaternion::identity);
                     let pose = Isometry3::from_parts(Translation3::from(position), rotation);
                     let stamp = Timestamp { nanos: t, ..msg.header.stamp };
-                    out.send_at(0, stamp, Payload::Pose(Arc::new(Pose { transform: pose, frame: "enu".into() })))?;
+                    self.send(out, stamp, pose)?;
                 }
                 self.fix = Some((t, position, fix.accuracy_m));
             }

@@ -18,7 +18,7 @@ use std::time::Duration;
 use foxglove::messages::Timestamp as FoxgloveTime;
 
 /// A stamp in ns as a Foxglove timestamp (stamps before the epoch clamp to 0).
-fn foxglove_time(nanos: i64) -> FoxgloveTime {
+pub(crate) fn foxglove_time(nanos: i64) -> FoxgloveTime {
     let d = Duration::from_nanos(nanos.max(0) as u64);
     FoxgloveTime::new(d.as_secs().min(u32::MAX as u64) as u32, d.subsec_nanos())
 }

@@ -6,38 +6,28 @@ use std::io::BufWriter;
 use std::path::PathBuf;
 use std::thread::JoinHandle;
 
-use bytes::Bytes;
 use crossbeam_channel::{Sender, TrySendError};
-use flow_engine::payload::{Image, PixelFormat};
+use flow_engine::payload::{Image, StereoPair};
 use flow_engine::{
-    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType,
-    Problems, Sink, Typed,
+    BuildContext, BuildError, BuiltinOperator, Clock, Message, NodeError, NodeImpl, NodeKind, Payload, PortSpec,
+    PortType, Problems, Sink, Typed,
 };
 use foxglove::Encode;
-use foxglove::messages::{
-    CompressedImage, FrameTransform, LocationFix, Pose, PoseInFrame, Quaternion, RawImage, Vector3,
-};
 use mcap::records::{MessageHeader, Metadata};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::foxglove_time;
-use super::topics::{JsonRecord, LEFT, LinearAcceleration, POSE, RIGHT, RotationVector, TF, TOPICS, Topic};
+use super::topics::{
+    Carries, JsonRecord, LEFT, LEFT_CALIBRATION, LinearAcceleration, POSE, RIGHT, RIGHT_CALIBRATION, RotationVector,
+    TF, TOPICS, TRUTH, Topic, VO_POSE, by_name,
+};
 use crate::output::OutputFile;
+use crate::view::calibration::RigModel;
+use crate::view::encode::{self, ImageEncoding, ImageMessage};
+use crate::view::frames::{BASE, CAMERA_LEFT, CAMERA_RIGHT, CHILD_KEY, Tree, camera_links};
 
 /// The largest file `attach` takes.
 const MAX_ATTACHMENT_BYTES: u64 = 64 << 20;
-
-/// How `mcap.record` stores images.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum ImageEncoding {
-    /// Lossless PNG in `foxglove.CompressedImage` (about 3x smaller).
-    #[default]
-    Png,
-    /// Uncompressed pixels in `foxglove.RawImage` (fastest).
-    Raw,
-}
 
 /// What a full write buffer does.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
@@ -67,6 +57,16 @@ pub struct McapRecord {
     /// How images are stored.
     #[serde(default)]
     pub images: ImageEncoding,
+    /// JPEG quality (1-100) with `images = "jpeg"`.
+    #[serde(default = "default_jpeg_quality")]
+    #[schemars(range(min = 1, max = 100))]
+    pub jpeg_quality: u8,
+    /// The rig's calibration: each camera's `foxglove.CameraCalibration`
+    /// is written beside its images, and the right camera's transform.
+    /// Empty: rectified pairs are described from their own geometry, raw
+    /// ones not at all.
+    #[serde(default)]
+    pub calibration: Option<PathBuf>,
     /// Messages the write buffer holds.
     #[serde(default = "default_buffer")]
     #[schemars(range(min = 1, max = 100000))]
@@ -99,6 +99,10 @@ fn default_chunk_kib() -> u64 {
     1024
 }
 
+fn default_jpeg_quality() -> u8 {
+    90
+}
+
 /// What an input records to.
 #[derive(Debug, Clone, Copy)]
 enum Records {
@@ -115,15 +119,10 @@ enum Records {
 /// declared types.
 fn inputs() -> Vec<(PortSpec, Records)> {
     let pairs = PortSpec::new("stereo", PortType::Stereo, "Stereo pairs: /camera/left/image and /camera/right/image");
-    let own = TOPICS.iter().filter(|t| ![LEFT.name, RIGHT.name, TF.name].contains(&t.name)).map(|topic| {
-        let also = if topic.name == POSE.name { " and /tf" } else { "" };
-        let spec = PortSpec {
-            name: topic.param.into(),
-            ty: topic.carries.port_type(),
-            required: false,
-            same_as: None,
-            doc: format!("{}: {}{also}", topic.doc, topic.name).into(),
-        };
+    let own = TOPICS.iter().filter(|t| t.carries.is_recorded_input() && ![LEFT, RIGHT].contains(t)).map(|topic| {
+        let also = if topic.carries == Carries::Pose && topic != &TRUTH { " and /tf" } else { "" };
+        let doc = format!("{}: {}{also}", topic.doc, topic.name);
+        let spec = PortSpec::named(topic.param.into(), topic.carries.port_type(), doc.into());
         (spec, Records::Topic(topic))
     });
     let declared = PortSpec::new(
@@ -196,6 +195,10 @@ impl BuiltinOperator for McapRecord {
                 .write_metadata(&Metadata { name: "flow.rig".into(), metadata: self.rig.clone() })
                 .map_err(|e| BuildError::new(e.to_string()))?;
         }
+        let rig = match &self.calibration {
+            Some(path) => Some(RigModel::load(&ctx.resolve(path)).map_err(|e| BuildError::param("calibration", e))?),
+            None => None,
+        };
         let drop_when_full = match self.when_full {
             WhenFull::Auto => ctx.live,
             WhenFull::Wait => false,
@@ -203,7 +206,19 @@ impl BuiltinOperator for McapRecord {
         };
         let (tx, rx) = crossbeam_channel::bounded::<(usize, Message)>(self.buffer);
         let records = inputs().into_iter().map(|(_, records)| records).collect();
-        let mut topics = TopicWriter { writer, channels: HashMap::new(), images: self.images, written: 0, records };
+        let mut topics = TopicWriter {
+            writer,
+            channels: HashMap::new(),
+            images: self.images,
+            jpeg_quality: self.jpeg_quality,
+            written: 0,
+            records,
+            rig,
+            tree: Tree::default(),
+            described_at: None,
+            started_utc: crate::clock::utc_now(),
+            clocks: Clocks::default(),
+        };
         let thread = std::thread::Builder::new()
             .name(format!("flow:{}:writer", ctx.node))
             .spawn(move || {
@@ -281,10 +296,43 @@ struct TopicWriter {
     writer: mcap::Writer<BufWriter<File>>,
     channels: HashMap<&'static str, u16>,
     images: ImageEncoding,
+    jpeg_quality: u8,
     written: u64,
     /// What each input records to.
     records: Vec<Records>,
+    /// The cameras, from the calibration file.
+    rig: Option<RigModel>,
+    /// The moving transforms, from the poses.
+    tree: Tree,
+    /// When the cameras' calibrations and transforms were last written.
+    described_at: Option<i64>,
+    /// The wall clock when recording began, for the file's metadata.
+    started_utc: String,
+    /// Which clocks the stamps came from.
+    clocks: Clocks,
 }
+
+/// How many messages were stamped on the host clock (written as Unix time) and on others.
+#[derive(Debug, Default)]
+struct Clocks {
+    host: u64,
+    other: u64,
+}
+
+impl Clocks {
+    /// What the file's log times are, for its metadata.
+    fn time_base(&self) -> &'static str {
+        match (self.host > 0, self.other > 0) {
+            (true, false) => "unix",
+            (false, _) => "source",
+            (true, true) => "mixed",
+        }
+    }
+}
+
+/// How often the cameras' calibrations and transforms are repeated, so a
+/// viewer that seeks finds them near: once per second of log time.
+const DESCRIBE_EVERY_NS: i64 = 1_000_000_000;
 
 impl TopicWriter {
     /// Writes the `flow.recording` metadata and the summary section, and
@@ -293,6 +341,8 @@ impl TopicWriter {
         let stats = BTreeMap::from([
             ("messages".to_string(), self.written.to_string()),
             ("dropped".to_string(), dropped.to_string()),
+            ("start_utc".to_string(), self.started_utc.clone()),
+            ("time_base".to_string(), self.clocks.time_base().to_string()),
         ]);
         self.writer.write_metadata(&Metadata { name: "flow.recording".into(), metadata: stats })?;
         self.writer.finish()?;
@@ -310,7 +360,12 @@ impl TopicWriter {
         }
         let (name, schema_encoding, data) = schema;
         let schema = self.writer.add_schema(&name, &schema_encoding, &data)?;
-        let id = self.writer.add_channel(schema, topic, encoding, &BTreeMap::new())?;
+        // Poses are the rig's (`base`), so readers know which axes they are in.
+        let metadata = match by_name(topic).map(|t| t.carries) {
+            Some(Carries::Pose) => BTreeMap::from([(CHILD_KEY.to_string(), BASE.to_string())]),
+            _ => BTreeMap::new(),
+        };
+        let id = self.writer.add_channel(schema, topic, encoding, &metadata)?;
         self.channels.insert(topic, id);
         Ok(id)
     }
@@ -365,37 +420,36 @@ impl TopicWriter {
         capture_ns: i64,
         image: &Image,
     ) -> Result<(), Box<dyn std::error::Error>> {
-        let frame_id = if topic == RIGHT.name { "camera_right" } else { "camera_left" }.to_string();
-        match self.images {
-            ImageEncoding::Raw => {
-                let encoding = match image.format() {
-                    PixelFormat::Gray8 => "mono8",
-                    PixelFormat::Gray16 => "mono16",
-                    PixelFormat::Rgb8 => "rgb8",
-                    PixelFormat::Bgr8 => "bgr8",
-                };
-                let raw = RawImage {
-                    timestamp: Some(foxglove_time(capture_ns)),
-                    frame_id,
-                    width: image.width(),
-                    height: image.height(),
-                    encoding: encoding.into(),
-                    step: image.stride() as u32,
-                    data: image.data().clone(),
-                };
-                self.put(topic, log_ns, capture_ns, &raw)
-            }
-            ImageEncoding::Png => {
-                let png = encode_png(image)?;
-                let compressed = CompressedImage {
-                    timestamp: Some(foxglove_time(capture_ns)),
-                    frame_id,
-                    data: png,
-                    format: "png".into(),
-                };
-                self.put(topic, log_ns, capture_ns, &compressed)
-            }
+        let frame_id = if topic == RIGHT.name { CAMERA_RIGHT } else { CAMERA_LEFT };
+        match encode::image(image, self.images, self.jpeg_quality, frame_id, capture_ns)? {
+            ImageMessage::Raw(raw) => self.put(topic, log_ns, log_ns, &raw),
+            ImageMessage::Compressed(compressed) => self.put(topic, log_ns, log_ns, &compressed),
         }
+    }
+
+    /// A stereo pair: both images at the pair's stamp (each with its own
+    /// capture time inside), and, about once a second, the cameras'
+    /// calibrations and where they sit on the rig.
+    fn pair(&mut self, stamp: i64, pair: &StereoPair) -> Result<(), Box<dyn std::error::Error>> {
+        self.image(LEFT.name, stamp, stamp, &pair.left)?;
+        self.image(RIGHT.name, stamp, stamp + pair.skew_ns.unwrap_or(0), &pair.right)?;
+        if self.described_at.is_some_and(|at| (at..at + DESCRIBE_EVERY_NS).contains(&stamp)) {
+            return Ok(());
+        }
+        // Rectified pairs are described by their own geometry; raw ones by the calibration file.
+        let rig = match (&pair.geometry, &self.rig) {
+            (Some(geometry), _) => RigModel::of_rectified(geometry, pair.left.width(), pair.left.height()),
+            (None, Some(rig)) => rig.clone(),
+            (None, None) => return Ok(()),
+        };
+        self.described_at = Some(stamp);
+        let [left, right] = rig.calibrations(stamp);
+        self.put(LEFT_CALIBRATION.name, stamp, stamp, &left)?;
+        self.put(RIGHT_CALIBRATION.name, stamp, stamp, &right)?;
+        for link in camera_links(rig.baseline_m) {
+            self.put(TF.name, stamp, stamp, &encode::frame_transform(&link, stamp))?;
+        }
+        Ok(())
     }
 
     fn pose(
@@ -404,25 +458,11 @@ impl TopicWriter {
         stamp: i64,
         pose: &flow_engine::payload::Pose,
     ) -> Result<(), Box<dyn std::error::Error>> {
-        let t = pose.transform.translation.vector;
-        let q = pose.transform.rotation;
-        let position = Vector3 { x: t.x, y: t.y, z: t.z };
-        let orientation = Quaternion { x: q.i, y: q.j, z: q.k, w: q.w };
-        let in_frame = PoseInFrame {
-            timestamp: Some(foxglove_time(stamp)),
-            frame_id: pose.frame.to_string(),
-            pose: Some(Pose { position: Some(position), orientation: Some(orientation) }),
-        };
-        self.put(topic, stamp, stamp, &in_frame)?;
-        if topic == POSE.name {
-            let transform = FrameTransform {
-                timestamp: Some(foxglove_time(stamp)),
-                parent_frame_id: pose.frame.to_string(),
-                child_frame_id: "camera_left".into(),
-                translation: Some(position),
-                rotation: Some(orientation),
-            };
-            self.put(TF.name, stamp, stamp, &transform)?;
+        self.put(topic, stamp, stamp, &encode::pose_in_frame(pose, stamp))?;
+        if topic == POSE.name || topic == VO_POSE.name {
+            for link in self.tree.links(stamp, pose) {
+                self.put(TF.name, stamp, stamp, &encode::frame_transform(&link, stamp))?;
+            }
         }
         Ok(())
     }
@@ -436,17 +476,18 @@ impl TopicWriter {
     }
 
     fn write(&mut self, input: usize, msg: &Message) -> Result<(), Box<dyn std::error::Error>> {
-        let stamp = msg.header.stamp.nanos;
+        let stamp = msg.header.stamp.recorded_ns();
+        match msg.header.stamp.clock {
+            Clock::Host => self.clocks.host += 1,
+            _ => self.clocks.other += 1,
+        }
         let records = self.records.get(input).copied().ok_or("a message on an input mcap.record lacks")?;
         let topic = match records {
             Records::Topic(topic) => topic.name,
             Records::Pairs | Records::Declared => "",
         };
         match &msg.payload {
-            Payload::Stereo(pair) => {
-                self.image(LEFT.name, stamp, stamp, &pair.left)?;
-                self.image(RIGHT.name, stamp, stamp + pair.skew_ns.unwrap_or(0), &pair.right)
-            }
+            Payload::Stereo(pair) => self.pair(stamp, pair),
             Payload::Image(image) => self.image(topic, stamp, stamp, image),
             Payload::Pose(pose) => self.pose(topic, stamp, pose),
             Payload::Orientation(o) => {
@@ -465,58 +506,9 @@ impl TopicWriter {
                 let a = a.linear;
                 self.put_json(topic, stamp, &LinearAcceleration { timestamp_ns: Some(stamp), x: a.x, y: a.y, z: a.z })
             }
-            Payload::Gps(fix) => {
-                // LocationFix covariance: diagonal, from the reported accuracy (1 sigma).
-                let (covariance, kind) = match fix.accuracy_m {
-                    Some(sigma) => (vec![sigma * sigma, 0.0, 0.0, 0.0, sigma * sigma, 0.0, 0.0, 0.0, sigma * sigma], 2),
-                    None => (vec![0.0; 9], 0),
-                };
-                let location = LocationFix {
-                    timestamp: Some(foxglove_time(stamp)),
-                    frame_id: "gps".into(),
-                    latitude: fix.latitude_deg,
-                    longitude: fix.longitude_deg,
-                    altitude: fix.altitude_m.unwrap_or(0.0),
-                    position_covariance: covariance,
-                    position_covariance_type: kind,
-                    heading: fix.bearing_deg,
-                    velocity: None,
-                    color: None,
-                    metadata: Vec::new(),
-                };
-                self.put(topic, stamp, stamp, &location)
-            }
+            Payload::Gps(fix) => self.put(topic, stamp, stamp, &encode::location_fix(fix, stamp)),
             Payload::Typed(typed) => self.typed(stamp, typed),
             other => Err(format!("input {input} cannot record a {} message", other.port_type()).into()),
         }
     }
-}
-
-/// Lossless PNG of an image, compressed fast (recording must keep up with capture).
-pub(crate) fn encode_png(image: &Image) -> Result<Bytes, image::ImageError> {
-    use image::ImageEncoder;
-    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-    let color = match image.format() {
-        PixelFormat::Gray8 => image::ExtendedColorType::L8,
-        PixelFormat::Gray16 => image::ExtendedColorType::L16,
-        PixelFormat::Rgb8 | PixelFormat::Bgr8 => image::ExtendedColorType::Rgb8,
-    };
-    let packed: Vec<u8> = (0..image.height()).flat_map(|y| image.row(y).iter().copied()).collect();
-    let pixels = match image.format() {
-        // PNG stores RGB; swap BGR's channels.
-        PixelFormat::Bgr8 => packed.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect(),
-        // PNG stores 16-bit samples big-endian.
-        PixelFormat::Gray16 => {
-            packed.chunks_exact(2).flat_map(|p| u16::from_ne_bytes([p[0], p[1]]).to_be_bytes()).collect()
-        }
-        _ => packed,
-    };
-    let mut out = Vec::new();
-    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Sub).write_image(
-        &pixels,
-        image.width(),
-        image.height(),
-        color,
-    )?;
-    Ok(Bytes::from(out))
 }

@@ -20,6 +20,7 @@ use super::info::loss_report;
 use super::read::{Located, McapReader, ReadOptions};
 use super::topics::{self as table, Carries, JsonRecord, LinearAcceleration, RotationVector};
 use super::{nanos, ros2};
+use crate::view::frames;
 use flow_engine::diagnostic::nearest;
 
 /// Which time stamps replayed messages.
@@ -61,6 +62,9 @@ pub struct McapReplay {
     /// Topic of ground-truth poses (foxglove.PoseInFrame).
     #[serde(default = "topics::truth")]
     pub truth: String,
+    /// Topic of VO's poses (foxglove.PoseInFrame).
+    #[serde(default = "topics::vo")]
+    pub vo: String,
     /// Topic of rotation-vector samples (flow.RotationVector).
     #[serde(default = "topics::orientation")]
     pub orientation: String,
@@ -70,6 +74,9 @@ pub struct McapReplay {
     /// Topic of GPS fixes (foxglove.LocationFix or sensor_msgs/msg/NavSatFix).
     #[serde(default = "topics::gps")]
     pub gps: String,
+    /// Topic of the fused track as fixes (foxglove.LocationFix).
+    #[serde(default = "topics::fused_fix")]
+    pub fused_fix: String,
     /// Topic of sensor_msgs/msg/Imu, feeding `orientation` and `acceleration` (ROS 2 bags).
     #[serde(default)]
     pub imu: String,
@@ -134,9 +141,11 @@ mod topics {
         image = IMAGE,
         pose = POSE,
         truth = TRUTH,
+        vo = VO_POSE,
         orientation = ORIENTATION,
         acceleration = ACCELERATION,
         gps = GPS,
+        fused_fix = FUSED_FIX,
         true_orientation = TRUE_ORIENTATION,
         true_acceleration = TRUE_ACCELERATION,
         true_gps = TRUE_GPS,
@@ -170,9 +179,11 @@ flow_engine::ports! {
         Image => PortSpec::new("image", PortType::Image, "Single images"),
         Pose => PortSpec::new("pose", PortType::Pose, "Estimated poses"),
         Truth => PortSpec::new("truth", PortType::Pose, "Ground-truth poses"),
+        Vo => PortSpec::new("vo", PortType::Pose, "VO's poses"),
         Orientation => PortSpec::new("orientation", PortType::Orientation, "Rotation-vector samples"),
         Acceleration => PortSpec::new("acceleration", PortType::Acceleration, "Linear-acceleration samples"),
         Gps => PortSpec::new("gps", PortType::Gps, "GPS fixes"),
+        FusedFix => PortSpec::new("fused_fix", PortType::Gps, "The fused track as fixes"),
         TrueOrientation => PortSpec::new("true_orientation", PortType::Orientation, "True rotation (simulations)"),
         TrueAcceleration => PortSpec::new("true_acceleration", PortType::Acceleration, "True linear acceleration (simulations)"),
         TrueGps => PortSpec::new("true_gps", PortType::Gps, "True position (simulations)"),
@@ -234,7 +245,7 @@ impl BuiltinOperator for McapReplay {
 
 impl McapReplay {
     /// The topic parameters, with their defaults.
-    fn topic_params<'a>(&'a self) -> [(&'static str, &'a str, &'static str); 12] {
+    fn topic_params<'a>(&'a self) -> [(&'static str, &'a str, &'static str); 14] {
         let param = |field: &'static str, topic: &'a str| (field, topic, table::by_param(field).map_or("", |t| t.name));
         [
             param("left", &self.left),
@@ -242,9 +253,11 @@ impl McapReplay {
             param("image", &self.image),
             param("pose", &self.pose),
             param("truth", &self.truth),
+            param("vo", &self.vo),
             param("orientation", &self.orientation),
             param("acceleration", &self.acceleration),
             param("gps", &self.gps),
+            param("fused_fix", &self.fused_fix),
             param("true_orientation", &self.true_orientation),
             param("true_acceleration", &self.true_acceleration),
             param("true_gps", &self.true_gps),
@@ -558,7 +571,9 @@ impl Replay {
                 }
                 let pose = PoseInFrame::decode(data)?;
                 let header = pose.timestamp.as_ref().map_or(message.log_time as i64, nanos);
-                (stamp_of(header), Payload::Pose(Arc::new(pose_from(&pose))))
+                // flow writes the rig's pose (`base`); others write the camera's.
+                let of_rig = message.channel.metadata.get(frames::CHILD_KEY).is_some_and(|c| c == frames::BASE);
+                (stamp_of(header), Payload::Pose(Arc::new(pose_from(&pose, of_rig))))
             }
             Carries::RotationVector => {
                 if schema != RotationVector::SCHEMA {
@@ -581,8 +596,8 @@ impl Replay {
                 let (fix, header) = decode_gps(schema, data).ok_or_else(|| wrong("a GPS fix"))??;
                 (stamp_of(header.unwrap_or(message.log_time as i64)), Payload::Gps(Arc::new(fix)))
             }
-            // Not replayed: transforms follow the poses, and verdicts are a run's result.
-            Carries::Transform | Carries::Verdict => return Ok(SourceStatus::Continue),
+            // Not replayed: transforms and calibrations follow poses and pairs, and verdicts are a run's result.
+            Carries::Transform | Carries::Calibration | Carries::Verdict => return Ok(SourceStatus::Continue),
         };
         let stamp = self.stamp(stamp);
         out.send_at(port, stamp, payload)?;
@@ -620,14 +635,17 @@ impl Replay {
     }
 }
 
-fn pose_from(pose: &PoseInFrame) -> Pose {
+/// The camera's pose of a `PoseInFrame`: of the rig's (`base`) where `of_rig`.
+fn pose_from(pose: &PoseInFrame, of_rig: bool) -> Pose {
     let p = pose.pose.as_ref();
     let t = p.and_then(|p| p.position.as_ref()).map_or([0.0; 3], |v| [v.x, v.y, v.z]);
     let q = p.and_then(|p| p.orientation.as_ref()).map_or([1.0, 0.0, 0.0, 0.0], |q| [q.w, q.x, q.y, q.z]);
     let rotation = UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]));
-    Pose {
-        transform: Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), rotation),
-        frame: pose.frame_id.as_str().into(),
+    let transform = Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), rotation);
+    if of_rig {
+        frames::from_view(&pose.frame_id, transform)
+    } else {
+        Pose { transform, frame: pose.frame_id.as_str().into() }
     }
 }
 
@@ -702,7 +720,8 @@ fn decode_gps(schema: &str, data: &[u8]) -> Option<Result<(GpsFix, Option<i64>),
                 altitude_m: Some(f.altitude),
                 accuracy_m: accuracy(&f.position_covariance),
                 speed_mps: None,
-                bearing_deg: f.heading,
+                // LocationFix headings are radians.
+                bearing_deg: f.heading.map(f64::to_degrees),
             };
             (fix, f.timestamp.as_ref().map(nanos))
         }),

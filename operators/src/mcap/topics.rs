@@ -31,6 +31,8 @@ pub enum Carries {
     Fix,
     /// The density filter's verdicts (a declared type, `flow.FrameVerdict` JSON).
     Verdict,
+    /// foxglove.CameraCalibration, written beside stereo pairs.
+    Calibration,
 }
 
 impl Carries {
@@ -43,7 +45,14 @@ impl Carries {
             Carries::LinearAcceleration => PortType::Acceleration,
             Carries::Fix => PortType::Gps,
             Carries::Verdict => PortType::of::<FrameVerdict>(),
+            Carries::Calibration => PortType::Stereo,
         }
+    }
+
+    /// Whether `mcap.record` can have an input for it (calibrations and
+    /// transforms come with pairs and poses).
+    pub fn is_recorded_input(self) -> bool {
+        !matches!(self, Carries::Transform | Carries::Calibration)
     }
 }
 
@@ -71,12 +80,28 @@ pub const RIGHT: Topic =
 pub const IMAGE: Topic = Topic { param: "image", name: "/camera/image", carries: Carries::Image, doc: "Single images" };
 /// Estimated poses.
 pub const POSE: Topic = Topic { param: "pose", name: "/pose", carries: Carries::Pose, doc: "Estimated poses" };
+/// VO's poses (the `vo` frame becomes `odom`; see `view::frames`).
+pub const VO_POSE: Topic = Topic { param: "vo", name: "/vo/pose", carries: Carries::Pose, doc: "VO's poses" };
 /// Ground-truth poses.
 pub const TRUTH: Topic =
     Topic { param: "truth", name: "/ground_truth/pose", carries: Carries::Pose, doc: "Ground-truth poses" };
-/// Transforms of the estimated pose, for 3D views.
+/// The transform tree (docs/recording.md): the estimated poses and the cameras on the rig.
 pub const TF: Topic =
-    Topic { param: "tf", name: "/tf", carries: Carries::Transform, doc: "The estimated pose as a transform" };
+    Topic { param: "tf", name: "/tf", carries: Carries::Transform, doc: "The transform tree: poses and cameras" };
+/// The left camera's calibration.
+pub const LEFT_CALIBRATION: Topic = Topic {
+    param: "left_calibration",
+    name: "/camera/left/camera_info",
+    carries: Carries::Calibration,
+    doc: "Left camera calibration",
+};
+/// The right camera's calibration.
+pub const RIGHT_CALIBRATION: Topic = Topic {
+    param: "right_calibration",
+    name: "/camera/right/camera_info",
+    carries: Carries::Calibration,
+    doc: "Right camera calibration",
+};
 /// Phone rotation vector.
 pub const ORIENTATION: Topic = Topic {
     param: "orientation",
@@ -93,6 +118,9 @@ pub const ACCELERATION: Topic = Topic {
 };
 /// Phone GPS.
 pub const GPS: Topic = Topic { param: "gps", name: "/phone/gps", carries: Carries::Fix, doc: "GPS fixes" };
+/// The fused track as fixes, for maps.
+pub const FUSED_FIX: Topic =
+    Topic { param: "fused_fix", name: "/fused/fix", carries: Carries::Fix, doc: "The fused track as fixes" };
 /// Density filter verdicts.
 pub const VERDICT: Topic =
     Topic { param: "verdict", name: "/filter/verdict", carries: Carries::Verdict, doc: "Density filter verdicts" };
@@ -115,16 +143,20 @@ pub const TRUE_GPS: Topic =
     Topic { param: "true_gps", name: "/ground_truth/gps", carries: Carries::Fix, doc: "True position (simulations)" };
 
 /// Every topic flow records, in the order `mcap.record` lists its inputs.
-pub const TOPICS: [Topic; 13] = [
+pub const TOPICS: [Topic; 17] = [
     LEFT,
     RIGHT,
+    LEFT_CALIBRATION,
+    RIGHT_CALIBRATION,
     IMAGE,
     POSE,
+    VO_POSE,
     TRUTH,
     TF,
     ORIENTATION,
     ACCELERATION,
     GPS,
+    FUSED_FIX,
     VERDICT,
     TRUE_ORIENTATION,
     TRUE_ACCELERATION,

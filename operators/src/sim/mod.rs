@@ -437,9 +437,11 @@ impl Source for Simulation {
             }
             _ => {
                 let body = self.body(gps_t);
-                let speed = (self.body(gps_t + 0.05).translation.vector - self.body(gps_t - 0.05).translation.vector)
-                    .norm()
-                    / 0.1;
+                let velocity =
+                    (self.body(gps_t + 0.05).translation.vector - self.body(gps_t - 0.05).translation.vector) / 0.1;
+                let speed = velocity.norm();
+                // Phones report a bearing (degrees clockwise from north) only while moving.
+                let bearing_deg = (speed > 0.5).then(|| velocity.x.atan2(velocity.y).to_degrees().rem_euclid(360.0));
                 let position = body.translation.vector;
                 let reading = self.phone.gps(gps_t, &position, speed);
                 let stamp = Timestamp { nanos: stamp, clock: Clock::Device(0) };
@@ -450,7 +452,7 @@ impl Source for Simulation {
                         altitude_m: Some(fix.lla.2),
                         accuracy_m: Some(fix.accuracy_m),
                         speed_mps: Some(fix.speed_mps),
-                        bearing_deg: None,
+                        bearing_deg,
                     }))
                 };
                 out.send_at(Out::Gps, stamp, g(reading.measured))?;
