@@ -114,3 +114,55 @@ fn a_build_without_default_features_has_no_opencv() {
         }
     }
 }
+
+/// docs/foxglove-layout.json: every panel it places is configured, and
+/// every topic it names is one docs/recording.md lists (so a renamed topic
+/// cannot leave the layout showing nothing).
+#[test]
+fn the_foxglove_layout_shows_topics_flow_publishes() {
+    fn panels(node: &serde_json::Value, out: &mut Vec<String>) {
+        match node {
+            serde_json::Value::String(id) => out.push(id.clone()),
+            serde_json::Value::Object(split) => {
+                for side in ["first", "second"] {
+                    panels(&split[side], out);
+                }
+            }
+            other => panic!("not a layout node: {other}"),
+        }
+    }
+    fn topics(value: &serde_json::Value, out: &mut Vec<String>) {
+        match value {
+            serde_json::Value::String(s) if s.starts_with('/') => {
+                out.push(s.split(['.', '{']).next().unwrap().to_string());
+            }
+            serde_json::Value::Array(items) => items.iter().for_each(|v| topics(v, out)),
+            serde_json::Value::Object(map) => {
+                for (key, v) in map {
+                    if key.starts_with('/') {
+                        out.push(key.clone());
+                    }
+                    topics(v, out);
+                }
+            }
+            _ => {}
+        }
+    }
+    let layout: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root().join("docs/foxglove-layout.json")).unwrap()).unwrap();
+    let mut placed = Vec::new();
+    panels(&layout["layout"], &mut placed);
+    for id in &placed {
+        assert!(layout["configById"][id].is_object(), "panel {id} has no config");
+    }
+    let recording = std::fs::read_to_string(root().join("docs/recording.md")).unwrap();
+    let mut named = Vec::new();
+    topics(&layout["configById"], &mut named);
+    assert!(named.len() > 10, "{named:?}");
+    for topic in named {
+        assert!(
+            recording.contains(&format!("`{topic}`")),
+            "the layout shows `{topic}`, which docs/recording.md does not list"
+        );
+    }
+}

@@ -281,7 +281,7 @@ fn the_live_view_serves_foxglove_clients() {
         "/camera/right/image",
         "/camera/left/camera_info",
         "/vo/pose",
-        "/fused/pose",
+        "/pose",
         "/fused/fix",
         "/tf",
         "/phone/gps",
@@ -300,7 +300,7 @@ fn the_live_view_serves_foxglove_clients() {
     assert_eq!(digest(&pixels), pair["left"]["digest"], "the image's pixels");
 
     // The fused pose is flow's: the rig's, in enu, at the left camera.
-    let pose = &topics["/fused/pose"]["last"];
+    let pose = &topics["/pose"]["last"];
     assert_eq!(pose["frame_id"], "enu");
     let flow_pose = &logged(&log, "in1", pose["stamp"].as_i64().unwrap())["value"];
     assert_close(&numbers(&pose["position"]), &numbers(&flow_pose["translation"]), "position");
@@ -343,4 +343,24 @@ fn a_viewer_that_connects_late_gets_the_newest_of_each_channel() {
     assert_eq!(left["count"], 1, "the newest pair, once: {seen}");
     assert_eq!(left["last"]["format"], "png");
     assert_eq!(left["last"]["stamp"], 0, "the first pair, sent before the viewer came");
+}
+
+#[test]
+fn a_port_in_use_is_a_clear_error_at_the_port() {
+    let dir = tempfile::tempdir().unwrap();
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().port();
+    let graph = format!(
+        "[nodes.cam]\nop = \"test.pattern\"\nframes = 3\n\
+         [nodes.view]\nop = \"foxglove.live\"\nport = {port}\ninputs.stereo = \"cam.stereo\"\n"
+    );
+    std::fs::write(dir.path().join("g.toml"), graph).unwrap();
+    let run = flow_in(dir.path(), &["run", "-q", "g.toml"]);
+    assert!(!run.status.success());
+    let text = stderr(&run);
+    assert!(
+        text.contains(&format!("cannot listen on 127.0.0.1:{port}")) && text.contains("pick another port"),
+        "{text}"
+    );
+    assert!(text.contains(&format!("port = {port}")), "points at the parameter: {text}");
 }

@@ -24,7 +24,11 @@ impl Default for Timings {
 impl Timings {
     /// Records one duration.
     pub fn record(&mut self, nanos: u64) {
-        self.0.saturating_record(nanos.max(1));
+        // `record` grows the range; `saturating_record` alone would clamp
+        // every value to the histogram's first, tiny range.
+        if self.0.record(nanos.max(1)).is_err() {
+            self.0.saturating_record(nanos.max(1));
+        }
     }
 
     /// How many durations were recorded.
@@ -264,5 +268,22 @@ impl RunReport {
             ]);
         }
         format!("{} in {:.2} s\n{nodes}\n{edges}", self.graph, self.wall_s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timings_keep_their_values_from_nanoseconds_to_minutes() {
+        let mut timings = Timings::default();
+        for nanos in [1_000, 5_000_000, 5_000_000, 90_000_000_000] {
+            timings.record(nanos);
+        }
+        let summary = timings.summary();
+        assert!((summary.p50_us - 5_000.0).abs() < 50.0, "{summary:?}");
+        assert!((summary.max_us - 90e6).abs() < 1e6, "{summary:?}");
+        assert_eq!(summary.count, 4);
     }
 }

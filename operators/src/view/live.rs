@@ -56,6 +56,11 @@ pub struct FoxgloveLive {
     /// JPEG quality (1-100).
     #[schemars(range(min = 1, max = 100))]
     pub jpeg_quality: u8,
+    /// The most images (pairs, single images, disparities) sent per second
+    /// on each of their channels; the newest wins. Poses, fixes and
+    /// statuses are not limited.
+    #[schemars(range(min = 0.1, max = 1000.0))]
+    pub max_image_hz: f64,
     /// The disparity that gets the warmest colour, px.
     #[schemars(range(min = 1.0, max = 1024.0))]
     pub max_disparity: f32,
@@ -83,6 +88,7 @@ impl Default for FoxgloveLive {
             port: 8765,
             images: ImageEncoding::Jpeg,
             jpeg_quality: 80,
+            max_image_hz: 15.0,
             max_disparity: 64.0,
             cloud_step: 4,
             cloud_frame: super::frames::ENU.into(),
@@ -104,7 +110,7 @@ flow_engine::ports! {
         Image => PortSpec::new("image", PortType::Image, "Single images: /camera/image"),
         Disparity => PortSpec::new("disparity", PortType::Disparity, "Disparity maps, coloured: /disparity"),
         Vo => PortSpec::new("vo", PortType::Pose, "VO's poses: /vo/pose, and odom → base in /tf"),
-        Fused => PortSpec::new("fused", PortType::Pose, "Fused poses: /fused/pose, and enu → odom in /tf"),
+        Fused => PortSpec::new("fused", PortType::Pose, "Fused poses: /pose (as recordings have them), and enu → odom in /tf"),
         Truth => PortSpec::new("truth", PortType::Pose, "Ground truth: /ground_truth/pose"),
         Gps => PortSpec::new("gps", PortType::Gps, "GPS fixes: /phone/gps"),
         FusedFix => PortSpec::new("fused_fix", PortType::Gps, "The fused track as fixes: /fused/fix"),
@@ -120,11 +126,15 @@ flow_engine::ports! {
     }
 }
 
+impl In {
+    /// Whether the input carries images (the costly kind, held to `max_image_hz`).
+    fn is_image(self) -> bool {
+        matches!(self, In::Stereo | In::Image | In::Disparity | In::Cloud)
+    }
+}
+
 /// Topics of the inputs that always have one.
 const DISPARITY_TOPIC: &str = "/disparity";
-const VO_TOPIC: &str = "/vo/pose";
-const FUSED_TOPIC: &str = "/fused/pose";
-const FUSED_FIX_TOPIC: &str = "/fused/fix";
 const CLOUD_TOPIC: &str = "/pointcloud";
 const METRICS_TOPIC: &str = "/flow/metrics";
 /// How long after a viewer's first subscription its catch-up waits for the rest of them.
@@ -384,35 +394,51 @@ impl Publisher {
     }
 
     fn run(mut self, shared: &Shared) -> Self {
+        lower_priority();
         let period = Duration::from_secs_f64(1.0 / self.config.metrics_hz.clamp(0.1, 100.0));
+        let image_period = Duration::from_secs_f64(1.0 / self.config.max_image_hz.clamp(0.1, 1000.0));
         let mut next_metrics = Instant::now();
+        // When each input may publish next (images are held to `max_image_hz`; their slots keep the newest).
+        let mut due: Vec<Instant> = vec![Instant::now(); In::ALL.len()];
         // The newest message of each input, for viewers that join late.
         let mut newest: Vec<Option<Message>> = vec![None; In::ALL.len()];
         loop {
             let (work, catch_up, closing) = {
                 let mut slots = shared.lock();
                 loop {
-                    let ready = slots.pending.iter().any(Option::is_some)
+                    let now = Instant::now();
+                    let ready = slots.pending.iter().zip(&due).any(|(m, due)| m.is_some() && *due <= now)
                         || slots.catch_up.iter().any(|(_, at)| at.elapsed() >= CATCH_UP_AFTER)
                         || slots.closing;
-                    let now = Instant::now();
                     if ready || now >= next_metrics {
                         break;
                     }
-                    let until = slots.catch_up.iter().map(|(_, at)| *at + CATCH_UP_AFTER).chain([next_metrics]).min();
-                    let wait = until.map_or(period, |t| t.saturating_duration_since(now));
+                    let held = slots.pending.iter().zip(&due).filter(|(m, _)| m.is_some()).map(|(_, due)| *due);
+                    let catching_up = slots.catch_up.iter().map(|(_, at)| *at + CATCH_UP_AFTER);
+                    let until = held.chain(catching_up).chain([next_metrics]).min().unwrap_or(now + period);
+                    let wait = until.saturating_duration_since(now);
                     slots = shared.wake.wait_timeout(slots, wait).unwrap_or_else(|p| p.into_inner()).0;
                 }
-                let work: Vec<(usize, Message)> =
-                    slots.pending.iter_mut().enumerate().filter_map(|(i, m)| m.take().map(|m| (i, m))).collect();
-                let (due, waiting): (Vec<_>, Vec<_>) =
+                let (now, closing) = (Instant::now(), slots.closing);
+                let work: Vec<(usize, Message)> = slots
+                    .pending
+                    .iter_mut()
+                    .zip(&due)
+                    .enumerate()
+                    .filter(|(_, (_, due))| closing || **due <= now)
+                    .filter_map(|(i, (m, _))| m.take().map(|m| (i, m)))
+                    .collect();
+                let (ready, waiting): (Vec<_>, Vec<_>) =
                     slots.catch_up.drain(..).partition(|(_, at)| at.elapsed() >= CATCH_UP_AFTER);
                 slots.catch_up = waiting;
-                (work, due, slots.closing)
+                (work, ready, closing)
             };
             for (input, msg) in work {
                 self.publish(input, &msg, None);
                 self.published[input] += 1;
+                if In::of(input).is_ok_and(In::is_image) {
+                    due[input] = Instant::now() + image_period;
+                }
                 newest[input] = Some(msg);
             }
             for (sink, _) in catch_up {
@@ -570,6 +596,24 @@ impl Publisher {
     }
 }
 
+/// Makes the calling thread run only when a core would otherwise idle
+/// (SCHED_IDLE; else nice 19): encoding for viewers only uses CPU the graph
+/// leaves, so a viewer never slows it.
+fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: pid 0 is the calling thread; `param` outlives the call, and
+        // gettid/setpriority take and return plain integers. Both change only
+        // this thread's scheduling.
+        let idle = unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } == 0
+            || unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 19) } == 0;
+        if !idle {
+            tracing::debug!(error = %std::io::Error::last_os_error(), "foxglove.live: cannot lower the publisher's priority");
+        }
+    }
+}
+
 /// Encodes into a buffer and logs it on `channel`, to `target` or every subscriber.
 fn send_raw(
     channel: &RawChannel,
@@ -591,14 +635,14 @@ fn send_raw(
 
 fn pose_topic(port: In) -> &'static str {
     match port {
-        In::Vo => VO_TOPIC,
-        In::Fused => FUSED_TOPIC,
+        In::Vo => topics::VO_POSE.name,
+        In::Fused => topics::POSE.name,
         _ => topics::TRUTH.name,
     }
 }
 
 fn fix_topic(port: In) -> &'static str {
-    if port == In::FusedFix { FUSED_FIX_TOPIC } else { topics::GPS.name }
+    if port == In::FusedFix { topics::FUSED_FIX.name } else { topics::GPS.name }
 }
 
 /// `/flow/metrics`: the run as plots want it, rates over the last period.
