@@ -211,9 +211,10 @@ fn node_client() -> Option<std::path::PathBuf> {
     ok.then_some(dir)
 }
 
-/// Runs `graph` (paced at real time) in `dir` with Foxglove's client
-/// connecting after `delay` and listening for `listen`; what it decoded.
-fn watch(dir: &Path, graph: &str, port: u16, delay: Duration, listen: Duration) -> Value {
+/// Runs `graph` (paced at real time) in `dir` with `viewers` of Foxglove's
+/// clients connecting after `delay` and listening for `listen`; what each
+/// decoded (the first also writes the raw images it got into `dir`).
+fn watch(dir: &Path, graph: &str, port: u16, viewers: usize, delay: Duration, listen: Duration) -> Vec<Value> {
     std::fs::write(dir.join("g.toml"), graph).unwrap();
     let client_dir = root().join("tests/foxglove");
     let mut flow = Command::new(env!("CARGO_BIN_EXE_flow"))
@@ -223,13 +224,25 @@ fn watch(dir: &Path, graph: &str, port: u16, delay: Duration, listen: Duration) 
         .spawn()
         .unwrap();
     std::thread::sleep(delay);
-    let client = Command::new("node")
-        .arg(client_dir.join("client.mjs"))
-        .arg(format!("ws://127.0.0.1:{port}"))
-        .arg(listen.as_millis().to_string())
-        .arg(dir)
-        .output()
-        .unwrap();
+    let clients: Vec<_> = (0..viewers)
+        .map(|i| {
+            let mut client = Command::new("node");
+            client.arg(client_dir.join("client.mjs")).arg(format!("ws://127.0.0.1:{port}"));
+            client.arg(listen.as_millis().to_string());
+            if i == 0 {
+                client.arg(dir);
+            }
+            client.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()
+        })
+        .collect();
+    let seen = clients
+        .into_iter()
+        .map(|client| {
+            let client = client.wait_with_output().unwrap();
+            assert!(client.status.success(), "client: {}", String::from_utf8_lossy(&client.stderr));
+            serde_json::from_slice(&client.stdout).unwrap()
+        })
+        .collect();
     let deadline = Instant::now() + Duration::from_secs(60);
     while flow.try_wait().unwrap().is_none() {
         assert!(Instant::now() < deadline, "flow did not end");
@@ -237,8 +250,7 @@ fn watch(dir: &Path, graph: &str, port: u16, delay: Duration, listen: Duration) 
     }
     let flow = flow.wait_with_output().unwrap();
     assert!(flow.status.success(), "{}", String::from_utf8_lossy(&flow.stderr));
-    assert!(client.status.success(), "client: {}", String::from_utf8_lossy(&client.stderr));
-    serde_json::from_slice(&client.stdout).unwrap()
+    seen
 }
 
 /// The digest `debug.json` gives bytes.
@@ -272,7 +284,11 @@ fn the_live_view_serves_foxglove_clients() {
              [nodes.log]\nop = \"debug.json\"\npath = \"sent.json\"\n\
              inputs.in0 = {{ from = \"rectify.stereo\", capacity = 64 }}\ninputs.in1 = \"fusion.pose\"\n"
         );
-    let seen = watch(dir.path(), &graph, port, Duration::ZERO, Duration::from_millis(2500));
+    // Two viewers at once: both get everything.
+    let viewers = watch(dir.path(), &graph, port, 2, Duration::ZERO, Duration::from_millis(2500));
+    let other = &viewers[1]["topics"]["/camera/left/image"]["count"];
+    assert!(other.as_u64().unwrap_or(0) > 10, "the second viewer got the images too: {other}");
+    let seen = &viewers[0];
     let log: Vec<Value> =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("sent.json")).unwrap()).unwrap();
     let topics = &seen["topics"];
@@ -338,7 +354,7 @@ fn a_viewer_that_connects_late_gets_the_newest_of_each_channel() {
         "[nodes.cam]\nop = \"test.pattern\"\nwidth = 64\nheight = 48\nframes = 2\nfps = 0.5\n\
          [nodes.view]\nop = \"foxglove.live\"\nport = {port}\nimages = \"png\"\ninputs.stereo = \"cam.stereo\"\n"
     );
-    let seen = watch(dir.path(), &graph, port, Duration::from_millis(400), Duration::from_millis(1000));
+    let seen = &watch(dir.path(), &graph, port, 1, Duration::from_millis(400), Duration::from_millis(1000))[0];
     let left = &seen["topics"]["/camera/left/image"];
     assert_eq!(left["count"], 1, "the newest pair, once: {seen}");
     assert_eq!(left["last"]["format"], "png");

@@ -312,6 +312,14 @@ impl Sink for Live {
     }
 }
 
+impl Drop for Live {
+    /// A node dropped without finishing (another node failed to build) still ends its publisher.
+    fn drop(&mut self) {
+        self.shared.lock().closing = true;
+        self.shared.wake.notify_one();
+    }
+}
+
 /// The channels made so far, by topic.
 struct Channels {
     context: Arc<Context>,
