@@ -211,10 +211,11 @@ fn node_client() -> Option<std::path::PathBuf> {
     ok.then_some(dir)
 }
 
-/// Runs `graph` (paced at real time) in `dir` with `viewers` of Foxglove's
-/// clients connecting after `delay` and listening for `listen`; what each
-/// decoded (the first also writes the raw images it got into `dir`).
-fn watch(dir: &Path, graph: &str, port: u16, viewers: usize, delay: Duration, listen: Duration) -> Vec<Value> {
+/// Runs `graph` (paced at real time) in `dir` with Foxglove's clients, one
+/// per entry of `viewers` (its extra flags, e.g. `--stall`), connecting
+/// after `delay` and listening for `listen`; what each decoded (the first
+/// also writes the raw images it got into `dir`).
+fn watch(dir: &Path, graph: &str, port: u16, viewers: &[&str], delay: Duration, listen: Duration) -> Vec<Value> {
     std::fs::write(dir.join("g.toml"), graph).unwrap();
     let client_dir = root().join("tests/foxglove");
     let mut flow = Command::new(env!("CARGO_BIN_EXE_flow"))
@@ -224,14 +225,17 @@ fn watch(dir: &Path, graph: &str, port: u16, viewers: usize, delay: Duration, li
         .spawn()
         .unwrap();
     std::thread::sleep(delay);
-    let clients: Vec<_> = (0..viewers)
-        .map(|i| {
+    let clients: Vec<_> = viewers
+        .iter()
+        .enumerate()
+        .map(|(i, flags)| {
             let mut client = Command::new("node");
             client.arg(client_dir.join("client.mjs")).arg(format!("ws://127.0.0.1:{port}"));
             client.arg(listen.as_millis().to_string());
             if i == 0 {
                 client.arg(dir);
             }
+            client.args(flags.split_whitespace());
             client.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()
         })
         .collect();
@@ -285,7 +289,7 @@ fn the_live_view_serves_foxglove_clients() {
              inputs.in0 = {{ from = \"rectify.stereo\", capacity = 64 }}\ninputs.in1 = \"fusion.pose\"\n"
         );
     // Two viewers at once: both get everything.
-    let viewers = watch(dir.path(), &graph, port, 2, Duration::ZERO, Duration::from_millis(2500));
+    let viewers = watch(dir.path(), &graph, port, &["", ""], Duration::ZERO, Duration::from_millis(2500));
     let other = &viewers[1]["topics"]["/camera/left/image"]["count"];
     assert!(other.as_u64().unwrap_or(0) > 10, "the second viewer got the images too: {other}");
     let seen = &viewers[0];
@@ -354,7 +358,7 @@ fn a_viewer_that_connects_late_gets_the_newest_of_each_channel() {
         "[nodes.cam]\nop = \"test.pattern\"\nwidth = 64\nheight = 48\nframes = 2\nfps = 0.5\n\
          [nodes.view]\nop = \"foxglove.live\"\nport = {port}\nimages = \"png\"\ninputs.stereo = \"cam.stereo\"\n"
     );
-    let seen = &watch(dir.path(), &graph, port, 1, Duration::from_millis(400), Duration::from_millis(1000))[0];
+    let seen = &watch(dir.path(), &graph, port, &[""], Duration::from_millis(400), Duration::from_millis(1000))[0];
     let left = &seen["topics"]["/camera/left/image"];
     assert_eq!(left["count"], 1, "the newest pair, once: {seen}");
     assert_eq!(left["last"]["format"], "png");
@@ -379,4 +383,67 @@ fn a_port_in_use_is_a_clear_error_at_the_port() {
         "{text}"
     );
     assert!(text.contains(&format!("port = {port}")), "points at the parameter: {text}");
+}
+
+#[test]
+fn garbage_silent_and_stalled_peers_leave_the_view_and_the_run_alone() {
+    if node_client().is_none() {
+        return;
+    }
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let port = test_port(3);
+    let graph = format!(
+        "[nodes.cam]\nop = \"test.pattern\"\nwidth = 320\nheight = 240\nframes = 30\nfps = 10.0\n\
+         [nodes.view]\nop = \"foxglove.live\"\nport = {port}\ninputs.stereo = \"cam.stereo\"\n\
+         [nodes.log]\nop = \"debug.json\"\npath = \"sent.json\"\ninputs.in0 = \"cam.stereo\"\n"
+    );
+    // Peers that are not viewers: bytes that are no HTTP, a request for a wrong path,
+    // and one that connects and never says anything.
+    let peers = std::thread::spawn(move || {
+        let connect = || {
+            let deadline = Instant::now() + Duration::from_secs(10);
+            loop {
+                match std::net::TcpStream::connect(("127.0.0.1", port)) {
+                    Ok(stream) => return stream,
+                    Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(50)),
+                    Err(e) => panic!("the view never listened: {e}"),
+                }
+            }
+        };
+        let mut garbage = connect();
+        let _ = garbage.write_all(&vec![0xAB; 1 << 20]);
+        let mut wrong = connect();
+        let _ = wrong.write_all(b"GET /nope HTTP/1.1\r\nHost: x\r\n\r\n");
+        let silent = connect();
+        std::thread::sleep(Duration::from_secs(2));
+        drop((garbage, wrong, silent));
+    });
+    let seen =
+        watch(dir.path(), &graph, port, &["", "--stall"], Duration::from_millis(200), Duration::from_millis(2500));
+    peers.join().unwrap();
+    let images = seen[0]["topics"]["/camera/left/image"]["count"].as_u64().unwrap_or(0);
+    // 25 pairs went by while it listened; under a loaded machine the view yields to the graph.
+    assert!(images >= 5, "the reading viewer kept getting pairs beside the others: {}", seen[0]);
+    let log: Vec<Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("sent.json")).unwrap()).unwrap();
+    assert_eq!(log.len(), 30, "the run got every pair through");
+}
+
+#[test]
+fn bad_view_and_recorder_parameters_are_errors_at_their_lines() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = "[nodes.cam]\nop = \"test.pattern\"\n\
+                 [nodes.rec]\nop = \"mcap.record\"\npath = \"out.mcap\"\ncalibration = \"missing.yaml\"\ninputs.stereo = \"cam.stereo\"\n\
+                 [nodes.view]\nop = \"foxglove.live\"\ncalibration = \"missing.yaml\"\nmax_image_hz = nan\njpeg_quality = 0\n\
+                 inputs.stereo = \"cam.stereo\"\n";
+    std::fs::write(dir.path().join("g.toml"), graph).unwrap();
+    let check = flow_in(dir.path(), &["check", "g.toml"]);
+    assert!(!check.status.success());
+    let text = stderr(&check);
+    assert!(text.contains("g.toml:6:"), "the recorder's calibration, at its line: {text}");
+    for (line, what) in [(10, "calibration"), (11, "max_image_hz"), (12, "jpeg_quality")] {
+        assert!(text.contains(&format!("g.toml:{line}:")), "{what} at line {line}: {text}");
+    }
+    assert!(!dir.path().join("out.mcap").exists());
 }

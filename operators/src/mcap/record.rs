@@ -148,6 +148,10 @@ impl BuiltinOperator for McapRecord {
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
         let mut problems = Problems::default();
         problems.merge(crate::output::check(ctx, &self.path, "recordings/run.mcap"));
+        if let Some(path) = &self.calibration {
+            problems
+                .merge(RigModel::load(&ctx.resolve(path)).map(|_| ()).map_err(|e| BuildError::param("calibration", e)));
+        }
         for file in &self.attach {
             problems.merge(
                 flow_engine::files::open_regular(&ctx.resolve(file), MAX_ATTACHMENT_BYTES)
@@ -436,12 +440,7 @@ impl TopicWriter {
         if self.described_at.is_some_and(|at| (at..at + DESCRIBE_EVERY_NS).contains(&stamp)) {
             return Ok(());
         }
-        // Rectified pairs are described by their own geometry; raw ones by the calibration file.
-        let rig = match (&pair.geometry, &self.rig) {
-            (Some(geometry), _) => RigModel::of_rectified(geometry, pair.left.width(), pair.left.height()),
-            (None, Some(rig)) => rig.clone(),
-            (None, None) => return Ok(()),
-        };
+        let Some(rig) = RigModel::of_pair(pair, self.rig.as_ref()) else { return Ok(()) };
         self.described_at = Some(stamp);
         let [left, right] = rig.calibrations(stamp);
         self.put(LEFT_CALIBRATION.name, stamp, stamp, &left)?;

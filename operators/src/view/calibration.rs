@@ -2,7 +2,7 @@
 //! ROS's camera_info meaning (K and D of the raw image, R the rectifying
 //! rotation, P the rectified projection).
 
-use flow_engine::payload::StereoGeometry;
+use flow_engine::payload::{StereoGeometry, StereoPair};
 use foxglove::messages::CameraCalibration;
 
 use super::frames::{CAMERA_LEFT, CAMERA_RIGHT};
@@ -58,6 +58,15 @@ impl RigModel {
             left: CameraModel { k, d: Vec::new(), r: IDENTITY, p: p(0.0) },
             right: CameraModel { k, d: Vec::new(), r: IDENTITY, p: p(-f * baseline_m) },
             baseline_m,
+        }
+    }
+
+    /// The model of a pair's cameras: a rectified pair's own geometry, else
+    /// the calibration file's (`calibrated`), else none.
+    pub fn of_pair(pair: &StereoPair, calibrated: Option<&RigModel>) -> Option<Self> {
+        match &pair.geometry {
+            Some(geometry) => Some(Self::of_rectified(geometry, pair.left.width(), pair.left.height())),
+            None => calibrated.cloned(),
         }
     }
 

@@ -505,12 +505,7 @@ impl Publisher {
                 let right_ns = stamp + pair.skew_ns.unwrap_or(0);
                 self.image(topics::LEFT.name, &pair.left, CAMERA_LEFT, stamp, target);
                 self.image(topics::RIGHT.name, &pair.right, CAMERA_RIGHT, right_ns, target);
-                let rig = match (&pair.geometry, &self.rig) {
-                    (Some(geometry), _) => {
-                        Some(RigModel::of_rectified(geometry, pair.left.width(), pair.left.height()))
-                    }
-                    (None, rig) => rig.clone(),
-                };
+                let rig = RigModel::of_pair(pair, self.rig.as_ref());
                 if let Some(rig) =
                     rig.filter(|_| self.described_at.is_none_or(|at| at.elapsed() >= Duration::from_secs(1)))
                 {
@@ -586,8 +581,7 @@ impl Publisher {
         if self.moving.is_empty() {
             return;
         }
-        let stamp = stamp
-            .unwrap_or_else(|| flow_engine::message::engine_to_unix_ns(flow_engine::message::engine_now_ns() as i64));
+        let stamp = stamp.unwrap_or_else(unix_now_ns);
         let transforms = self.moving.values().map(|link| encode::frame_transform(link, stamp)).collect();
         self.send(topics::TF.name, stamp, &FrameTransforms { transforms }, target);
     }
@@ -597,26 +591,22 @@ impl Publisher {
         let snapshot = self.metrics.snapshot();
         let message = Metrics::between(self.previous.as_ref(), (now, &snapshot));
         self.previous = Some((now, snapshot));
-        let stamp = flow_engine::message::engine_to_unix_ns(flow_engine::message::engine_now_ns() as i64);
+        let stamp = unix_now_ns();
         if let Some(channel) = self.channels.get(METRICS_TOPIC, metrics_schema(), "json") {
             send_raw(channel, stamp, None, |buf| serde_json::to_writer(buf, &message).map_err(|e| e.to_string()));
         }
     }
 }
 
-/// Makes the calling thread run only when a core would otherwise idle
-/// (SCHED_IDLE; else nice 19): encoding for viewers only uses CPU the graph
-/// leaves, so a viewer never slows it.
+/// Lowers the calling thread's priority (nice 10): under contention the
+/// graph's threads get about ten times its share of a core, so encoding for
+/// viewers yields to the pipeline, yet a busy machine still shows something.
 fn lower_priority() {
     #[cfg(target_os = "linux")]
     {
-        let param = libc::sched_param { sched_priority: 0 };
-        // SAFETY: pid 0 is the calling thread; `param` outlives the call, and
-        // gettid/setpriority take and return plain integers. Both change only
-        // this thread's scheduling.
-        let idle = unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } == 0
-            || unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 19) } == 0;
-        if !idle {
+        // SAFETY: gettid and setpriority take and return plain integers; the
+        // call changes only this thread's nice value.
+        if unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, 10) } != 0 {
             tracing::debug!(error = %std::io::Error::last_os_error(), "foxglove.live: cannot lower the publisher's priority");
         }
     }
@@ -639,6 +629,11 @@ fn send_raw(
     }
     let meta = PartialMetadata { log_time: Some(stamp_ns.max(0) as u64) };
     channel.log_with_meta_to_sink(&buf, meta, target);
+}
+
+/// Now, on the clock stamps are shown on.
+fn unix_now_ns() -> i64 {
+    flow_engine::message::engine_to_unix_ns(flow_engine::message::engine_now_ns() as i64)
 }
 
 fn pose_topic(port: In) -> &'static str {
