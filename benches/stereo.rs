@@ -4,7 +4,9 @@
 //! `stereo.sgbm` through the
 //! operator, single-threaded and with 2 OpenCV threads, against OpenCV's own
 //! `compute` on the same images in the same run (the operator's overhead is
-//! the difference).
+//! the difference); then `rectify` and `stereo.bm` fed colour, YUYV and
+//! Bayer pairs beside gray ones, and OpenCV's conversions of those formats
+//! alone (to gray for matching and odometry, to BGR for rectification).
 
 mod common;
 
@@ -47,6 +49,21 @@ fn time_operator(op: &str, params: &str, output: PortType, pair: &StereoPair, ru
     })
 }
 
+/// The gray pair's pixels in `format`, as a camera would deliver the same
+/// scene (R = G = B, neutral chroma, a mosaic sampling each pixel).
+fn pair_in(pair: &StereoPair, format: PixelFormat) -> StereoPair {
+    let convert = |image: &Image| {
+        let gray: Vec<u8> = (0..image.height()).flat_map(|y| image.row(y).to_vec()).collect();
+        let pixels: Vec<u8> = match format {
+            PixelFormat::Bgr8 | PixelFormat::Rgb8 => gray.iter().flat_map(|&g| [g; 3]).collect(),
+            PixelFormat::Yuyv => gray.iter().flat_map(|&g| [g, 128]).collect(),
+            _ => gray,
+        };
+        Image::packed(image.width(), image.height(), format, pixels).unwrap()
+    };
+    StereoPair { left: convert(&pair.left), right: convert(&pair.right), ..pair.clone() }
+}
+
 /// An image as an OpenCV Mat of its own.
 fn mat(image: &Image) -> opencv::core::Mat {
     use opencv::prelude::MatTraitConst;
@@ -67,6 +84,35 @@ fn time_opencv_bm(pair: &StereoPair, runs: u32) -> f64 {
     let mut bm = StereoBM::create(64, 15).unwrap();
     let mut disparity = Mat::default();
     median_ms(runs, || bm.compute(&left, &right, &mut disparity).unwrap())
+}
+
+/// OpenCV's conversion of both images of a pair in `format` to gray and to
+/// BGR (what `stereo.bm`/`vo.stereo` and `rectify` pay per pair), ms.
+fn time_conversions(pair: &StereoPair, format: PixelFormat, runs: u32) -> (f64, Option<f64>) {
+    use opencv::core::Mat;
+    use opencv::imgproc::{
+        COLOR_BGR2GRAY, COLOR_BayerRGGB2BGR, COLOR_BayerRGGB2GRAY, COLOR_YUV2BGR_YUY2, COLOR_YUV2GRAY_YUY2,
+        cvt_color_def,
+    };
+    use opencv::prelude::MatTraitConst;
+    let (to_gray, to_bgr) = match format {
+        PixelFormat::Bgr8 => (COLOR_BGR2GRAY, None),
+        PixelFormat::Yuyv => (COLOR_YUV2GRAY_YUY2, Some(COLOR_YUV2BGR_YUY2)),
+        PixelFormat::BayerRggb8 => (COLOR_BayerRGGB2GRAY, Some(COLOR_BayerRGGB2BGR)),
+        other => panic!("no conversion timed for {other:?}"),
+    };
+    let input = pair_in(pair, format);
+    // 8-bit formats: as many channels as bytes per pixel.
+    let mats = [&input.left, &input.right].map(|image| {
+        let flat = Mat::from_slice(image.data()).unwrap();
+        let channels = image.format().bytes_per_pixel() as i32;
+        flat.reshape(channels, image.height() as i32).unwrap().try_clone().unwrap()
+    });
+    let time = |code: i32| {
+        let mut out = Mat::default();
+        median_ms(runs, || mats.iter().for_each(|m| cvt_color_def(m, &mut out, code).unwrap()))
+    };
+    (time(to_gray), to_bgr.map(time))
 }
 
 /// OpenCV alone: both images remapped with fixed-point maps made once, outputs reused.
@@ -165,5 +211,22 @@ fn main() {
         flow_operators::stereo::set_opencv_threads(2).unwrap();
         let two = time_operator(op, params, output, &pair, 30);
         println!("{op:<22} {one:>10.1} {two:>10.1}");
+    }
+    println!("\nby pixel format, 1 thread, ms per pair: the operators, and OpenCV's conversions alone\n");
+    println!("{:<22} {:>10} {:>10} {:>10} {:>10}", "", "rectify", "stereo.bm", "to gray", "to BGR");
+    flow_operators::stereo::set_opencv_threads(1).unwrap();
+    for format in [PixelFormat::Gray8, PixelFormat::Bgr8, PixelFormat::Yuyv, PixelFormat::BayerRggb8] {
+        let input = pair_in(&pair, format);
+        let rectify_ms = time_operator("rectify", &rectify, PortType::Stereo, &input, 30);
+        let bm_ms = time_operator("stereo.bm", bm, PortType::Disparity, &input, 30);
+        let (gray, bgr) = match format {
+            PixelFormat::Gray8 => ("-".to_string(), "-".to_string()),
+            other => {
+                let (gray, bgr) = time_conversions(&pair, other, 30);
+                (format!("{gray:.2}"), bgr.map_or("-".into(), |ms| format!("{ms:.2}")))
+            }
+        };
+        let label = format!("{format:?}");
+        println!("{label:<22} {rectify_ms:>10.1} {bm_ms:>10.1} {gray:>10} {bgr:>10}");
     }
 }

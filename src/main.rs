@@ -82,9 +82,9 @@ enum Command {
         /// The operator's name, e.g. `passthrough`.
         op: String,
     },
-    /// Summarise an MCAP file: topics, schemas, message counts, rates, duration, damage.
+    /// Summarise an MCAP file: topics, schemas, message counts, rates, duration, chunk compression, damage.
     McapInfo {
-        /// The MCAP file.
+        /// The MCAP file, or a rosbag2 directory (each split is summarised).
         file: PathBuf,
         /// Exit with status 1 unless the file is whole: every chunk and the
         /// data section match their CRCs, nothing is unreadable, the footer is there.
@@ -98,13 +98,28 @@ enum Command {
     Devices,
 }
 
+/// Warnings and errors, except the Foxglove server's one error per queued
+/// message when a viewer goes away mid-send (the view reports its own
+/// summary).
+const DEFAULT_LOG: &str = "warn,foxglove::websocket::connected_client::poller=off";
+
+/// The defaults with `FLOW_LOG`'s directives after them (so `FLOW_LOG=info`
+/// raises the level and keeps the exceptions; a directive for the same
+/// target overrides one); the defaults alone if `FLOW_LOG` does not parse.
+fn log_filter() -> tracing_subscriber::EnvFilter {
+    let default = || tracing_subscriber::EnvFilter::new(DEFAULT_LOG);
+    match std::env::var("FLOW_LOG") {
+        Ok(extra) => {
+            tracing_subscriber::EnvFilter::try_new(format!("{DEFAULT_LOG},{extra}")).unwrap_or_else(|_| default())
+        }
+        Err(_) => default(),
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("FLOW_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
+        .with_env_filter(log_filter())
         .with_writer(std::io::stderr)
         .with_ansi(cli.color.enabled())
         .init();
@@ -151,13 +166,17 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::McapInfo { file, check, no_crc } => {
             let options = flow_operators::mcap::read::ReadOptions { verify_crcs: !no_crc, ..Default::default() };
-            let info = flow_operators::mcap::info::info(&file, options)?;
-            print!("{}", info.render(&file));
-            if check && !info.is_intact() {
-                eprintln!("{}: damaged or incomplete (see above)", file.display());
-                return Ok(ExitCode::FAILURE);
+            // A bag directory: each of its splits, in order.
+            let mut intact = true;
+            for part in flow_operators::mcap::bag::files(&file)? {
+                let info = flow_operators::mcap::info::info(&part, options)?;
+                print!("{}", info.render(&part));
+                if check && !info.is_intact() {
+                    eprintln!("{}: damaged or incomplete (see above)", part.display());
+                    intact = false;
+                }
             }
-            Ok(ExitCode::SUCCESS)
+            Ok(if intact { ExitCode::SUCCESS } else { ExitCode::FAILURE })
         }
         #[cfg(feature = "v4l")]
         Command::Devices => {

@@ -148,10 +148,29 @@ pub fn execute(plan: &flow_engine::Plan, how: &How) -> anyhow::Result<ExitCode> 
             how.drain.as_secs_f64()
         );
     }
-    Ok(match interrupt.exit_code() {
-        Some(code) => ExitCode::from(code),
-        None => ExitCode::SUCCESS,
-    })
+    if let Some(code) = interrupt.exit_code() {
+        return Ok(ExitCode::from(code));
+    }
+    let empty = empty_sources(plan, &report);
+    if !empty.is_empty() {
+        eprintln!(
+            "warning: {} sent nothing: check paths, topics and devices (`flow mcap-info` lists a recording's \
+             topics); if that is expected, set `allow_empty = true` on the node",
+            empty.join(", ")
+        );
+        return Ok(ExitCode::FAILURE);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The sources that ended having sent nothing and whose node does not allow it.
+fn empty_sources(plan: &flow_engine::Plan, report: &flow_engine::metrics::RunReport) -> Vec<String> {
+    plan.nodes
+        .iter()
+        .filter(|node| matches!(node.op.kind, flow_engine::NodeKind::Source { .. }) && !node.allow_empty)
+        .filter(|node| report.nodes.iter().any(|r| r.name == node.name && r.messages_out == 0))
+        .map(|node| format!("source `{}` ({})", node.name, node.op.name))
+        .collect()
 }
 
 /// Notices when nothing has moved for a while, once per quiet spell.

@@ -103,6 +103,49 @@ inputs.in1 = { from = "cams.status", capacity = 64 }
 }
 
 #[test]
+fn a_one_device_stereo_camera_gives_pairs_without_skew() {
+    for (layout, format) in [("side-by-side", "MJPG"), ("top-bottom", "YUYV")] {
+        let dir = tempfile::tempdir().unwrap();
+        let graph = format!(
+            "[nodes.cams]\nop = \"test.cameras\"\nlayout = \"{layout}\"\nformat = \"{format}\"\nduration_s = 2.0\n\
+             [nodes.log]\nop = \"debug.json\"\npath = \"log.json\"\n\
+             inputs.in0 = {{ from = \"cams.stereo\", capacity = 64 }}\ninputs.in1 = {{ from = \"cams.status\", capacity = 64 }}\n"
+        );
+        let output = run(dir.path(), &graph, &[]);
+        assert!(output.status.success(), "{layout}: {}", stderr(&output));
+        let pairs = records(dir.path(), "log.json", "in0");
+        assert!(pairs.len() >= 50, "{layout}: 2 s at 30 fps gave {} pairs", pairs.len());
+        assert!(skews_ms(&pairs).iter().all(|s| *s == 0.0), "{layout}: both views are one exposure");
+        let pair = &pairs[10];
+        assert_eq!(
+            (pair["left"]["width"].as_u64(), pair["left"]["height"].as_u64()),
+            (Some(320), Some(240)),
+            "{layout}"
+        );
+        assert_eq!(pair["right"]["width"], 320, "{layout}");
+        assert_ne!(pair["left"]["digest"], pair["right"]["digest"], "{layout}: the views differ (disparity)");
+        let status = last_status(&records(dir.path(), "log.json", "in1"));
+        assert_eq!(status["left"]["frames"], status["right"]["frames"], "{layout}: one device: {status}");
+        assert_eq!(status["pairs"].as_u64(), Some(pairs.len() as u64), "{layout}: every frame pairs: {status}");
+    }
+}
+
+#[test]
+fn v4l2_cameras_are_two_devices_or_one_with_a_layout() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = "[nodes.both]\nop = \"v4l2.stereo\"\nleft = \"video0\"\nlayout = \"side-by-side\"\n\
+                 [nodes.half]\nop = \"v4l2.stereo\"\nleft = \"video0\"\n\
+                 [nodes.log]\nop = \"debug.json\"\npath = \"log.json\"\ninputs.in0 = \"both.stereo\"\ninputs.in1 = \"half.stereo\"\n";
+    std::fs::write(dir.path().join("g.toml"), graph).unwrap();
+    let output = flow_in(dir.path(), &["check", "g.toml"]);
+    assert!(!output.status.success());
+    let text = stderr(&output);
+    assert!(text.contains("a `layout` needs the one `device`"), "{text}");
+    assert!(text.contains("drop `left` and `right`"), "{text}");
+    assert!(text.contains("give the right camera"), "{text}");
+}
+
+#[test]
 fn pairs_over_the_skew_limit_are_dropped_or_flagged() {
     let dir = tempfile::tempdir().unwrap();
     // The right camera's clock runs 5% fast: the phase sweeps a whole frame every 20 frames.

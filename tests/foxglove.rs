@@ -214,13 +214,21 @@ fn node_client() -> Option<std::path::PathBuf> {
 /// Runs `graph` (paced at real time) in `dir` with Foxglove's clients, one
 /// per entry of `viewers` (its extra flags, e.g. `--stall`), connecting
 /// after `delay` and listening for `listen`; what each decoded (the first
-/// also writes the raw images it got into `dir`).
-fn watch(dir: &Path, graph: &str, port: u16, viewers: &[&str], delay: Duration, listen: Duration) -> Vec<Value> {
+/// also writes the raw images it got into `dir`), and flow's log.
+fn watch(
+    dir: &Path,
+    graph: &str,
+    port: u16,
+    viewers: &[&str],
+    delay: Duration,
+    listen: Duration,
+) -> (Vec<Value>, String) {
     std::fs::write(dir.join("g.toml"), graph).unwrap();
     let client_dir = root().join("tests/foxglove");
     let mut flow = Command::new(env!("CARGO_BIN_EXE_flow"))
         .args(["run", "-q", "--speed", "1", "g.toml"])
         .current_dir(dir)
+        .env("FLOW_LOG", "info")
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
@@ -253,8 +261,9 @@ fn watch(dir: &Path, graph: &str, port: u16, viewers: &[&str], delay: Duration, 
         std::thread::sleep(Duration::from_millis(50));
     }
     let flow = flow.wait_with_output().unwrap();
-    assert!(flow.status.success(), "{}", String::from_utf8_lossy(&flow.stderr));
-    seen
+    let log = String::from_utf8_lossy(&flow.stderr).into_owned();
+    assert!(flow.status.success(), "{log}");
+    (seen, log)
 }
 
 /// The digest `debug.json` gives bytes.
@@ -289,7 +298,7 @@ fn the_live_view_serves_foxglove_clients() {
              inputs.in0 = {{ from = \"rectify.stereo\", capacity = 64 }}\ninputs.in1 = \"fusion.pose\"\n"
         );
     // Two viewers at once: both get everything.
-    let viewers = watch(dir.path(), &graph, port, &["", ""], Duration::ZERO, Duration::from_millis(2500));
+    let (viewers, _) = watch(dir.path(), &graph, port, &["", ""], Duration::ZERO, Duration::from_millis(2500));
     let other = &viewers[1]["topics"]["/camera/left/image"]["count"];
     assert!(other.as_u64().unwrap_or(0) > 10, "the second viewer got the images too: {other}");
     let seen = &viewers[0];
@@ -358,7 +367,8 @@ fn a_viewer_that_connects_late_gets_the_newest_of_each_channel() {
         "[nodes.cam]\nop = \"test.pattern\"\nwidth = 64\nheight = 48\nframes = 2\nfps = 0.5\n\
          [nodes.view]\nop = \"foxglove.live\"\nport = {port}\nimages = \"png\"\ninputs.stereo = \"cam.stereo\"\n"
     );
-    let seen = &watch(dir.path(), &graph, port, &[""], Duration::from_millis(400), Duration::from_millis(1000))[0];
+    let (seen, _) = watch(dir.path(), &graph, port, &[""], Duration::from_millis(400), Duration::from_millis(1000));
+    let seen = &seen[0];
     let left = &seen["topics"]["/camera/left/image"];
     assert_eq!(left["count"], 1, "the newest pair, once: {seen}");
     assert_eq!(left["last"]["format"], "png");
@@ -419,7 +429,7 @@ fn garbage_silent_and_stalled_peers_leave_the_view_and_the_run_alone() {
         std::thread::sleep(Duration::from_secs(2));
         drop((garbage, wrong, silent));
     });
-    let seen =
+    let (seen, _) =
         watch(dir.path(), &graph, port, &["", "--stall"], Duration::from_millis(200), Duration::from_millis(2500));
     peers.join().unwrap();
     let images = seen[0]["topics"]["/camera/left/image"]["count"].as_u64().unwrap_or(0);
@@ -428,6 +438,30 @@ fn garbage_silent_and_stalled_peers_leave_the_view_and_the_run_alone() {
     let log: Vec<Value> =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("sent.json")).unwrap()).unwrap();
     assert_eq!(log.len(), 30, "the run got every pair through");
+}
+
+#[test]
+fn a_viewer_that_stops_reading_is_not_encoded_for() {
+    if node_client().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let port = test_port(4);
+    // Raw VGA pairs fill the socket's buffers within a second of the viewer stopping.
+    let graph = format!(
+        "[nodes.cam]\nop = \"test.pattern\"\nwidth = 640\nheight = 480\nframes = 60\nfps = 15.0\n\
+         [nodes.view]\nop = \"foxglove.live\"\nport = {port}\nimages = \"raw\"\ninputs.stereo = \"cam.stereo\"\n"
+    );
+    let (_, log) =
+        watch(dir.path(), &graph, port, &["--stall"], Duration::from_millis(200), Duration::from_millis(3500));
+    let unread: u64 = log
+        .split(" images not encoded while no viewer was reading")
+        .next()
+        .and_then(|before| before.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or(0);
+    assert!(unread > 0, "the view stopped encoding once its only viewer stopped reading: {log}");
+    assert!(!log.contains("ERROR"), "a viewer going away is no error: {log}");
 }
 
 #[test]

@@ -8,7 +8,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{flow_in, python, python_mcap, stderr, stdout};
+use common::{flow_in, python, python_has, python_mcap, simulate, stderr, stdout};
 
 fn write(dir: &Path, name: &str, text: &str) {
     std::fs::write(dir.join(name), text).unwrap();
@@ -165,10 +165,20 @@ fn ros2_bags_replay_with_a_topic_mapping() {
         inputs.in3 = "play.gps"
         "#,
     );
-    run(dir.path(), "ros.toml");
+    let output = flow_in(dir.path(), &["run", "--quiet", "ros.toml"]);
+    assert!(output.status.success(), "{}", stderr(&output));
     let records = records(&dir.path().join("ros.json"));
     let count = |input: &str| records.iter().filter(|r| r["input"] == input).count();
-    assert_eq!((count("in0"), count("in1"), count("in2"), count("in3")), (10, 10, 50, 3));
+    assert_eq!(
+        (count("in0"), count("in1"), count("in2"), count("in3")),
+        (10, 10, 50, 3),
+        "no-orientation, no-fix unused"
+    );
+    let log = stderr(&output);
+    assert!(log.contains("1 IMU samples had no orientation"), "counted: {log}");
+    assert!(log.contains("1 NavSatFix messages had no fix"), "counted: {log}");
+    let acceleration = &records.iter().find(|r| r["input"] == "in2").unwrap()["value"];
+    assert!(acceleration.to_string().contains("0.0033"), "gravity (9.80665 m/s²) taken out of 9.81: {acceleration}");
     let stereo = records.iter().find(|r| r["input"] == "in0").unwrap();
     assert_eq!(stereo["value"]["skew_ns"], 3_000_000, "skew from the two header stamps");
     assert_eq!(stereo["value"]["left"]["width"], 16);
@@ -176,6 +186,89 @@ fn ros2_bags_replay_with_a_topic_mapping() {
     assert_eq!(image["value"]["digest"], stereo["value"]["left"]["digest"], "the PNG decodes to the same pixels");
     let stamps: Vec<i64> = records.iter().map(|r| r["stamp_ns"].as_i64().unwrap()).collect();
     assert!(stamps.windows(2).all(|w| w[0] <= w[1]), "messages come out in time order");
+}
+
+/// The simulated walk in `dir` as a ROS 2 bag directory (rosbags' writer)
+/// of `encoding` images, `dir/bag-ENCODING`; its odometry (see [`odometry`]).
+fn odometry_of_bag(dir: &Path, encoding: &str) -> String {
+    let bag = dir.join(format!("bag-{encoding}"));
+    python("make_colour_bag.py", &[&dir.join("walk.mcap"), &bag, Path::new(encoding)]);
+    odometry(dir, &bag, encoding)
+}
+
+/// The ROS 2 bag `bag` through rectify → StereoBM → VO (and a point cloud,
+/// `NAME.ply`); the TUM trajectory.
+fn odometry(dir: &Path, bag: &Path, name: &str) -> String {
+    let graph = format!(
+        "[nodes.play]\nop = \"mcap.replay\"\npath = \"{}\"\nleft = \"/left/image_raw\"\nright = \"/right/image_raw\"\n\
+         [nodes.rectify]\nop = \"rectify\"\ncalibration = \"rig.yaml\"\ninputs.stereo = \"play.stereo\"\n\
+         [nodes.bm]\nop = \"stereo.bm\"\ninputs.stereo = \"rectify.stereo\"\n\
+         [nodes.vo]\nop = \"vo.stereo\"\ninputs.stereo = \"rectify.stereo\"\n\
+         [nodes.trajectory]\nop = \"trajectory.write\"\npath = \"{name}.tum\"\ninputs.pose = \"vo.pose\"\n\
+         [nodes.cloud]\nop = \"pointcloud\"\ncalibration = \"rig.yaml\"\ninputs.disparity = \"bm.disparity\"\n\
+         [nodes.ply]\nop = \"ply.write\"\npath = \"{name}.ply\"\ninputs.cloud = \"cloud.cloud\"\n",
+        bag.display()
+    );
+    write(dir, &format!("{name}.toml"), &graph);
+    run(dir, &format!("{name}.toml"));
+    std::fs::read_to_string(dir.join(format!("{name}.tum"))).unwrap()
+}
+
+/// The last position of a TUM trajectory, and the path's length.
+fn end_and_length(tum: &str) -> ([f64; 3], f64) {
+    let positions: Vec<[f64; 3]> = tum
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let v: Vec<f64> = l.split_whitespace().skip(1).take(3).map(|x| x.parse().unwrap()).collect();
+            [v[0], v[1], v[2]]
+        })
+        .collect();
+    let distance = |a: &[f64; 3], b: &[f64; 3]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+    let length = positions.windows(2).map(|w| distance(&w[0], &w[1])).sum();
+    (*positions.last().unwrap(), length)
+}
+
+#[test]
+fn colour_yuv_bayer_jpeg_and_split_lz4_bags_go_through_rectify_matching_and_odometry() {
+    if !python_mcap() || !python_has("rosbags, cv2", "rosbags opencv-python-headless") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    simulate(dir.path(), "parking-loop", "3", (640, 360), &["--images", "raw", "--sync", "hardware"]);
+    let gray = odometry_of_bag(dir.path(), "mono8");
+    let (gray_end, length) = end_and_length(&gray);
+    assert!(length > 1.0, "the walk moved: {length} m");
+    // Gray in these encodings converts back to exactly the gray pixels.
+    for encoding in ["bgr8", "rgb8", "bgra8"] {
+        assert_eq!(odometry_of_bag(dir.path(), encoding), gray, "{encoding} gives the gray bag's odometry");
+    }
+    // Demosaicing, YUV's studio range (rectify makes BGR of both) and JPEG change
+    // pixels a little; the odometry stays close.
+    for encoding in ["yuv422_yuy2", "yuv422", "bayer_rggb8", "bayer_gbrg8", "jpeg"] {
+        let tum = odometry_of_bag(dir.path(), encoding);
+        assert_eq!(tum.lines().count(), gray.lines().count(), "{encoding}: a pose per pair");
+        let (end, _) = end_and_length(&tum);
+        let apart = end.iter().zip(&gray_end).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+        assert!(apart < 0.05 * length, "{encoding} ends {apart:.3} m from the gray bag's odometry over {length:.1} m");
+    }
+    // The same bag split into three LZ4-chunked files (the official mcap writer), as a bag directory.
+    let split = dir.path().join("split");
+    python("split_bag.py", &[&dir.path().join("bag-mono8"), &split, Path::new("3")]);
+    assert_eq!(odometry(dir.path(), &split, "split"), gray, "a split LZ4 bag replays as one stream");
+    let info = flow_in(dir.path(), &["mcap-info", "--check", "split"]);
+    assert!(info.status.success(), "{}", stderr(&info));
+    let text = stdout(&info);
+    assert_eq!(text.matches("chunks: lz4\n").count(), 3, "each split, with its chunks' compression: {text}");
+    // Colour survives rectification into the point cloud: each point has its pixel's colour
+    // (R = G = B for a gray world), not the colourless default.
+    let ply = std::fs::read(dir.path().join("bgr8.ply")).unwrap();
+    let body = ply.split_at(ply.windows(11).position(|w| w == b"end_header\n").unwrap() + 11).1;
+    let colours: Vec<&[u8]> = body.chunks_exact(15).map(|point| &point[12..]).collect();
+    assert!(colours.len() > 100, "{} points", colours.len());
+    assert!(colours.iter().all(|c| c[0] == c[1] && c[1] == c[2]), "gray pixels give gray points");
+    let distinct: std::collections::BTreeSet<u8> = colours.iter().map(|c| c[0]).collect();
+    assert!(distinct.len() > 20, "points take their pixels' colours: {distinct:?}");
 }
 
 #[test]

@@ -86,6 +86,32 @@ fn ctrl_c_drains_and_leaves_sinks_closed_and_valid() {
 }
 
 #[test]
+fn a_source_that_sends_nothing_fails_the_run_unless_the_graph_allows_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = |allow: &str| {
+        format!(
+            "[nodes.none]\nop = \"test.counter\"\ncount = 0\n{allow}\n\
+             [nodes.some]\nop = \"test.counter\"\ncount = 3\n\
+             [nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"none.out\"\ninputs.in1 = \"some.out\"\n"
+        )
+    };
+    std::fs::write(dir.path().join("empty.toml"), graph("")).unwrap();
+    let output = flow_in(dir.path(), &["run", "--quiet", "empty.toml"]);
+    assert_eq!(output.status.code(), Some(1), "an empty source is a failed run");
+    let text = stderr(&output);
+    assert!(text.contains("source `none` (test.counter) sent nothing"), "{text}");
+    assert!(!text.contains("`some`"), "only the empty one is named: {text}");
+    assert!(text.contains("allow_empty = true"), "says how to allow it: {text}");
+    assert_eq!(records(&dir.path().join("out.json")).len(), 3, "the results are still written");
+    std::fs::write(dir.path().join("allowed.toml"), graph("allow_empty = true")).unwrap();
+    let output = flow_in(dir.path(), &["run", "--quiet", "allowed.toml"]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    std::fs::write(dir.path().join("typo.toml"), graph("allow_empty = \"yes\"")).unwrap();
+    let output = flow_in(dir.path(), &["check", "typo.toml"]);
+    assert!(stderr(&output).contains("expected true or false"), "{}", stderr(&output));
+}
+
+#[test]
 fn an_operator_error_names_the_node_and_keeps_the_output_valid() {
     let (dir, graph) = graph_copy("failing.toml");
     let output = flow_in(dir.path(), &["run", "--quiet", graph.to_str().unwrap()]);

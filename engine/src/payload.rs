@@ -117,26 +117,113 @@ impl fmt::Display for PortType {
 
 /// How the bytes of an [`Image`] are laid out per pixel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "snake_case")]
+#[repr(u32)]
 pub enum PixelFormat {
     /// 8-bit gray.
-    Gray8,
+    Gray8 = flow_plugin_abi::pixel_format::GRAY8,
     /// 16-bit gray, native endian (also OpenCV's fixed-point disparity).
-    Gray16,
+    Gray16 = flow_plugin_abi::pixel_format::GRAY16,
     /// 8-bit RGB, interleaved.
-    Rgb8,
+    Rgb8 = flow_plugin_abi::pixel_format::RGB8,
     /// 8-bit BGR, interleaved (OpenCV's order).
-    Bgr8,
+    Bgr8 = flow_plugin_abi::pixel_format::BGR8,
+    /// 8-bit RGB and alpha, interleaved.
+    Rgba8 = flow_plugin_abi::pixel_format::RGBA8,
+    /// 8-bit BGR and alpha, interleaved.
+    Bgra8 = flow_plugin_abi::pixel_format::BGRA8,
+    /// YUV 4:2:2 as Y0 U Y1 V (YUY2, what UVC cameras send; ROS's `yuv422_yuy2`).
+    Yuyv = flow_plugin_abi::pixel_format::YUYV,
+    /// YUV 4:2:2 as U Y0 V Y1 (ROS's `yuv422`).
+    Uyvy = flow_plugin_abi::pixel_format::UYVY,
+    /// 8-bit Bayer mosaic whose even rows start red, green.
+    BayerRggb8 = flow_plugin_abi::pixel_format::BAYER_RGGB8,
+    /// 8-bit Bayer mosaic whose even rows start blue, green.
+    BayerBggr8 = flow_plugin_abi::pixel_format::BAYER_BGGR8,
+    /// 8-bit Bayer mosaic whose even rows start green, blue.
+    BayerGbrg8 = flow_plugin_abi::pixel_format::BAYER_GBRG8,
+    /// 8-bit Bayer mosaic whose even rows start green, red.
+    BayerGrbg8 = flow_plugin_abi::pixel_format::BAYER_GRBG8,
 }
 
 impl PixelFormat {
-    /// Bytes per pixel.
+    /// Every format, in ABI code order.
+    pub const ALL: [PixelFormat; 12] = [
+        PixelFormat::Gray8,
+        PixelFormat::Gray16,
+        PixelFormat::Rgb8,
+        PixelFormat::Bgr8,
+        PixelFormat::Rgba8,
+        PixelFormat::Bgra8,
+        PixelFormat::Yuyv,
+        PixelFormat::Uyvy,
+        PixelFormat::BayerRggb8,
+        PixelFormat::BayerBggr8,
+        PixelFormat::BayerGbrg8,
+        PixelFormat::BayerGrbg8,
+    ];
+
+    /// Bytes per pixel (YUV 4:2:2 shares its chroma between two pixels).
     pub fn bytes_per_pixel(self) -> usize {
+        flow_plugin_abi::pixel_format::bytes_per_pixel(self.code()).expect("every format has an ABI code")
+    }
+
+    /// The format's code in the plugin ABI.
+    pub fn code(self) -> u32 {
+        self as u32
+    }
+
+    /// The format of an ABI code.
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|f| f.code() == code)
+    }
+
+    /// The name ROS's `sensor_msgs/Image` and Foxglove's `RawImage` give it.
+    pub fn ros_encoding(self) -> &'static str {
         match self {
-            PixelFormat::Gray8 => 1,
-            PixelFormat::Gray16 => 2,
-            PixelFormat::Rgb8 | PixelFormat::Bgr8 => 3,
+            PixelFormat::Gray8 => "mono8",
+            PixelFormat::Gray16 => "mono16",
+            PixelFormat::Rgb8 => "rgb8",
+            PixelFormat::Bgr8 => "bgr8",
+            PixelFormat::Rgba8 => "rgba8",
+            PixelFormat::Bgra8 => "bgra8",
+            PixelFormat::Yuyv => "yuv422_yuy2",
+            PixelFormat::Uyvy => "yuv422",
+            PixelFormat::BayerRggb8 => "bayer_rggb8",
+            PixelFormat::BayerBggr8 => "bayer_bggr8",
+            PixelFormat::BayerGbrg8 => "bayer_gbrg8",
+            PixelFormat::BayerGrbg8 => "bayer_grbg8",
         }
+    }
+
+    /// The format a ROS or Foxglove encoding name stands for, with the
+    /// aliases both accept (OpenCV's `8UC1`, `8UC3` as BGR, `8UC4` as BGRA,
+    /// `16UC1`, and `yuyv` / `uyvy`).
+    pub fn from_ros_encoding(name: &str) -> Option<Self> {
+        let alias = match name {
+            "8UC1" => PixelFormat::Gray8,
+            "16UC1" => PixelFormat::Gray16,
+            "8UC3" => PixelFormat::Bgr8,
+            "8UC4" => PixelFormat::Bgra8,
+            "yuyv" => PixelFormat::Yuyv,
+            "uyvy" => PixelFormat::Uyvy,
+            _ => return Self::ALL.into_iter().find(|f| f.ros_encoding() == name),
+        };
+        Some(alias)
+    }
+
+    /// Whether each pixel is its own colour, ready to show or save (not a
+    /// mosaic, not chroma shared between pixels).
+    pub fn is_plain(self) -> bool {
+        matches!(
+            self,
+            PixelFormat::Gray8
+                | PixelFormat::Gray16
+                | PixelFormat::Rgb8
+                | PixelFormat::Bgr8
+                | PixelFormat::Rgba8
+                | PixelFormat::Bgra8
+        )
     }
 }
 
@@ -218,6 +305,22 @@ impl Image {
     pub fn row(&self, y: u32) -> &[u8] {
         let start = y as usize * self.stride;
         &self.data[start..start + self.width as usize * self.format.bytes_per_pixel()]
+    }
+
+    /// The colour (red, green, blue) of pixel (`x`, `y`) of an 8-bit gray or
+    /// colour image; `None` for other formats or outside the image.
+    pub fn rgb_at(&self, x: u32, y: u32) -> Option<[u8; 3]> {
+        if x >= self.width || y >= self.height {
+            return None;
+        }
+        let at = y as usize * self.stride + x as usize * self.format.bytes_per_pixel();
+        let p = &self.data[at..at + self.format.bytes_per_pixel()];
+        match self.format {
+            PixelFormat::Gray8 => Some([p[0]; 3]),
+            PixelFormat::Rgb8 | PixelFormat::Rgba8 => Some([p[0], p[1], p[2]]),
+            PixelFormat::Bgr8 | PixelFormat::Bgra8 => Some([p[2], p[1], p[0]]),
+            _ => None,
+        }
     }
 }
 
@@ -385,6 +488,30 @@ mod tests {
         let data: Vec<u8> = (0..12).collect();
         let image = Image::new(2, 2, 6, PixelFormat::Gray8, Bytes::from(data)).unwrap();
         assert_eq!(image.row(1), &[6, 7]);
+    }
+
+    #[test]
+    fn every_format_has_one_code_and_one_ros_name() {
+        for format in PixelFormat::ALL {
+            assert_eq!(PixelFormat::from_ros_encoding(format.ros_encoding()), Some(format));
+            assert_eq!(PixelFormat::from_code(format.code()), Some(format));
+            assert!((1..=4).contains(&format.bytes_per_pixel()));
+        }
+        assert_eq!(PixelFormat::from_ros_encoding("8UC3"), Some(PixelFormat::Bgr8));
+        assert_eq!(PixelFormat::from_ros_encoding("yuyv"), Some(PixelFormat::Yuyv));
+        assert_eq!(PixelFormat::from_ros_encoding("32FC1"), None);
+    }
+
+    #[test]
+    fn colours_are_read_in_each_formats_channel_order() {
+        let pixel = |format, bytes: &[u8]| Image::packed(1, 1, format, bytes.to_vec()).unwrap().rgb_at(0, 0);
+        assert_eq!(pixel(PixelFormat::Gray8, &[9]), Some([9, 9, 9]));
+        assert_eq!(pixel(PixelFormat::Rgb8, &[1, 2, 3]), Some([1, 2, 3]));
+        assert_eq!(pixel(PixelFormat::Bgr8, &[1, 2, 3]), Some([3, 2, 1]));
+        assert_eq!(pixel(PixelFormat::Rgba8, &[1, 2, 3, 4]), Some([1, 2, 3]));
+        assert_eq!(pixel(PixelFormat::Bgra8, &[1, 2, 3, 4]), Some([3, 2, 1]));
+        assert_eq!(pixel(PixelFormat::BayerRggb8, &[1]), None, "a mosaic is demosaiced first");
+        assert_eq!(Image::packed(1, 1, PixelFormat::Gray8, vec![0]).unwrap().rgb_at(1, 0), None);
     }
 
     #[test]

@@ -33,6 +33,8 @@ pub struct PlannedNode {
     pub params: toml::Table,
     /// What to do on operator errors.
     pub on_error: OnError,
+    /// Whether a source may end having sent nothing.
+    pub allow_empty: bool,
     /// Whether live data reaches it.
     pub live: bool,
     /// Resolved type of each output port.
@@ -129,6 +131,7 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
             op,
             params: node.params_table(),
             on_error: node.on_error,
+            allow_empty: node.allow_empty,
             live: live[i],
             output_types,
         })

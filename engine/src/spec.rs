@@ -90,6 +90,9 @@ pub struct NodeSpec {
     pub op: Spanned<String>,
     /// What to do on operator errors.
     pub on_error: OnError,
+    /// Whether a source may end having sent nothing (`allow_empty = true`);
+    /// otherwise `flow run` says so and fails.
+    pub allow_empty: bool,
     /// Every other key: the operator's parameters, with their positions.
     pub params: Vec<(Spanned<String>, Spanned<toml::Value>)>,
     /// The node's inputs.
@@ -290,6 +293,7 @@ fn parse_node(
     }
     let mut op = None;
     let mut on_error = OnError::Stop;
+    let mut allow_empty = false;
     let mut params = Vec::new();
     let mut inputs = Vec::new();
     let mut declared_inputs = Vec::new();
@@ -306,6 +310,10 @@ fn parse_node(
                     .push(Diagnostic::at(value.span(), "`on_error` must be \"stop\" or \"skip\"").help(
                         "\"stop\" ends the run on the first error; \"skip\" counts errors and drops the message",
                     )),
+            },
+            "allow_empty" => match value.get_ref().as_bool() {
+                Some(allowed) => allow_empty = allowed,
+                None => errors.push(expected(value, "true or false")),
             },
             "inputs" => match value.get_ref().as_table() {
                 Some(table) => {
@@ -332,7 +340,7 @@ fn parse_node(
         );
         return None;
     };
-    Some(NodeSpec { name: node_name, op, on_error, params, inputs, declared_inputs })
+    Some(NodeSpec { name: node_name, op, on_error, allow_empty, params, inputs, declared_inputs })
 }
 
 fn parse_input(

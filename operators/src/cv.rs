@@ -11,7 +11,14 @@ use std::ffi::c_void;
 use flow_engine::NodeError;
 use flow_engine::payload::{Image, PixelFormat};
 use opencv::boxed_ref::BoxedRef;
-use opencv::core::{CV_8UC1, Mat};
+use opencv::core::{CV_8UC1, CV_8UC2, CV_8UC3, CV_8UC4, CV_16UC1, Mat, Vector};
+use opencv::imgcodecs::{IMWRITE_JPEG_QUALITY, imencode};
+use opencv::imgproc::{
+    COLOR_BGR2GRAY, COLOR_BGRA2GRAY, COLOR_BayerBGGR2BGR, COLOR_BayerBGGR2GRAY, COLOR_BayerGBRG2BGR,
+    COLOR_BayerGBRG2GRAY, COLOR_BayerGRBG2BGR, COLOR_BayerGRBG2GRAY, COLOR_BayerRGGB2BGR, COLOR_BayerRGGB2GRAY,
+    COLOR_RGB2BGR, COLOR_RGB2GRAY, COLOR_RGBA2BGR, COLOR_RGBA2GRAY, COLOR_YUV2BGR_UYVY, COLOR_YUV2BGR_YUY2,
+    COLOR_YUV2GRAY_UYVY, COLOR_YUV2GRAY_YUY2, cvt_color_def,
+};
 use opencv::prelude::MatTraitConst;
 
 /// A read-only `Mat` header over `rows` rows of `stride` bytes in `data`.
@@ -42,12 +49,100 @@ pub(crate) fn mat_over<'a>(
     Ok(BoxedRef::from(mat))
 }
 
-/// A `Mat` header over an 8-bit gray image's pixels: no copy.
-pub(crate) fn gray_mat(image: &Image) -> Result<BoxedRef<'_, Mat>, NodeError> {
-    match image.format() {
-        PixelFormat::Gray8 => mat_over(image.data(), image.height(), image.width(), CV_8UC1, 1, image.stride()),
-        other => Err(format!("stereo matching takes gray 8-bit images, got {other:?} (convert it upstream)").into()),
+/// OpenCV's element type for a format's pixels.
+pub(crate) fn mat_type(format: PixelFormat) -> i32 {
+    match format {
+        PixelFormat::Gray8
+        | PixelFormat::BayerRggb8
+        | PixelFormat::BayerBggr8
+        | PixelFormat::BayerGbrg8
+        | PixelFormat::BayerGrbg8 => CV_8UC1,
+        PixelFormat::Gray16 => CV_16UC1,
+        PixelFormat::Yuyv | PixelFormat::Uyvy => CV_8UC2,
+        PixelFormat::Rgb8 | PixelFormat::Bgr8 => CV_8UC3,
+        PixelFormat::Rgba8 | PixelFormat::Bgra8 => CV_8UC4,
     }
+}
+
+/// A `Mat` header over an image's pixels as they are: no copy.
+fn header(image: &Image) -> Result<BoxedRef<'_, Mat>, NodeError> {
+    let format = image.format();
+    mat_over(image.data(), image.height(), image.width(), mat_type(format), format.bytes_per_pixel(), image.stride())
+}
+
+/// The image converted with OpenCV's `cvtColor` `code`.
+fn converted(image: &Image, code: i32) -> Result<BoxedRef<'static, Mat>, NodeError> {
+    let mut out = Mat::default();
+    cvt_color_def(&header(image)?, &mut out, code)?;
+    Ok(BoxedRef::from(out))
+}
+
+/// An 8-bit gray `Mat` of an image of any 8-bit format: a header over the
+/// pixels for gray (no copy), else OpenCV's conversion (luma of colour and
+/// YUV, demosaiced Bayer).
+pub(crate) fn gray_mat(image: &Image) -> Result<BoxedRef<'_, Mat>, NodeError> {
+    let code = match image.format() {
+        PixelFormat::Gray8 => return header(image),
+        PixelFormat::Gray16 => {
+            return Err("takes 8-bit images, got 16-bit gray (Gray16); record or decode 8-bit images".into());
+        }
+        PixelFormat::Rgb8 => COLOR_RGB2GRAY,
+        PixelFormat::Bgr8 => COLOR_BGR2GRAY,
+        PixelFormat::Rgba8 => COLOR_RGBA2GRAY,
+        PixelFormat::Bgra8 => COLOR_BGRA2GRAY,
+        PixelFormat::Yuyv => COLOR_YUV2GRAY_YUY2,
+        PixelFormat::Uyvy => COLOR_YUV2GRAY_UYVY,
+        PixelFormat::BayerRggb8 => COLOR_BayerRGGB2GRAY,
+        PixelFormat::BayerBggr8 => COLOR_BayerBGGR2GRAY,
+        PixelFormat::BayerGbrg8 => COLOR_BayerGBRG2GRAY,
+        PixelFormat::BayerGrbg8 => COLOR_BayerGRBG2GRAY,
+    };
+    converted(image, code)
+}
+
+/// OpenCV's conversion of a format to BGR; `None` for gray and BGR(A),
+/// which OpenCV's codecs take as they are.
+fn to_bgr(format: PixelFormat) -> Option<i32> {
+    Some(match format {
+        PixelFormat::Gray8 | PixelFormat::Gray16 | PixelFormat::Bgr8 | PixelFormat::Bgra8 => return None,
+        PixelFormat::Rgb8 => COLOR_RGB2BGR,
+        PixelFormat::Rgba8 => COLOR_RGBA2BGR,
+        PixelFormat::Yuyv => COLOR_YUV2BGR_YUY2,
+        PixelFormat::Uyvy => COLOR_YUV2BGR_UYVY,
+        PixelFormat::BayerRggb8 => COLOR_BayerRGGB2BGR,
+        PixelFormat::BayerBggr8 => COLOR_BayerBGGR2BGR,
+        PixelFormat::BayerGbrg8 => COLOR_BayerGBRG2BGR,
+        PixelFormat::BayerGrbg8 => COLOR_BayerGRBG2BGR,
+    })
+}
+
+/// A `Mat` whose pixels each hold their own colour, with its format: plain
+/// formats as they are (no copy), YUV 4:2:2 and Bayer converted to BGR, so
+/// that resampling (remap) keeps the colours.
+pub(crate) fn plain_mat(image: &Image) -> Result<(BoxedRef<'_, Mat>, PixelFormat), NodeError> {
+    match to_bgr(image.format()) {
+        Some(code) if !image.format().is_plain() => Ok((converted(image, code)?, PixelFormat::Bgr8)),
+        _ => Ok((header(image)?, image.format())),
+    }
+}
+
+/// An 8-bit image as JPEG at `quality` (1-100), through OpenCV's
+/// libjpeg-turbo: SIMD, several times faster than a portable encoder, which
+/// is what lets a live view keep up without taking the pipeline's cores.
+pub(crate) fn jpeg(image: &Image, quality: u8) -> Result<Vec<u8>, NodeError> {
+    if image.format() == PixelFormat::Gray16 {
+        return Err("JPEG takes 8-bit images, got Gray16".into());
+    }
+    let mat = match to_bgr(image.format()) {
+        Some(code) => converted(image, code)?,
+        None => header(image)?,
+    };
+    let params = Vector::from_slice(&[IMWRITE_JPEG_QUALITY, i32::from(quality.clamp(1, 100))]);
+    let mut out = Vector::<u8>::new();
+    if !imencode(".jpg", &mat, &mut out, &params)? {
+        return Err("OpenCV could not encode the image as JPEG".into());
+    }
+    Ok(out.into())
 }
 
 /// Pixels an OpenCV call writes in full: allocated, not zeroed (zeroing a
@@ -105,7 +200,7 @@ impl OutputPixels {
 
 #[cfg(test)]
 mod tests {
-    use opencv::prelude::MatTrait;
+    use opencv::prelude::{MatTrait, MatTraitConstManual};
 
     use super::*;
 
@@ -116,6 +211,44 @@ mod tests {
         let short = mat_over(&data[..11], 3, 4, CV_8UC1, 1, 4).unwrap_err();
         assert_eq!(short.to_string(), "a 4x3 view with stride 4 needs 12 bytes, got 11");
         assert!(mat_over(&data, 3, 4, CV_8UC1, 1, 3).is_err(), "a stride shorter than a row");
+    }
+
+    /// A `width`x`height` image of `format` whose every pixel shows gray level `g`.
+    fn uniform(format: PixelFormat, g: u8) -> Image {
+        let (w, h) = (8, 4);
+        let pixel: Vec<u8> = match format {
+            PixelFormat::Gray16 => (u16::from(g) << 8).to_ne_bytes().to_vec(),
+            // Gray in YUV: luma g, chroma neutral.
+            PixelFormat::Yuyv => vec![g, 128],
+            PixelFormat::Uyvy => vec![128, g],
+            PixelFormat::Rgba8 | PixelFormat::Bgra8 => vec![g, g, g, 255],
+            other => vec![g; other.bytes_per_pixel()],
+        };
+        Image::packed(w, h, format, pixel.repeat((w * h) as usize)).unwrap()
+    }
+
+    #[test]
+    fn every_8_bit_format_turns_gray() {
+        for format in PixelFormat::ALL.into_iter().filter(|f| *f != PixelFormat::Gray16) {
+            let image = uniform(format, 90);
+            let gray = gray_mat(&image).unwrap();
+            assert_eq!((gray.cols(), gray.rows(), gray.typ()), (8, 4, CV_8UC1), "{format:?}");
+            let values: Vec<u8> = gray.data_bytes().unwrap().to_vec();
+            assert!(values.iter().all(|v| v.abs_diff(90) <= 1), "{format:?} came out {values:?}");
+        }
+        let deep = gray_mat(&uniform(PixelFormat::Gray16, 90)).unwrap_err();
+        assert!(deep.to_string().contains("8-bit"), "{deep}");
+    }
+
+    #[test]
+    fn colour_keeps_its_format_and_mosaics_become_bgr() {
+        for format in PixelFormat::ALL {
+            let image = uniform(format, 90);
+            let (mat, plain) = plain_mat(&image).unwrap();
+            let expected = if format.is_plain() { format } else { PixelFormat::Bgr8 };
+            assert_eq!(plain, expected, "{format:?}");
+            assert_eq!(mat.typ(), mat_type(expected), "{format:?}");
+        }
     }
 
     #[test]

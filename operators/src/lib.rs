@@ -17,6 +17,7 @@ mod cv;
 pub mod eval;
 pub mod fusion;
 pub mod geo;
+pub mod layout;
 pub mod mcap;
 mod output;
 pub mod phone;
@@ -68,6 +69,7 @@ pub fn register_builtin(registry: &mut Registry) {
 #[cfg(feature = "opencv")]
 fn register_vision(registry: &mut Registry) {
     registry.register::<capture::fake::TestCameras>();
+    registry.register::<sources::video::VideoReplay>();
     registry.register::<stereo::rectify::Rectify>();
     registry.register::<stereo::bm::StereoBm>();
     registry.register::<stereo::sgbm::StereoSgbm>();

@@ -84,14 +84,16 @@ pub fn connect(port: u16) -> std::net::TcpStream {
 
 /// Whether the official Python MCAP packages are installed (scripts/setup installs them).
 pub fn python_mcap() -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import mcap, mcap_protobuf, mcap_ros2"])
-        .output()
-        .is_ok_and(|o| o.status.success());
+    python_has("mcap, mcap_protobuf, mcap_ros2", "mcap mcap-protobuf-support mcap-ros2-support")
+}
+
+/// Whether Python can import `modules` (comma-separated); says what to
+/// install (`packages`, as scripts/setup does) if not.
+pub fn python_has(modules: &str, packages: &str) -> bool {
+    let ok =
+        Command::new("python3").args(["-c", &format!("import {modules}")]).output().is_ok_and(|o| o.status.success());
     if !ok {
-        eprintln!(
-            "skipped: the Python mcap packages are missing (pip install mcap mcap-protobuf-support mcap-ros2-support)"
-        );
+        eprintln!("skipped: the Python packages {packages} are missing (pip install {packages}, or scripts/setup)");
     }
     ok
 }

@@ -1,6 +1,7 @@
 """Writes a small ROS 2 bag as MCAP (CDR messages) with the official mcap-ros2
-writer: left/right sensor_msgs/msg/Image, a CompressedImage, Imu and NavSatFix,
-for testing that flow's mcap.replay reads ROS 2 recordings."""
+writer: left/right sensor_msgs/msg/Image, a CompressedImage, Imu and NavSatFix
+(one IMU sample without orientation, one fix without a fix), for testing that
+flow's mcap.replay reads ROS 2 recordings."""
 import io
 import struct
 import sys
@@ -81,12 +82,17 @@ def main(path):
                           "linear_acceleration": {"x": 0.1 * k, "y": 0.0, "z": 9.81},
                           "linear_acceleration_covariance": [0.0] * 9}
                 writer.write_message("/imu", imu, sample, log_time=ti, publish_time=ti)
+        # An IMU without orientation (covariance -1: ROS's "not known"), and a NavSatFix without a fix.
+        no_orientation = dict(sample, orientation_covariance=[-1.0] + [0.0] * 8)
+        writer.write_message("/imu", imu, no_orientation, log_time=start + 600_000_000, publish_time=start + 600_000_000)
         for i in range(3):
             t = start + i * 1_000_000_000 + 5
             fix = {"header": header(t, "gps"), "status": {"status": 0, "service": 1}, "latitude": -29.7 + i * 1e-5,
                    "longitude": -53.7, "altitude": 100.0, "position_covariance": [16.0, 0, 0, 0, 16.0, 0, 0, 0, 25.0],
                    "position_covariance_type": 2}
             writer.write_message("/gps/fix", navsat, fix, log_time=t, publish_time=t)
+        no_fix = dict(fix, status={"status": -1, "service": 1})
+        writer.write_message("/gps/fix", navsat, no_fix, log_time=start + 2_500_000_000, publish_time=start + 2_500_000_000)
         writer.finish()
 
 

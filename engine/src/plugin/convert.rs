@@ -85,23 +85,8 @@ pub(super) fn clock_from_code(code: u32) -> Result<Clock, String> {
     }
 }
 
-fn format_code(format: PixelFormat) -> u32 {
-    match format {
-        PixelFormat::Gray8 => abi::pixel_format::GRAY8,
-        PixelFormat::Gray16 => abi::pixel_format::GRAY16,
-        PixelFormat::Rgb8 => abi::pixel_format::RGB8,
-        PixelFormat::Bgr8 => abi::pixel_format::BGR8,
-    }
-}
-
 fn format_from_code(code: u32) -> Result<PixelFormat, String> {
-    match code {
-        abi::pixel_format::GRAY8 => Ok(PixelFormat::Gray8),
-        abi::pixel_format::GRAY16 => Ok(PixelFormat::Gray16),
-        abi::pixel_format::RGB8 => Ok(PixelFormat::Rgb8),
-        abi::pixel_format::BGR8 => Ok(PixelFormat::Bgr8),
-        other => Err(format!("unknown pixel format {other}")),
-    }
+    PixelFormat::from_code(code).ok_or_else(|| format!("unknown pixel format {code}"))
 }
 
 fn image_view(image: &Image) -> abi::FlowImage {
@@ -109,7 +94,7 @@ fn image_view(image: &Image) -> abi::FlowImage {
         width: image.width(),
         height: image.height(),
         stride: image.stride() as u64,
-        format: format_code(image.format()),
+        format: PixelFormat::code(image.format()),
         reserved: 0,
         data: image.data().as_ptr(),
         len: image.data().len() as u64,

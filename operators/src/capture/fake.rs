@@ -1,7 +1,8 @@
 //! `test.cameras`: two simulated free-running cameras behind the same
 //! capture rig as `v4l2.stereo`, with the faults real ones have: timestamp
 //! jitter, delivery latency, a phase offset and clock drift between the
-//! cameras, dropped frames, and a camera that is unplugged mid-run.
+//! cameras, dropped frames, and a camera that is unplugged mid-run; or one
+//! simulated stereo module that delivers both views in each frame.
 
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
@@ -17,20 +18,24 @@ use serde::{Deserialize, Serialize};
 
 use super::rig::{CaptureRig, OnSkew, RigConfig};
 use super::{Camera, CaptureError, FrameFormat, RawFrame};
+use crate::layout::Layout;
 
 /// Two simulated cameras: the capture, decoding and pairing of
 /// `v4l2.stereo` without the hardware, for tests and for trying a live graph.
 /// They film a textured wall that sways left and right; the right camera
-/// sees it shifted by `disparity_px`. Each camera fires on its own clock.
+/// sees it shifted by `disparity_px`. Each camera fires on its own clock;
+/// with a `layout`, one camera delivers both views in each frame.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct TestCameras {
-    /// Frame width, px.
+    /// Width of each view, px.
     #[schemars(range(min = 16, max = 4096))]
     pub width: u32,
-    /// Frame height, px.
+    /// Height of each view, px.
     #[schemars(range(min = 16, max = 4096))]
     pub height: u32,
+    /// `separate` cameras, or one camera whose frames hold both views `side-by-side` or `top-bottom`.
+    pub layout: Layout,
     /// Frames per second of each camera.
     #[schemars(range(min = 1.0, max = 240.0))]
     pub fps: f64,
@@ -75,6 +80,7 @@ impl Default for TestCameras {
         Self {
             width: 320,
             height: 240,
+            layout: Layout::Separate,
             fps: 30.0,
             format: FrameFormat::Mjpeg,
             color: false,
@@ -116,11 +122,23 @@ impl BuiltinOperator for TestCameras {
                 drop_every,
                 unplug_after_ns: (unplug_after_s * 1e9) as i64,
                 shift,
+                right_shift: self.disparity_px,
                 index: 0,
                 pending: None,
                 rng: ChaCha8Rng::seed_from_u64(self.seed ^ shift as u64),
             }) as Box<dyn Camera>
         };
+        let config = RigConfig {
+            fps: self.fps,
+            max_skew_ns: (self.max_skew_ms * 1e6) as i64,
+            on_skew: self.on_skew,
+            color: self.color,
+            timeout: Duration::from_secs(2),
+        };
+        if self.layout != Layout::Separate {
+            let stereo = camera("fake-stereo", 0.0, 1.0, self.left_drop_every, self.unplug_after_s, 0);
+            return Ok(NodeImpl::Source(Box::new(CaptureRig::one_device(stereo, self.layout, config))));
+        }
         let left = camera("fake-left", 0.0, 1.0, self.left_drop_every, 0.0, 0);
         let right = camera(
             "fake-right",
@@ -130,13 +148,6 @@ impl BuiltinOperator for TestCameras {
             self.unplug_after_s,
             self.disparity_px,
         );
-        let config = RigConfig {
-            fps: self.fps,
-            max_skew_ns: (self.max_skew_ms * 1e6) as i64,
-            on_skew: self.on_skew,
-            color: self.color,
-            timeout: Duration::from_secs(2),
-        };
         Ok(NodeImpl::Source(Box::new(CaptureRig::new(left, right, config))))
     }
 }
@@ -196,6 +207,8 @@ struct FakeCamera {
     drop_every: u64,
     unplug_after_ns: i64,
     shift: u32,
+    /// The right view's shift, for a camera that films both views.
+    right_shift: u32,
     index: u64,
     /// The next frame's capture and arrival times, once drawn.
     pending: Option<(i64, i64)>,
@@ -203,8 +216,22 @@ struct FakeCamera {
 }
 
 impl FakeCamera {
-    fn encode(&self, gray: Vec<u8>) -> Result<(Vec<u8>, usize), CaptureError> {
+    /// The frame this camera takes at `t_s`: its view, or both views as its layout puts them; with its size.
+    fn frame(&self, t_s: f64) -> (Vec<u8>, u32, u32) {
         let (width, height) = (self.config.width, self.config.height);
+        let view = |shift| self.wall.view(width, t_s, shift);
+        match self.config.layout {
+            Layout::Separate => (view(self.shift), width, height),
+            Layout::SideBySide => {
+                let (left, right) = (view(0), view(self.right_shift));
+                let rows = left.chunks(width as usize).zip(right.chunks(width as usize));
+                (rows.flat_map(|(l, r)| l.iter().chain(r).copied()).collect(), width * 2, height)
+            }
+            Layout::TopBottom => ([view(0), view(self.right_shift)].concat(), width, height * 2),
+        }
+    }
+
+    fn encode(&self, gray: Vec<u8>, width: u32, height: u32) -> Result<(Vec<u8>, usize), CaptureError> {
         match self.config.format {
             FrameFormat::Grey => Ok((gray, width as usize)),
             FrameFormat::Yuyv => Ok((gray.iter().flat_map(|&y| [y, 128]).collect(), width as usize * 2)),
@@ -253,17 +280,9 @@ impl Camera for FakeCamera {
             if self.drop_every > 0 && (sequence + 1).is_multiple_of(self.drop_every) {
                 continue;
             }
-            let gray = self.wall.view(self.config.width, since_epoch as f64 / 1e9, self.shift);
-            let (data, stride) = self.encode(gray)?;
-            return Ok(RawFrame {
-                stamp_ns,
-                sequence,
-                width: self.config.width,
-                height: self.config.height,
-                stride,
-                format: self.config.format,
-                data,
-            });
+            let (gray, width, height) = self.frame(since_epoch as f64 / 1e9);
+            let (data, stride) = self.encode(gray, width, height)?;
+            return Ok(RawFrame { stamp_ns, sequence, width, height, stride, format: self.config.format, data });
         }
     }
 }

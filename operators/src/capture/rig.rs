@@ -1,5 +1,6 @@
-//! The capture rig: the threads between two [`Camera`]s and the graph, shared
-//! by `v4l2.stereo` and `test.cameras`.
+//! The capture rig: the threads between two [`Camera`]s (or one camera that
+//! sees both views in each frame) and the graph, shared by `v4l2.stereo` and
+//! `test.cameras`.
 //!
 //! Each camera has a capture thread that only dequeues frames and hands them
 //! on with `try_send`: when decoding or the graph falls behind, frames are
@@ -26,6 +27,7 @@ use serde::{Deserialize, Serialize};
 use super::decode::decode;
 use super::pairing::{Pair, Pairer, Side, Stamped};
 use super::{Camera, CaptureError, RawFrame};
+use crate::layout::Layout;
 
 /// What happens to a pair whose cameras fired further apart than `max_skew_ms`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
@@ -146,6 +148,8 @@ enum Event {
 /// The source: two cameras' threads, and the pairing.
 pub struct CaptureRig {
     cameras: Vec<Box<dyn Camera>>,
+    /// Where the views are: one camera each, or both in each frame of one.
+    layout: Layout,
     names: [String; 2],
     config: RigConfig,
     counts: Arc<[CameraCounts; 2]>,
@@ -176,10 +180,23 @@ impl Window {
 impl CaptureRig {
     /// A rig reading `left` and `right`.
     pub fn new(left: Box<dyn Camera>, right: Box<dyn Camera>, config: RigConfig) -> Self {
+        let names = [left.name().to_string(), right.name().to_string()];
+        Self::of(vec![left, right], Layout::Separate, names, config)
+    }
+
+    /// A rig reading one camera whose frames hold both views as `layout`
+    /// says (hardware-synchronised modules): pairs carry skew 0.
+    pub fn one_device(camera: Box<dyn Camera>, layout: Layout, config: RigConfig) -> Self {
+        let names = [camera.name().to_string(), camera.name().to_string()];
+        Self::of(vec![camera], layout, names, config)
+    }
+
+    fn of(cameras: Vec<Box<dyn Camera>>, layout: Layout, names: [String; 2], config: RigConfig) -> Self {
         let period_ns = (1e9 / config.fps) as i64;
         Self {
-            names: [left.name().to_string(), right.name().to_string()],
-            cameras: vec![left, right],
+            names,
+            cameras,
+            layout,
             config,
             counts: Arc::default(),
             stop: Arc::default(),
@@ -218,7 +235,8 @@ impl CaptureRig {
         let running_s = self.started.elapsed().as_secs_f64().max(1e-3);
         let unpaired = self.pairer.unpaired();
         let camera = |side: Side| {
-            let counts = &self.counts[side.index()];
+            // One device counts for both views.
+            let counts = &self.counts[if self.cameras_are_one() { 0 } else { side.index() }];
             let frames = counts.frames.load(Ordering::Relaxed);
             CameraReport {
                 device: self.names[side.index()].clone(),
@@ -243,6 +261,10 @@ impl CaptureRig {
             over_skew_limit: self.over_limit,
             skew_ms: skew,
         }
+    }
+
+    fn cameras_are_one(&self) -> bool {
+        self.layout != Layout::Separate
     }
 
     fn send_status(&mut self, out: &mut Outputs, event: &str) -> Result<(), NodeError> {
@@ -296,8 +318,8 @@ impl Source for CaptureRig {
             let (counts, stop, timeout) = (self.counts.clone(), self.stop.clone(), self.config.timeout);
             let capture = move || capture_thread(camera, side, &counts, &stop, timeout, frames);
             self.threads.push(spawn(format!("flow:capture:{side:?}"), capture)?);
-            let (counts, events, color) = (self.counts.clone(), events.clone(), self.config.color);
-            let decode = move || decode_thread(side, &counts, color, decoder_input, events);
+            let (counts, events, color, layout) = (self.counts.clone(), events.clone(), self.config.color, self.layout);
+            let decode = move || decode_thread(side, &counts, color, layout, decoder_input, events);
             self.threads.push(spawn(format!("flow:decode:{side:?}"), decode)?);
         }
         self.events = Some(receiver);
@@ -395,31 +417,52 @@ fn capture_loop(
     Some(Captured::Ended)
 }
 
-/// Decodes one camera's frames and hands them to the source.
+/// Decodes one camera's frames and hands them to the source (both views of
+/// each frame, cut as `layout` says, for a one-device camera).
 fn decode_thread(
     side: Side,
     counts: &[CameraCounts; 2],
     color: bool,
+    layout: Layout,
     input: Receiver<Captured>,
     events: Sender<Event>,
 ) {
     let counts = &counts[side.index()];
+    let decode_error = |error: &dyn std::fmt::Display| {
+        if counts.decode_errors.fetch_add(1, Ordering::Relaxed) < 5 {
+            tracing::warn!(camera = side.name(), %error, "a frame did not decode");
+        }
+    };
     for captured in input {
-        let event = match captured {
-            Captured::Frame(frame) => match decode(&frame, color) {
-                Ok(image) => Event::Frame(side, Stamped { stamp_ns: frame.stamp_ns, item: image }),
-                Err(error) => {
-                    if counts.decode_errors.fetch_add(1, Ordering::Relaxed) < 5 {
-                        tracing::warn!(camera = side.name(), %error, "a frame did not decode");
+        let out: Vec<Event> = match captured {
+            Captured::Frame(frame) => {
+                let image = match decode(&frame, color) {
+                    Ok(image) => image,
+                    Err(error) => {
+                        decode_error(&error);
+                        continue;
                     }
-                    continue;
+                };
+                let stamped = |item| Stamped { stamp_ns: frame.stamp_ns, item };
+                match layout.split(&image) {
+                    Ok(None) => vec![Event::Frame(side, stamped(image))],
+                    Ok(Some((left, right))) => {
+                        vec![Event::Frame(Side::Left, stamped(left)), Event::Frame(Side::Right, stamped(right))]
+                    }
+                    Err(error) => {
+                        decode_error(&error);
+                        continue;
+                    }
                 }
-            },
-            Captured::Failed(message) => Event::Failed(message),
-            Captured::Ended => Event::Ended(side),
+            }
+            Captured::Failed(message) => vec![Event::Failed(message)],
+            Captured::Ended if layout != Layout::Separate => vec![Event::Ended(Side::Left), Event::Ended(Side::Right)],
+            Captured::Ended => vec![Event::Ended(side)],
         };
-        if events.send(event).is_err() {
-            return;
+        for event in out {
+            if events.send(event).is_err() {
+                return;
+            }
         }
     }
 }

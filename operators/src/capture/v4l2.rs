@@ -22,6 +22,7 @@ use v4l::{Device, Format, FourCC};
 
 use super::rig::{CaptureRig, OnSkew, RigConfig};
 use super::{Camera, CaptureError, FrameFormat, RawFrame};
+use crate::layout::Layout;
 
 /// Two USB cameras as a stereo rig, synchronised in software: each camera
 /// has its own capture thread, frames are paired by the driver's capture
@@ -29,18 +30,28 @@ use super::{Camera, CaptureError, FrameFormat, RawFrame};
 /// MJPEG is decoded off the capture threads; capture never waits on the
 /// graph (a slow consumer costs counted drops). Unplugging a camera ends
 /// the run with an error naming it; what was recorded stays valid.
+/// A hardware-synchronised stereo module that delivers both views in one
+/// frame is one `device` with a `layout`: its pairs carry skew 0.
 /// `flow devices` lists the cameras, their formats and controls.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct V4l2Stereo {
     /// The left camera: a path (`/dev/video0`) or a `/dev/v4l/by-id` name (stable across reboots).
+    #[serde(default)]
     pub left: String,
     /// The right camera, likewise.
+    #[serde(default)]
     pub right: String,
+    /// A one-device stereo camera (instead of `left` and `right`), named likewise.
+    #[serde(default)]
+    pub device: String,
+    /// How a one-device camera's frames hold the views: `side-by-side` (e.g. 2560x720 for two 1280x720 views) or `top-bottom`.
+    #[serde(default)]
+    pub layout: Layout,
     /// Pixel format asked of both cameras.
     #[serde(default)]
     pub format: FrameFormat,
-    /// Frame width, px.
+    /// Frame width asked of the camera (of a one-device camera, both views together), px.
     #[serde(default = "default_width")]
     #[schemars(range(min = 16, max = 8192))]
     pub width: u32,
@@ -122,16 +133,37 @@ impl BuiltinOperator for V4l2Stereo {
         problems.require(self.focus_auto != Some(true) || self.focus_absolute.is_none(), || {
             BuildError::param("focus_absolute", "a fixed focus needs `focus_auto = false` (or unset)")
         });
-        problems.require(self.left != self.right, || {
-            BuildError::param("right", format!("both cameras are `{}`", self.left))
-        });
+        if self.layout == Layout::Separate {
+            problems.require(self.device.is_empty(), || {
+                BuildError::param(
+                    "device",
+                    "one device holds both views only with a `layout` (side-by-side or top-bottom)",
+                )
+            });
+            for (param, name) in [("left", &self.left), ("right", &self.right)] {
+                problems.require(!name.is_empty(), || {
+                    BuildError::param(
+                        param,
+                        format!("give the {param} camera (or `device` and `layout` for a one-device stereo camera)"),
+                    )
+                });
+            }
+            problems.require(self.left.is_empty() || self.left != self.right, || {
+                BuildError::param("right", format!("both cameras are `{}`", self.left))
+            });
+        } else {
+            problems.require(!self.device.is_empty(), || {
+                BuildError::param("device", "a `layout` needs the one `device` whose frames hold both views")
+            });
+            problems.require(self.left.is_empty() && self.right.is_empty(), || {
+                BuildError::param("left", "a one-device camera is named by `device`: drop `left` and `right`")
+            });
+        }
         problems.finish()
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
         self.check(ctx)?;
-        let left = V4l2Camera::open(&self.left, &self).map_err(|e| BuildError::param("left", e))?;
-        let right = V4l2Camera::open(&self.right, &self).map_err(|e| BuildError::param("right", e))?;
         let config = RigConfig {
             fps: self.fps as f64,
             max_skew_ns: (self.max_skew_ms * 1e6) as i64,
@@ -139,6 +171,12 @@ impl BuiltinOperator for V4l2Stereo {
             color: self.color,
             timeout: Duration::from_secs_f64(self.timeout_s),
         };
+        if self.layout != Layout::Separate {
+            let camera = V4l2Camera::open(&self.device, &self).map_err(|e| BuildError::param("device", e))?;
+            return Ok(NodeImpl::Source(Box::new(CaptureRig::one_device(Box::new(camera), self.layout, config))));
+        }
+        let left = V4l2Camera::open(&self.left, &self).map_err(|e| BuildError::param("left", e))?;
+        let right = V4l2Camera::open(&self.right, &self).map_err(|e| BuildError::param("right", e))?;
         Ok(NodeImpl::Source(Box::new(CaptureRig::new(Box::new(left), Box::new(right), config))))
     }
 }

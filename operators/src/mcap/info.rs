@@ -31,6 +31,8 @@ pub struct FileInfo {
     pub damage: Vec<Damage>,
     /// Messages the summary lists but the file did not give, per topic.
     pub unread: BTreeMap<String, u64>,
+    /// The compressions its chunks use (`none`, `zstd`, `lz4`).
+    pub compressions: Vec<String>,
 }
 
 impl FileInfo {
@@ -50,6 +52,9 @@ impl FileInfo {
                 start as f64 / 1e9,
                 end as f64 / 1e9
             );
+        }
+        if !self.compressions.is_empty() {
+            out += &format!(", chunks: {}", self.compressions.join(", "));
         }
         out += "\n";
         let mut table = comfy_table::Table::new();
@@ -114,6 +119,7 @@ pub fn info(path: &Path, options: ReadOptions) -> Result<FileInfo, OpenError> {
         complete: reader.is_complete(),
         unread: reader.unread_by_topic().unwrap_or_default(),
         damage: reader.damage().to_vec(),
+        compressions: reader.chunk_compressions().into_iter().map(str::to_string).collect(),
         topics,
     })
 }

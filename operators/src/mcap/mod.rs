@@ -4,8 +4,10 @@
 //! Images, GPS fixes, poses and transforms use Foxglove's well-known
 //! protobuf schemas, so Foxglove, the `mcap` CLI and any MCAP reader open
 //! the files; phone samples use small JSON schemas named `flow.*`.
-//! [`topics`] is the table of them; docs/recording.md lists them.
+//! [`topics`] is the table of them; docs/recording.md lists them. [`bag`]
+//! finds the files of a rosbag2 directory.
 
+pub mod bag;
 pub mod info;
 pub mod read;
 pub mod record;

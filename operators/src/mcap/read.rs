@@ -10,7 +10,7 @@
 //! Record bodies are parsed by the `mcap` crate.
 
 use std::borrow::Cow;
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::fs::File;
 use std::io::Read;
 use std::path::Path;
@@ -131,6 +131,8 @@ pub struct McapReader {
     finished: bool,
     /// The file ends with a footer and the closing magic.
     complete: bool,
+    /// The compressions of the chunks met so far (`""` for none).
+    compressions: BTreeSet<String>,
 }
 
 impl McapReader {
@@ -190,6 +192,7 @@ impl McapReader {
             read: BTreeMap::new(),
             finished: false,
             complete,
+            compressions: BTreeSet::new(),
         };
         // The summary repeats every schema and channel: with them known up
         // front, losing the chunk that first defined them loses only its messages.
@@ -220,6 +223,12 @@ impl McapReader {
     /// cut short by a crash does not.
     pub fn is_complete(&self) -> bool {
         self.complete
+    }
+
+    /// The compressions of the chunks read so far: `none`, `zstd`, `lz4`
+    /// (or a name flow cannot read, whose chunks were skipped as damage).
+    pub fn chunk_compressions(&self) -> Vec<&str> {
+        self.compressions.iter().map(|c| if c.is_empty() { "none" } else { c.as_str() }).collect()
     }
 
     /// The topics known so far (at open: every topic the summary lists) with their schema names.
@@ -387,6 +396,7 @@ impl McapReader {
             }
         };
         let times = (header.message_start_time, header.message_end_time);
+        self.compressions.insert(header.compression.clone());
         let records = decompress(&header, &data, self.options);
         let records = records.and_then(|records| {
             let crc = header.uncompressed_crc;

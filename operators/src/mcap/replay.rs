@@ -2,7 +2,7 @@
 
 use std::cmp::{Ordering, Reverse};
 use std::collections::{BTreeMap, BinaryHeap, HashMap};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use flow_engine::payload::{Acceleration, GpsFix, Image, Orientation, PixelFormat, Pose, StereoPair};
@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use super::info::loss_report;
 use super::read::{Located, McapReader, ReadOptions};
 use super::topics::{self as table, Carries, JsonRecord, LinearAcceleration, RotationVector};
-use super::{nanos, ros2};
+use super::{bag, nanos, ros2};
 use crate::view::frames;
 use flow_engine::diagnostic::nearest;
 
@@ -35,7 +35,8 @@ pub enum StampSource {
 }
 
 /// Replays an MCAP recording: flow's own (see docs/recording.md) or a ROS 2
-/// bag stored as MCAP (sensor_msgs/msg/Image, CompressedImage, Imu and
+/// bag stored as MCAP (an .mcap file or a bag directory with its splits;
+/// sensor_msgs/msg/Image in any encoding, CompressedImage, Imu and
 /// NavSatFix in CDR). Each output reads the topic named by the parameter of
 /// the same name; left and right images are paired into stereo messages,
 /// with the difference of their capture times as the skew. As fast as the
@@ -45,7 +46,8 @@ pub enum StampSource {
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct McapReplay {
-    /// The recording; relative paths resolve from the graph file's folder.
+    /// The recording: an .mcap file, or a rosbag2 directory (its metadata.yaml's splits
+    /// are replayed in order as one stream); relative paths resolve from the graph file's folder.
     pub path: PathBuf,
     /// Topic of left images (foxglove.RawImage/CompressedImage or sensor_msgs/msg/Image/CompressedImage).
     #[serde(default = "topics::left")]
@@ -202,9 +204,12 @@ impl BuiltinOperator for McapReplay {
         let mut problems = Problems::default();
         let path = ctx.resolve(&self.path);
         if path.exists() {
-            match McapReader::open(&path, self.read_options()) {
-                Ok(reader) => self.check_topics(&reader.topics(), &mut problems),
-                Err(e) => problems.push(BuildError::param("path", e.to_string())),
+            match self.open_all(&path) {
+                Ok(readers) => {
+                    let topics = readers.iter().flat_map(|(_, reader)| reader.topics()).collect();
+                    self.check_topics(&topics, &mut problems);
+                }
+                Err(e) => problems.push(e),
             }
         } else {
             problems.push(
@@ -219,12 +224,11 @@ impl BuiltinOperator for McapReplay {
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
-        let path = ctx.resolve(&self.path);
-        let reader =
-            McapReader::open(&path, self.read_options()).map_err(|e| BuildError::param("path", e.to_string()))?;
-        let expected = expected_messages(&reader, &self);
+        let readers = self.open_all(&ctx.resolve(&self.path))?;
+        let expected = readers.iter().map(|(_, reader)| expected_messages(reader, &self)).sum();
         Ok(NodeImpl::Source(Box::new(Replay {
-            path,
+            files: readers.into_iter().map(|(file, _)| file).collect(),
+            file: 0,
             routes: self.routes(),
             config: self,
             reader: None,
@@ -239,11 +243,24 @@ impl BuiltinOperator for McapReplay {
             latest_read: None,
             expected,
             undecodable: 0,
+            unused: Unused::default(),
         })))
     }
 }
 
 impl McapReplay {
+    /// Each file `path` stands for (itself, or a bag directory's splits), opened.
+    fn open_all(&self, path: &Path) -> Result<Vec<(PathBuf, McapReader)>, BuildError> {
+        let files = bag::files(path).map_err(|e| BuildError::param("path", e.to_string()))?;
+        files
+            .into_iter()
+            .map(|file| match McapReader::open(&file, self.read_options()) {
+                Ok(reader) => Ok((file, reader)),
+                Err(e) => Err(BuildError::param("path", e.to_string())),
+            })
+            .collect()
+    }
+
     /// The topic parameters, with their defaults.
     fn topic_params<'a>(&'a self) -> [(&'static str, &'a str, &'static str); 14] {
         let param = |field: &'static str, topic: &'a str| (field, topic, table::by_param(field).map_or("", |t| t.name));
@@ -360,7 +377,10 @@ enum Route {
 }
 
 struct Replay {
-    path: PathBuf,
+    /// The recording's files, read one after the other (a bag's splits).
+    files: Vec<PathBuf>,
+    /// The file being read.
+    file: usize,
     config: McapReplay,
     /// Topic → where its messages go.
     routes: HashMap<String, Route>,
@@ -381,6 +401,43 @@ struct Replay {
     expected: Option<u64>,
     /// Messages that could not be decoded in this loop (each logged, the first few in full).
     undecodable: u64,
+    /// Messages read but not used in this loop, by why.
+    unused: Unused,
+}
+
+/// Messages that decoded but were not replayed, counted for the loop's report.
+#[derive(Debug, Default)]
+struct Unused {
+    /// Images that found no partner within `pair_tolerance_ms`.
+    unpaired: u64,
+    /// ROS IMU samples without an orientation (covariance -1), of which
+    /// neither the orientation nor the gravity-free acceleration is known.
+    imu_without_orientation: u64,
+    /// ROS NavSatFix messages with status -1 (no fix).
+    no_fix: u64,
+}
+
+impl Unused {
+    /// One line per kind that occurred.
+    fn report(&self, pair_tolerance_ms: f64) -> Vec<String> {
+        let mut lines = Vec::new();
+        if self.unpaired > 0 {
+            lines.push(format!(
+                "{} images found no partner within pair_tolerance_ms = {pair_tolerance_ms} and were not replayed",
+                self.unpaired
+            ));
+        }
+        if self.imu_without_orientation > 0 {
+            lines.push(format!(
+                "{} IMU samples had no orientation (orientation_covariance[0] = -1) and were not used",
+                self.imu_without_orientation
+            ));
+        }
+        if self.no_fix > 0 {
+            lines.push(format!("{} NavSatFix messages had no fix (status -1) and were not used", self.no_fix));
+        }
+        lines
+    }
 }
 
 /// Undecodable messages logged one by one; the rest are counted.
@@ -415,7 +472,8 @@ impl Source for Replay {
             if self.loop_index == self.config.loops {
                 return Ok(SourceStatus::End);
             }
-            self.reader = Some(McapReader::open(&self.path, self.config.read_options())?);
+            self.file = 0;
+            self.reader = Some(McapReader::open(&self.files[0], self.config.read_options())?);
             self.loop_index += 1;
         }
         let window = (self.config.reorder_ms * 1e6) as u64;
@@ -438,29 +496,36 @@ impl Source for Replay {
                 None => {
                     self.report_losses();
                     self.reader = None;
-                    break;
+                    // A bag's next split continues the same stream (the window spans the seam).
+                    if self.file + 1 == self.files.len() {
+                        break;
+                    }
+                    self.file += 1;
+                    self.reader = Some(McapReader::open(&self.files[self.file], self.config.read_options())?);
                 }
             }
         }
-        match self.window.pop() {
-            Some(Reverse(Queued(_, _, located))) => match self.replay(&located.message, out) {
-                Ok(status) => Ok(status),
-                Err(error) => {
-                    self.undecodable += 1;
-                    if self.undecodable <= LOGGED_DECODE_ERRORS {
-                        tracing::warn!(
-                            file = %self.path.display(),
-                            "skipped a message that cannot be replayed: topic `{}`, log time {:.6} s, record at byte {}: {error}",
-                            located.message.channel.topic,
-                            located.message.log_time as f64 / 1e9,
-                            located.offset
-                        );
-                    }
-                    Ok(SourceStatus::Continue)
+        let Some(Reverse(Queued(_, _, located))) = self.window.pop() else {
+            self.end_loop();
+            return Ok(SourceStatus::Continue);
+        };
+        let replayed = self.replay(&located.message, out);
+        if self.reader.is_none() && self.window.is_empty() {
+            self.end_loop();
+        }
+        match replayed {
+            Ok(status) => Ok(status),
+            Err(error) => {
+                self.undecodable += 1;
+                if self.undecodable <= LOGGED_DECODE_ERRORS {
+                    tracing::warn!(
+                        file = %self.files[self.file].display(),
+                        "skipped a message that cannot be replayed: topic `{}`, log time {:.6} s, record at byte {}: {error}",
+                        located.message.channel.topic,
+                        located.message.log_time as f64 / 1e9,
+                        located.offset
+                    );
                 }
-            },
-            None => {
-                self.end_loop();
                 Ok(SourceStatus::Continue)
             }
         }
@@ -473,6 +538,10 @@ impl Source for Replay {
 
 impl Replay {
     fn end_loop(&mut self) {
+        // Every message of the loop has been replayed now (the window is empty).
+        for line in std::mem::take(&mut self.unused).report(self.config.pair_tolerance_ms) {
+            tracing::warn!(file = %self.files[self.file].display(), "{line}");
+        }
         self.reader = None;
         self.window.clear();
         self.latest_read = None;
@@ -487,7 +556,7 @@ impl Replay {
     fn warn_new_damage(&mut self) {
         let Some(reader) = self.reader.as_mut() else { return };
         for damage in reader.new_damage() {
-            tracing::warn!(file = %self.path.display(), "the recording is damaged at {damage}; replay goes on after it");
+            tracing::warn!(file = %self.files[self.file].display(), "the recording is damaged at {damage}; replay goes on after it");
         }
     }
 
@@ -497,10 +566,10 @@ impl Replay {
         let unread = reader.unread_by_topic().unwrap_or_default();
         let report = loss_report(reader.size(), reader.is_complete(), reader.damage(), &unread);
         if !report.is_empty() {
-            tracing::warn!(file = %self.path.display(), "replay ended with losses:\n{}", report.trim_end());
+            tracing::warn!(file = %self.files[self.file].display(), "replay ended with losses:\n{}", report.trim_end());
         }
         if self.undecodable > 0 {
-            tracing::warn!(file = %self.path.display(), "{} messages could not be decoded and were skipped", self.undecodable);
+            tracing::warn!(file = %self.files[self.file].display(), "{} messages could not be decoded and were skipped", self.undecodable);
         }
         self.undecodable = 0;
     }
@@ -531,9 +600,12 @@ impl Replay {
                 let (image, capture_ns) = decode_image(schema, data).ok_or_else(|| wrong("an image"))??;
                 let captured =
                     Captured { image, capture_ns, stamp_ns: stamp_of(capture_ns), log_time: message.log_time };
-                match route {
-                    Route::Left => self.pending_left = Some(captured),
-                    _ => self.pending_right = Some(captured),
+                let pending = match route {
+                    Route::Left => &mut self.pending_left,
+                    _ => &mut self.pending_right,
+                };
+                if pending.replace(captured).is_some() {
+                    self.unused.unpaired += 1;
                 }
                 return self.pair(out);
             }
@@ -542,20 +614,15 @@ impl Replay {
                     return Err(wrong("an IMU sample").into());
                 }
                 let imu: ros2::Imu = ros2::decode(data)?;
-                let q = &imu.orientation;
-                let a = &imu.linear_acceleration;
+                let Some((orientation, acceleration)) = imu.gravity_free() else {
+                    self.unused.imu_without_orientation += 1;
+                    return Ok(SourceStatus::Continue);
+                };
                 let stamp = self.stamp(stamp_of(imu.header.stamp.nanos()));
-                let rotation = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z));
-                out.send_at(
-                    Out::Orientation,
-                    stamp,
-                    Payload::Orientation(Orientation { rotation, accuracy_rad: None }),
-                )?;
-                out.send_at(
-                    Out::Acceleration,
-                    stamp,
-                    Payload::Acceleration(Acceleration { linear: Vector3::new(a.x, a.y, a.z) }),
-                )?;
+                out.send_at(Out::Orientation, stamp, Payload::Orientation(orientation))?;
+                if let Some(acceleration) = acceleration {
+                    out.send_at(Out::Acceleration, stamp, Payload::Acceleration(acceleration))?;
+                }
                 return Ok(SourceStatus::Continue);
             }
             Route::Read(port, carries) => (port, carries),
@@ -593,7 +660,10 @@ impl Replay {
                 (stamp_of(v.timestamp_ns.unwrap_or(log_stamp)), Payload::Acceleration(Acceleration { linear }))
             }
             Carries::Fix => {
-                let (fix, header) = decode_gps(schema, data).ok_or_else(|| wrong("a GPS fix"))??;
+                let Some((fix, header)) = decode_gps(schema, data).ok_or_else(|| wrong("a GPS fix"))?? else {
+                    self.unused.no_fix += 1;
+                    return Ok(SourceStatus::Continue);
+                };
                 (stamp_of(header.unwrap_or(message.log_time as i64)), Payload::Gps(Arc::new(fix)))
             }
             // Not replayed: transforms and calibrations follow poses and pairs, and verdicts are a run's result.
@@ -619,6 +689,7 @@ impl Replay {
         let skew = right.capture_ns - left.capture_ns;
         if left.log_time != right.log_time && skew.abs() > tolerance {
             // Keep the newer of the two: it may still find its partner.
+            self.unused.unpaired += 1;
             if left.capture_ns < right.capture_ns {
                 self.pending_left = None;
             } else {
@@ -679,14 +750,9 @@ fn raw_image(
     big_endian: bool,
     data: bytes::Bytes,
 ) -> Result<Image, NodeError> {
-    let format = match encoding {
-        "mono8" | "8UC1" => PixelFormat::Gray8,
-        "mono16" | "16UC1" => PixelFormat::Gray16,
-        "rgb8" => PixelFormat::Rgb8,
-        "bgr8" => PixelFormat::Bgr8,
-        other => {
-            return Err(format!("images encoded `{other}` are not supported (mono8, mono16, rgb8, bgr8 are)").into());
-        }
+    let Some(format) = PixelFormat::from_ros_encoding(encoding) else {
+        let known: Vec<&str> = PixelFormat::ALL.iter().map(|f| f.ros_encoding()).collect();
+        return Err(format!("images encoded `{encoding}` are not supported ({} are)", known.join(", ")).into());
     };
     let data = if format == PixelFormat::Gray16 && big_endian != cfg!(target_endian = "big") {
         data.chunks_exact(2).flat_map(|p| [p[1], p[0]]).collect::<Vec<u8>>().into()
@@ -709,8 +775,12 @@ fn decode_compressed(data: &[u8]) -> Result<Image, NodeError> {
     })
 }
 
-/// A GPS fix of a supported schema, with its header time; `None` for other schemas.
-fn decode_gps(schema: &str, data: &[u8]) -> Option<Result<(GpsFix, Option<i64>), NodeError>> {
+/// A GPS fix and its header time, if the message gives one.
+type StampedFix = (GpsFix, Option<i64>);
+
+/// A GPS fix of a supported schema (`None` inside for a message that says
+/// it has no fix); `None` for other schemas.
+fn decode_gps(schema: &str, data: &[u8]) -> Option<Result<Option<StampedFix>, NodeError>> {
     let accuracy = |covariance: &[f64]| covariance.first().filter(|v| **v > 0.0).map(|v| v.sqrt());
     let result = match schema {
         "foxglove.LocationFix" => LocationFix::decode(data).map_err(NodeError::from).map(|f| {
@@ -723,9 +793,12 @@ fn decode_gps(schema: &str, data: &[u8]) -> Option<Result<(GpsFix, Option<i64>),
                 // LocationFix headings are radians.
                 bearing_deg: f.heading.map(f64::to_degrees),
             };
-            (fix, f.timestamp.as_ref().map(nanos))
+            Some((fix, f.timestamp.as_ref().map(nanos)))
         }),
         "sensor_msgs/msg/NavSatFix" => ros2::decode::<ros2::NavSatFix>(data).map_err(NodeError::from).map(|f| {
+            if f.status.status == ros2::NavSatStatus::NO_FIX {
+                return None;
+            }
             let fix = GpsFix {
                 latitude_deg: f.latitude,
                 longitude_deg: f.longitude,
@@ -734,7 +807,7 @@ fn decode_gps(schema: &str, data: &[u8]) -> Option<Result<(GpsFix, Option<i64>),
                 speed_mps: None,
                 bearing_deg: None,
             };
-            (fix, Some(f.header.stamp.nanos()))
+            Some((fix, Some(f.header.stamp.nanos())))
         }),
         _ => return None,
     };

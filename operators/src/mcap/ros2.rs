@@ -1,6 +1,8 @@
 //! The ROS 2 messages `mcap.replay` understands, in CDR (the encoding ROS 2
 //! bags stored as MCAP use). Field order and types follow the `.msg` files.
 
+use flow_engine::payload::{Acceleration, Orientation};
+use nalgebra::{Quaternion as NaQuaternion, UnitQuaternion, Vector3 as Vector3Na};
 use serde::Deserialize;
 
 /// builtin_interfaces/msg/Time
@@ -64,7 +66,7 @@ pub(super) struct Vector3 {
 
 /// sensor_msgs/msg/Imu
 #[derive(Debug, Deserialize)]
-#[allow(dead_code)] // covariances and rates are part of the wire format
+#[allow(dead_code)] // rates are part of the wire format
 pub(super) struct Imu {
     pub header: Header,
     pub orientation: Quaternion,
@@ -94,6 +96,36 @@ pub(super) struct NavSatFix {
     pub altitude: f64,
     pub position_covariance: [f64; 9],
     pub position_covariance_type: u8,
+}
+
+impl Imu {
+    /// What ROS calls standard gravity, m/s² (accelerometers in `Imu` include it).
+    const GRAVITY: f64 = 9.80665;
+
+    /// The orientation (IMU → world, as Android's rotation vector) and the
+    /// acceleration with gravity taken out, in the IMU's axes; `None` where
+    /// the message says it has no orientation (`orientation_covariance[0] =
+    /// -1`), and no acceleration where it has none.
+    pub(super) fn gravity_free(&self) -> Option<(Orientation, Option<Acceleration>)> {
+        if self.orientation_covariance[0] == -1.0 {
+            return None;
+        }
+        let q = &self.orientation;
+        let rotation = UnitQuaternion::try_new(NaQuaternion::new(q.w, q.x, q.y, q.z), 1e-9)?;
+        let variance = [0, 4, 8].map(|i| self.orientation_covariance[i]).into_iter().fold(0.0, f64::max);
+        let accuracy_rad = (variance > 0.0).then(|| variance.sqrt());
+        let acceleration = (self.linear_acceleration_covariance[0] != -1.0).then(|| {
+            let a = &self.linear_acceleration;
+            let gravity = rotation.inverse() * Vector3Na::new(0.0, 0.0, Self::GRAVITY);
+            Acceleration { linear: Vector3Na::new(a.x, a.y, a.z) - gravity }
+        });
+        Some((Orientation { rotation, accuracy_rad }, acceleration))
+    }
+}
+
+impl NavSatStatus {
+    /// `status` of a message without a fix.
+    pub(super) const NO_FIX: i8 = -1;
 }
 
 /// Decodes a CDR message (with its 4-byte encapsulation header).

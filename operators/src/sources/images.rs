@@ -9,16 +9,17 @@ use serde::{Deserialize, Serialize};
 use super::dataset::{DatasetSource, Event, Timeline};
 
 /// Replays stereo pairs from image files in a folder: the files matching
-/// `left` and `right` (shell patterns: `*` and `?`), sorted by name, paired in order
-/// and stamped at `fps`. For calibration sets and still pairs.
+/// `left` and `right` (shell patterns: `*` and `?`, in the folder or in
+/// folders under it: `left/*.png`), sorted by name, paired in order and
+/// stamped at `fps`. For calibration sets and still pairs.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ImagesReplay {
     /// The folder; relative paths resolve from the graph file's folder.
     pub path: PathBuf,
-    /// File names of left images, a shell pattern, e.g. `left??.jpg`.
+    /// File names of left images, a shell pattern, e.g. `left??.jpg` or `cam0/*.png` (a folder under `path`).
     pub left: String,
-    /// File names of right images, e.g. `right*.jpg`.
+    /// File names of right images, e.g. `right*.jpg` or `cam1/*.png`.
     pub right: String,
     /// Pairs per second of the stamps.
     #[serde(default = "default_fps")]
@@ -41,9 +42,15 @@ fn glob(pattern: &[u8], name: &[u8]) -> bool {
     }
 }
 
-/// The regular files of `dir` whose names match `pattern`, sorted (a
+/// The regular files whose names match `pattern` in `dir`, or in the
+/// folder under it that the pattern starts with (`cam0/*.png`), sorted (a
 /// device or a folder that matches is not an image).
 fn matching(dir: &Path, pattern: &str) -> Result<Vec<PathBuf>, BuildError> {
+    let (dir, pattern) = match pattern.rsplit_once('/') {
+        Some((folder, names)) => (dir.join(folder), names),
+        None => (dir.to_path_buf(), pattern),
+    };
+    let dir = dir.as_path();
     let entries = std::fs::read_dir(dir)
         .map_err(|e| BuildError::param("path", format!("cannot read `{}`: {e}", dir.display())))?;
     let mut files: Vec<PathBuf> = entries
@@ -97,7 +104,20 @@ impl BuiltinOperator for ImagesReplay {
 
 #[cfg(test)]
 mod tests {
-    use super::glob;
+    use super::{glob, matching};
+
+    #[test]
+    fn patterns_may_name_a_folder_of_their_own() {
+        let dir = tempfile::tempdir().unwrap();
+        for (folder, name) in [("cam0", "2.png"), ("cam0", "1.png"), ("cam1", "1.png"), ("cam0", "notes.txt")] {
+            std::fs::create_dir_all(dir.path().join(folder)).unwrap();
+            std::fs::write(dir.path().join(folder).join(name), b"").unwrap();
+        }
+        let left = matching(dir.path(), "cam0/*.png").unwrap();
+        assert_eq!(left, vec![dir.path().join("cam0/1.png"), dir.path().join("cam0/2.png")]);
+        assert_eq!(matching(dir.path(), "cam1/*.png").unwrap().len(), 1);
+        assert!(matching(dir.path(), "cam2/*.png").unwrap_err().to_string().contains("cam2"));
+    }
 
     #[test]
     fn globs_match_like_a_shell() {

@@ -7,3 +7,5 @@ pub mod images;
 pub mod kitti;
 pub mod pattern;
 pub mod ticker;
+#[cfg(feature = "opencv")]
+pub mod video;

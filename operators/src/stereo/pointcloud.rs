@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use flow_engine::payload::{PixelFormat, PointCloud};
+use flow_engine::payload::PointCloud;
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
     PortType, Ports, Transform,
@@ -154,7 +154,7 @@ impl Transform for Reprojector {
                 Ok(())
             }
             Payload::Disparity(d) => {
-                let left = d.left.as_ref().filter(|l| l.format() == PixelFormat::Gray8);
+                let left = d.left.as_ref();
                 let Geometry { q, scale } = self.geometry;
                 let (w, h) = (d.map.width(), d.map.height());
                 let mut cloud = PointCloud::default();
@@ -177,9 +177,8 @@ impl Transform for Reprojector {
                         }
                         let p = Point3::new(x / w, y / w, z / w);
                         let p = self.pose.map_or(p, |pose| pose * p);
-                        let gray = left.map_or(200, |l| l.row(v)[u as usize]);
                         cloud.points.push(p.cast::<f32>());
-                        cloud.colors.push([gray; 3]);
+                        cloud.colors.push(left.and_then(|l| l.rgb_at(u, v)).unwrap_or([200; 3]));
                     }
                 }
                 Ok(out.send(0, Payload::PointCloud(Arc::new(cloud)))?)

@@ -3,18 +3,18 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use flow_engine::payload::{Image, PixelFormat, StereoGeometry, StereoPair};
+use flow_engine::payload::{Image, StereoGeometry, StereoPair};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
     PortType, Transform,
 };
-use opencv::core::{BORDER_CONSTANT, CV_8UC1, CV_16SC2, Mat, Scalar, Size};
+use opencv::core::{BORDER_CONSTANT, CV_16SC2, Mat, Scalar, Size};
 use opencv::{calib3d, imgproc};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::calib::{StereoCalibration, matrix};
-use crate::cv::{OutputPixels, gray_mat};
+use crate::cv::{OutputPixels, mat_type, plain_mat};
 
 /// Interpolation of the remap.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
@@ -147,12 +147,13 @@ struct Rectifier {
 
 impl Rectifier {
     fn remap(&self, image: &Image, (map1, map2): &(Mat, Mat)) -> Result<Image, NodeError> {
-        let src = gray_mat(image)?;
+        // Colour stays colour (point clouds are coloured from it); matching converts to gray itself.
+        let (src, format) = plain_mat(image)?;
         let (w, h) = (self.maps.size.width as u32, self.maps.size.height as u32);
-        let pixels = OutputPixels::new(w, h, 1).fill(CV_8UC1, |dst| {
+        let pixels = OutputPixels::new(w, h, format.bytes_per_pixel()).fill(mat_type(format), |dst| {
             imgproc::remap(&src, dst, map1, map2, self.interpolation, BORDER_CONSTANT, Scalar::all(0.0))
         })?;
-        Ok(Image::packed(w, h, PixelFormat::Gray8, pixels)?)
+        Ok(Image::packed(w, h, format, pixels)?)
     }
 }
 

@@ -51,45 +51,62 @@ pub fn image(
     let compressed = |data, format: &str| {
         ImageMessage::Compressed(CompressedImage { timestamp, frame_id: frame_id.into(), data, format: format.into() })
     };
-    Ok(match encoding {
-        ImageEncoding::Raw => ImageMessage::Raw(RawImage {
+    let raw = || {
+        // A view cut from a wider frame ends before its last row's stride does: send it packed.
+        let (step, data) = if image.data().len() == image.stride() * image.height() as usize {
+            (image.stride() as u32, image.data().clone())
+        } else {
+            ((image.width() as usize * image.format().bytes_per_pixel()) as u32, Bytes::from(packed_rows(image)))
+        };
+        ImageMessage::Raw(RawImage {
             timestamp,
             frame_id: frame_id.into(),
             width: image.width(),
             height: image.height(),
-            encoding: raw_encoding(image.format()).into(),
-            step: image.stride() as u32,
-            data: image.data().clone(),
-        }),
+            encoding: image.format().ros_encoding().into(),
+            step,
+            data,
+        })
+    };
+    Ok(match encoding {
+        // Mosaics and shared chroma have no codec here; Foxglove shows them raw.
+        ImageEncoding::Raw => raw(),
+        _ if !image.format().is_plain() => raw(),
         ImageEncoding::Jpeg if image.format() != PixelFormat::Gray16 => compressed(jpeg(image, jpeg_quality)?, "jpeg"),
         ImageEncoding::Png | ImageEncoding::Jpeg => compressed(png(image)?, "png"),
     })
 }
 
-/// The `RawImage` / `sensor_msgs/Image` encoding name of a pixel format.
-pub fn raw_encoding(format: PixelFormat) -> &'static str {
-    match format {
-        PixelFormat::Gray8 => "mono8",
-        PixelFormat::Gray16 => "mono16",
-        PixelFormat::Rgb8 => "rgb8",
-        PixelFormat::Bgr8 => "bgr8",
-    }
+/// The pixels row after row, without the rows' padding.
+fn packed_rows(image: &Image) -> Vec<u8> {
+    (0..image.height()).flat_map(|y| image.row(y).iter().copied()).collect()
 }
 
 /// The pixels packed row after row, as an 8-bit image codec takes them
 /// (BGR turned to RGB, 16-bit samples big-endian as PNG stores them).
 fn packed_for_codec(image: &Image) -> (Vec<u8>, image::ExtendedColorType) {
-    let packed: Vec<u8> = (0..image.height()).flat_map(|y| image.row(y).iter().copied()).collect();
+    let packed = packed_rows(image);
     match image.format() {
         PixelFormat::Gray8 => (packed, image::ExtendedColorType::L8),
         PixelFormat::Rgb8 => (packed, image::ExtendedColorType::Rgb8),
         PixelFormat::Bgr8 => {
             (packed.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect(), image::ExtendedColorType::Rgb8)
         }
+        PixelFormat::Rgba8 => (packed, image::ExtendedColorType::Rgba8),
+        PixelFormat::Bgra8 => {
+            (packed.chunks_exact(4).flat_map(|p| [p[2], p[1], p[0], p[3]]).collect(), image::ExtendedColorType::Rgba8)
+        }
         PixelFormat::Gray16 => (
             packed.chunks_exact(2).flat_map(|p| u16::from_ne_bytes([p[0], p[1]]).to_be_bytes()).collect(),
             image::ExtendedColorType::L16,
         ),
+        // `image` sends these raw (above); as a codec's input they are their bytes.
+        PixelFormat::Yuyv
+        | PixelFormat::Uyvy
+        | PixelFormat::BayerRggb8
+        | PixelFormat::BayerBggr8
+        | PixelFormat::BayerGbrg8
+        | PixelFormat::BayerGrbg8 => (packed, image::ExtendedColorType::Unknown(8)),
     }
 }
 
@@ -114,13 +131,21 @@ pub fn png(image: &Image) -> Result<Bytes, EncodeError> {
     })
 }
 
-/// JPEG of an 8-bit image at `quality` (1-100).
+/// JPEG of an 8-bit image at `quality` (1-100): libjpeg-turbo through
+/// OpenCV where flow is built with it, else the portable `image` encoder.
 pub fn jpeg(image: &Image, quality: u8) -> Result<Bytes, EncodeError> {
-    use image::ImageEncoder;
-    encoded(image, |out, pixels, width, height, color| {
-        image::codecs::jpeg::JpegEncoder::new_with_quality(out, quality.clamp(1, 100))
-            .write_image(pixels, width, height, color)
-    })
+    #[cfg(feature = "opencv")]
+    return crate::cv::jpeg(image, quality).map(Bytes::from).map_err(|e| {
+        image::ImageError::Encoding(image::error::EncodingError::new(image::ImageFormat::Jpeg.into(), e.to_string()))
+    });
+    #[cfg(not(feature = "opencv"))]
+    {
+        use image::ImageEncoder;
+        encoded(image, |out, pixels, width, height, color| {
+            image::codecs::jpeg::JpegEncoder::new_with_quality(out, quality.clamp(1, 100))
+                .write_image(pixels, width, height, color)
+        })
+    }
 }
 
 /// A GPS fix as `foxglove.LocationFix`: covariance from the reported
@@ -182,11 +207,18 @@ pub fn frame_transform(link: &Link, stamp_ns: i64) -> FrameTransform {
 /// unmatched black), scaled to `max_disparity` px.
 pub fn disparity(map: &Disparity, max_disparity: f32, frame_id: &str, stamp_ns: i64) -> RawImage {
     let (width, height) = (map.map.width(), map.map.height());
-    let mut rgb = Vec::with_capacity(width as usize * height as usize * 3);
-    for y in 0..height {
-        for px in map.map.row(y).chunks_exact(2) {
-            let d = i16::from_ne_bytes([px[0], px[1]]);
-            rgb.extend_from_slice(&if d <= 0 { [0, 0, 0] } else { turbo(f32::from(d) / 16.0 / max_disparity) });
+    // One colour per raw value (1/16 px steps) up to max_disparity, unmatched
+    // (0 and below) black, looked up per pixel: the ramp's arithmetic per
+    // pixel cost more than the rest of the view.
+    let top = (max_disparity * 16.0).ceil().clamp(1.0, f32::from(i16::MAX)) as usize;
+    let palette: Vec<[u8; 3]> =
+        (0..=top).map(|d| if d == 0 { [0, 0, 0] } else { turbo(d as f32 / 16.0 / max_disparity) }).collect();
+    let row_bytes = width as usize * 3;
+    let mut rgb = vec![0; row_bytes * height as usize];
+    for (y, out) in (0..height).zip(rgb.chunks_exact_mut(row_bytes.max(1))) {
+        for (px, colour) in map.map.row(y).chunks_exact(2).zip(out.chunks_exact_mut(3)) {
+            let d = i16::from_ne_bytes([px[0], px[1]]).max(0) as usize;
+            colour.copy_from_slice(&palette[d.min(top)]);
         }
     }
     RawImage {
@@ -270,6 +302,32 @@ mod tests {
         assert_eq!(png.into_luma8().into_raw(), pixels);
         let jpeg = image::load_from_memory(&jpeg(&gray, 90).unwrap()).unwrap();
         assert_eq!((jpeg.width(), jpeg.height()), (64, 48));
+    }
+
+    #[test]
+    fn colour_jpegs_keep_their_channels() {
+        let red_rgb = Image::packed(16, 8, PixelFormat::Rgb8, [255, 0, 0].repeat(16 * 8)).unwrap();
+        let red_bgr = Image::packed(16, 8, PixelFormat::Bgr8, [0, 0, 255].repeat(16 * 8)).unwrap();
+        for image in [red_rgb, red_bgr] {
+            let decoded = image::load_from_memory(&jpeg(&image, 95).unwrap()).unwrap().into_rgb8();
+            let [r, g, b] = decoded.get_pixel(8, 4).0;
+            assert!(r > 240 && g < 15 && b < 15, "{:?} came back as {:?}", image.format(), [r, g, b]);
+        }
+        let deep = Image::packed(4, 4, PixelFormat::Gray16, vec![0; 32]).unwrap();
+        assert!(jpeg(&deep, 90).is_err(), "16-bit images are not JPEG's");
+    }
+
+    #[test]
+    fn disparities_are_coloured_by_value_and_clamped() {
+        let raw: [i16; 4] = [-16, 0, 32 * 16, 200 * 16];
+        let bytes: Vec<u8> = raw.iter().flat_map(|d| d.to_ne_bytes()).collect();
+        let map =
+            Disparity { map: Image::packed(4, 1, PixelFormat::Gray16, bytes).unwrap(), density: 50.0, left: None };
+        let coloured = disparity(&map, 64.0, "camera_left", 0);
+        let pixel = |i: usize| &coloured.data[i * 3..i * 3 + 3];
+        assert_eq!((pixel(0), pixel(1)), (&[0, 0, 0][..], &[0, 0, 0][..]), "unmatched pixels are black");
+        assert_eq!(pixel(2), turbo(0.5));
+        assert_eq!(pixel(3), turbo(1.0), "beyond max_disparity is the far end of the ramp");
     }
 
     #[test]

@@ -27,6 +27,7 @@ use serde::{Deserialize, Serialize};
 use super::calibration::RigModel;
 use super::encode::{self, ImageEncoding, ImageMessage};
 use super::frames::{CAMERA_LEFT, CAMERA_RIGHT, Link, Tree, camera_links};
+use super::stall::StallWatch;
 use crate::mcap::topics;
 
 /// Publishes whatever is wired to it to the Foxglove app, live, over
@@ -207,7 +208,9 @@ impl BuiltinOperator for FoxgloveLive {
             metrics: ctx.metrics.clone(),
             previous: None,
             published: vec![0; In::ALL.len()],
+            unread: 0,
             failed: 0,
+            stall: StallWatch::new(server.port()),
         };
         publisher.advertise(&wired);
         let thread_shared = shared.clone();
@@ -366,8 +369,11 @@ struct Publisher {
     previous: Option<(Instant, LiveSnapshot)>,
     /// Messages published per input.
     published: Vec<u64>,
+    /// Images not encoded because every viewer had stopped reading.
+    unread: u64,
     /// Messages that could not be encoded.
     failed: u64,
+    stall: StallWatch,
 }
 
 impl Publisher {
@@ -442,9 +448,14 @@ impl Publisher {
                 (work, ready, closing)
             };
             for (input, msg) in work {
-                self.publish(input, &msg, None);
-                self.published[input] += 1;
-                if In::of(input).is_ok_and(In::is_image) {
+                let image = In::of(input).is_ok_and(In::is_image);
+                if image && self.stall.all_stalled() {
+                    self.unread += 1;
+                } else {
+                    self.publish(input, &msg, None);
+                    self.published[input] += 1;
+                }
+                if image {
                     due[input] = Instant::now() + image_period;
                 }
                 newest[input] = Some(msg);
@@ -475,7 +486,10 @@ impl Publisher {
             .map(|(port, (p, d))| format!("{} {p} sent, {d} skipped", port.spec().name))
             .collect();
         let skipped: u64 = dropped.iter().sum();
-        let summary = per_input.join("; ");
+        let mut summary = per_input.join("; ");
+        if self.unread > 0 {
+            summary += &format!("; {} images not encoded while no viewer was reading", self.unread);
+        }
         if skipped > 0 {
             tracing::info!(
                 skipped,

@@ -47,6 +47,14 @@ extern "C" {
 #define FLOW_PIXEL_GRAY16 1u
 #define FLOW_PIXEL_RGB8 2u
 #define FLOW_PIXEL_BGR8 3u
+#define FLOW_PIXEL_RGBA8 4u
+#define FLOW_PIXEL_BGRA8 5u
+#define FLOW_PIXEL_YUYV 6u
+#define FLOW_PIXEL_UYVY 7u
+#define FLOW_PIXEL_BAYER_RGGB8 8u
+#define FLOW_PIXEL_BAYER_BGGR8 9u
+#define FLOW_PIXEL_BAYER_GBRG8 10u
+#define FLOW_PIXEL_BAYER_GRBG8 11u
 
 /* Operator kinds. */
 #define FLOW_KIND_TRANSFORM 1u

@@ -70,6 +70,34 @@ pub mod pixel_format {
     pub const RGB8: u32 = 2;
     /// 8-bit BGR.
     pub const BGR8: u32 = 3;
+    /// 8-bit RGB and alpha.
+    pub const RGBA8: u32 = 4;
+    /// 8-bit BGR and alpha.
+    pub const BGRA8: u32 = 5;
+    /// YUV 4:2:2, Y0 U Y1 V.
+    pub const YUYV: u32 = 6;
+    /// YUV 4:2:2, U Y0 V Y1.
+    pub const UYVY: u32 = 7;
+    /// 8-bit Bayer, even rows red, green.
+    pub const BAYER_RGGB8: u32 = 8;
+    /// 8-bit Bayer, even rows blue, green.
+    pub const BAYER_BGGR8: u32 = 9;
+    /// 8-bit Bayer, even rows green, blue.
+    pub const BAYER_GBRG8: u32 = 10;
+    /// 8-bit Bayer, even rows green, red.
+    pub const BAYER_GRBG8: u32 = 11;
+
+    /// Bytes per pixel of a format (YUV 4:2:2 shares its chroma between
+    /// two pixels); `None` for a code this ABI does not define.
+    pub const fn bytes_per_pixel(code: u32) -> Option<usize> {
+        match code {
+            GRAY8 | BAYER_RGGB8 | BAYER_BGGR8 | BAYER_GBRG8 | BAYER_GRBG8 => Some(1),
+            GRAY16 | YUYV | UYVY => Some(2),
+            RGB8 | BGR8 => Some(3),
+            RGBA8 | BGRA8 => Some(4),
+            _ => None,
+        }
+    }
 }
 
 /// Operator kinds.
@@ -527,6 +555,8 @@ mod tests {
         assert_eq!([SCALAR, ANY, TYPED], [10, 11, 12]);
         use pixel_format::*;
         assert_eq!([GRAY8, GRAY16, RGB8, BGR8], [0, 1, 2, 3]);
+        assert_eq!([RGBA8, BGRA8, YUYV, UYVY], [4, 5, 6, 7]);
+        assert_eq!([BAYER_RGGB8, BAYER_BGGR8, BAYER_GBRG8, BAYER_GRBG8], [8, 9, 10, 11]);
         assert_eq!([kind::TRANSFORM, kind::SINK], [1, 2]);
         use param_type::*;
         assert_eq!([BOOL, INTEGER, NUMBER, STRING], [0, 1, 2, 3]);

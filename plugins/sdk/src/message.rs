@@ -19,26 +19,47 @@ pub enum PixelFormat {
     Rgb8 = abi::pixel_format::RGB8,
     /// 8-bit BGR.
     Bgr8 = abi::pixel_format::BGR8,
+    /// 8-bit RGB and alpha.
+    Rgba8 = abi::pixel_format::RGBA8,
+    /// 8-bit BGR and alpha.
+    Bgra8 = abi::pixel_format::BGRA8,
+    /// YUV 4:2:2, Y0 U Y1 V.
+    Yuyv = abi::pixel_format::YUYV,
+    /// YUV 4:2:2, U Y0 V Y1.
+    Uyvy = abi::pixel_format::UYVY,
+    /// 8-bit Bayer, even rows red, green.
+    BayerRggb8 = abi::pixel_format::BAYER_RGGB8,
+    /// 8-bit Bayer, even rows blue, green.
+    BayerBggr8 = abi::pixel_format::BAYER_BGGR8,
+    /// 8-bit Bayer, even rows green, blue.
+    BayerGbrg8 = abi::pixel_format::BAYER_GBRG8,
+    /// 8-bit Bayer, even rows green, red.
+    BayerGrbg8 = abi::pixel_format::BAYER_GRBG8,
 }
 
 impl PixelFormat {
-    /// Bytes per pixel.
+    const ALL: [PixelFormat; 12] = [
+        PixelFormat::Gray8,
+        PixelFormat::Gray16,
+        PixelFormat::Rgb8,
+        PixelFormat::Bgr8,
+        PixelFormat::Rgba8,
+        PixelFormat::Bgra8,
+        PixelFormat::Yuyv,
+        PixelFormat::Uyvy,
+        PixelFormat::BayerRggb8,
+        PixelFormat::BayerBggr8,
+        PixelFormat::BayerGbrg8,
+        PixelFormat::BayerGrbg8,
+    ];
+
+    /// Bytes per pixel (YUV 4:2:2 shares its chroma between two pixels).
     pub fn bytes_per_pixel(self) -> usize {
-        match self {
-            PixelFormat::Gray8 => 1,
-            PixelFormat::Gray16 => 2,
-            PixelFormat::Rgb8 | PixelFormat::Bgr8 => 3,
-        }
+        abi::pixel_format::bytes_per_pixel(self as u32).expect("every format has an ABI code")
     }
 
     fn from_code(code: u32) -> Result<Self, Error> {
-        Ok(match code {
-            abi::pixel_format::GRAY8 => PixelFormat::Gray8,
-            abi::pixel_format::GRAY16 => PixelFormat::Gray16,
-            abi::pixel_format::RGB8 => PixelFormat::Rgb8,
-            abi::pixel_format::BGR8 => PixelFormat::Bgr8,
-            other => return Err(format!("unknown pixel format {other}").into()),
-        })
+        Self::ALL.into_iter().find(|f| *f as u32 == code).ok_or_else(|| format!("unknown pixel format {code}").into())
     }
 }
 

@@ -1,0 +1,83 @@
+//! `video.replay`: stereo videos as people record them (two files, or one
+//! side-by-side file, written by OpenCV's VideoWriter), through the offline
+//! chain; and the errors a wrong video gives.
+
+mod common;
+
+use std::path::Path;
+
+use common::{flow_in, python, python_has, python_mcap, simulate, stderr};
+
+/// `source` (a node's TOML body) through rectify → VO into `NAME.tum`; the trajectory.
+fn odometry(dir: &Path, name: &str, source: &str) -> String {
+    let graph = format!(
+        "[nodes.play]\n{source}\n\
+         [nodes.rectify]\nop = \"rectify\"\ncalibration = \"rig.yaml\"\ninputs.stereo = \"play.stereo\"\n\
+         [nodes.vo]\nop = \"vo.stereo\"\ninputs.stereo = \"rectify.stereo\"\n\
+         [nodes.trajectory]\nop = \"trajectory.write\"\npath = \"{name}.tum\"\ninputs.pose = \"vo.pose\"\n"
+    );
+    std::fs::write(dir.join(format!("{name}.toml")), graph).unwrap();
+    let output = flow_in(dir, &["run", "--quiet", &format!("{name}.toml")]);
+    assert!(output.status.success(), "{name}: {}", stderr(&output));
+    std::fs::read_to_string(dir.join(format!("{name}.tum"))).unwrap()
+}
+
+/// Each pose's time and position.
+fn poses(tum: &str) -> Vec<[f64; 4]> {
+    tum.lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let v: Vec<f64> = l.split_whitespace().take(4).map(|x| x.parse().unwrap()).collect();
+            [v[0], v[1], v[2], v[3]]
+        })
+        .collect()
+}
+
+fn distance(a: &[f64; 4], b: &[f64; 4]) -> f64 {
+    (1..4).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
+}
+
+#[test]
+fn a_video_pair_and_a_side_by_side_video_go_through_the_offline_chain() {
+    if !python_mcap() || !python_has("cv2", "opencv-python-headless") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    simulate(dir.path(), "parking-loop", "3", (640, 360), &["--images", "raw", "--sync", "hardware"]);
+    python("make_videos.py", &[&dir.path().join("walk.mcap"), dir.path(), Path::new("30")]);
+    let recorded = poses(&odometry(dir.path(), "recorded", "op = \"mcap.replay\"\npath = \"walk.mcap\""));
+    let length: f64 = recorded.windows(2).map(|w| distance(&w[0], &w[1])).sum();
+    assert!(length > 1.0, "the walk moved: {length} m");
+    let sources = [
+        ("pair", "op = \"video.replay\"\nleft = \"left.avi\"\nright = \"right.avi\"\ntimes = \"times.csv\""),
+        ("sbs", "op = \"video.replay\"\nleft = \"sbs.avi\"\nlayout = \"side-by-side\""),
+    ];
+    for (name, source) in sources {
+        let replayed = poses(&odometry(dir.path(), name, source));
+        assert_eq!(replayed.len(), recorded.len(), "{name}: a pose per frame");
+        // Motion JPEG changes pixels a little; the odometry stays close to the recording's.
+        let apart = distance(replayed.last().unwrap(), recorded.last().unwrap());
+        assert!(apart < 0.05 * length, "{name} ends {apart:.3} m from the recording's odometry over {length:.1} m");
+    }
+    // With a times file the stamps are the capture times; without one, the frames' presentation times.
+    let pair = poses(&std::fs::read_to_string(dir.path().join("pair.tum")).unwrap());
+    assert!(pair.iter().zip(&recorded).all(|(a, b)| (a[0] - b[0]).abs() < 1e-6), "capture times from times.csv");
+    let sbs = poses(&std::fs::read_to_string(dir.path().join("sbs.tum")).unwrap());
+    assert!((sbs[1][0] - sbs[0][0] - 1.0 / 30.0).abs() < 1e-3, "30 fps presentation times: {:?}", &sbs[..2]);
+}
+
+#[test]
+fn videos_that_cannot_be_read_are_errors_at_their_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("notes.avi"), "not a video").unwrap();
+    let graph = "[nodes.missing]\nop = \"video.replay\"\nleft = \"nowhere.avi\"\nright = \"notes.avi\"\n\
+                 [nodes.one]\nop = \"video.replay\"\nleft = \"notes.avi\"\n\
+                 [nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"missing.stereo\"\ninputs.in1 = \"one.stereo\"\n";
+    std::fs::write(dir.path().join("g.toml"), graph).unwrap();
+    let output = flow_in(dir.path(), &["check", "g.toml"]);
+    assert!(!output.status.success());
+    let text = stderr(&output);
+    assert!(text.contains("no video at") && text.contains("nowhere.avi"), "{text}");
+    assert!(text.contains("cannot read") && text.contains("notes.avi"), "{text}");
+    assert!(text.contains("side-by-side"), "one file without a layout says what to give: {text}");
+}
