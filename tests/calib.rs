@@ -84,6 +84,100 @@ fn mrpt_pairs_calibrate_to_opencvs_own_rms() {
 }
 
 #[test]
+fn a_pair_calibrated_with_fixed_intrinsics_keeps_them_and_ros_reads_the_camera_info() {
+    use flow_operators::calib::StereoCalibration;
+    let folder = Path::new("/usr/share/doc/opencv-doc/examples/data");
+    if !folder.join("left01.jpg").is_file() {
+        eprintln!("skipped: install Debian's opencv-doc for OpenCV's stereo calibration images");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let graph = |path: &str, extra: &str| {
+        format!(
+            "[nodes.images]\nop = \"images.replay\"\npath = {:?}\nleft = \"left??.jpg\"\nright = \"right??.jpg\"\n\
+             [nodes.calib]\nop = \"calibrate.stereo\"\npath = \"{path}\"\nsquare_m = 1.0\nmax_motion_px = 0.0\n{extra}\n\
+             inputs.stereo = \"images.stereo\"\n",
+            folder.to_str().unwrap()
+        )
+    };
+    let run = |name: &str, text: String| {
+        std::fs::write(dir.path().join(name), text).unwrap();
+        let output = flow_in(dir.path(), &["run", "--quiet", name]);
+        assert!(output.status.success(), "{name}: {}", stderr(&output));
+    };
+    run("free.toml", graph("stereo.yaml", ""));
+    run("fixed.toml", graph("fixed.yaml", "flags = [\"fix_intrinsic\"]\nintrinsics = \"stereo.yaml\""));
+    let free = StereoCalibration::read(&dir.path().join("stereo.yaml")).unwrap();
+    let fixed = StereoCalibration::read(&dir.path().join("fixed.yaml")).unwrap();
+    let close = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-9 * x.abs().max(1.0));
+    assert!(close(&fixed.cameras.m1, &free.cameras.m1) && close(&fixed.cameras.d2, &free.cameras.d2), "kept as given");
+    let baseline = |c: &StereoCalibration| c.cameras.t.iter().map(|v| v * v).sum::<f64>().sqrt();
+    assert!((baseline(&fixed) - baseline(&free)).abs() < 0.05 * baseline(&free), "the same rig");
+    // The camera_info files beside it: what ROS reads (a YAML parser of its own), and flow reads them back.
+    let ros = Command::new("python3")
+        .args(["-c", "import sys, yaml, json; print(json.dumps(yaml.safe_load(open(sys.argv[1]))))"])
+        .arg(dir.path().join("stereo-left.yaml"))
+        .output()
+        .unwrap();
+    if ros.status.success() {
+        let info: serde_json::Value = serde_json::from_slice(&ros.stdout).unwrap();
+        assert_eq!(info["image_width"], 640);
+        assert_eq!(info["distortion_model"], "plumb_bob");
+        let k: Vec<f64> =
+            info["camera_matrix"]["data"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        assert!(close(&k, &free.cameras.m1), "K is M1");
+        assert_eq!(info["projection_matrix"]["cols"], 4);
+    } else {
+        eprintln!("skipped the YAML check: pip install pyyaml");
+    }
+    let back =
+        StereoCalibration::read_ros_pair(&dir.path().join("stereo-left.yaml"), &dir.path().join("stereo-right.yaml"))
+            .unwrap();
+    assert!(close(&back.p2, &free.p2) && close(&back.cameras.m2, &free.cameras.m2));
+    // A flag that needs intrinsics without them, and intrinsics without the flag, are errors at their keys.
+    std::fs::write(dir.path().join("bad.toml"), graph("x.yaml", "flags = [\"use_intrinsic_guess\"]")).unwrap();
+    let check = flow_in(dir.path(), &["check", "bad.toml"]);
+    assert!(stderr(&check).contains("start from `intrinsics`"), "{}", stderr(&check));
+    std::fs::write(dir.path().join("bad2.toml"), graph("x.yaml", "intrinsics = \"stereo.yaml\"")).unwrap();
+    let check = flow_in(dir.path(), &["check", "bad2.toml"]);
+    assert!(stderr(&check).contains("need `fix_intrinsic` or `use_intrinsic_guess`"), "{}", stderr(&check));
+}
+
+#[test]
+fn rectify_reads_the_two_files_of_opencvs_stereo_sample() {
+    if !common::python_has("cv2", "opencv-python-headless") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    common::simulate(dir.path(), "parking-loop", "1", (320, 180), &["--images", "raw"]);
+    let split = Command::new("python3")
+        .arg(root().join("tests/calib/split_opencv.py"))
+        .arg(dir.path().join("rig.yaml"))
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(split.status.success(), "{}", String::from_utf8_lossy(&split.stderr));
+    let rectified = |name: &str, calibration: &str| {
+        let graph = format!(
+            "[nodes.play]\nop = \"mcap.replay\"\npath = \"walk.mcap\"\n\
+             [nodes.rectify]\nop = \"rectify\"\n{calibration}\ninputs.stereo = \"play.stereo\"\n\
+             [nodes.log]\nop = \"debug.json\"\npath = \"{name}.json\"\ninputs.in0 = \"rectify.stereo\"\n"
+        );
+        std::fs::write(dir.path().join(format!("{name}.toml")), graph).unwrap();
+        flow_in(dir.path(), &["run", "--quiet", &format!("{name}.toml")])
+    };
+    let one = rectified("one", "calibration = \"rig.yaml\"");
+    assert!(one.status.success(), "{}", stderr(&one));
+    let sizeless = rectified("sizeless", "calibration = \"intrinsics.yml\"\nextrinsics = \"extrinsics.yml\"");
+    assert!(stderr(&sizeless).contains("image_size = [WIDTH, HEIGHT]"), "says what is missing: {}", stderr(&sizeless));
+    let two =
+        rectified("two", "calibration = \"intrinsics.yml\"\nextrinsics = \"extrinsics.yml\"\nimage_size = [320, 180]");
+    assert!(two.status.success(), "{}", stderr(&two));
+    let read = |name: &str| std::fs::read_to_string(dir.path().join(format!("{name}.json"))).unwrap();
+    assert_eq!(read("two"), read("one"), "the same rectification from either layout");
+}
+
+#[test]
 fn too_few_views_is_a_clear_error() {
     let folder = Path::new("/usr/share/doc/opencv-doc/examples/data");
     if !folder.join("left01.jpg").is_file() {

@@ -80,9 +80,27 @@ fn evo_reads(dir: &Path) {
     assert!(text.contains("rmse"), "{text}");
 }
 
+/// evo's RPE (`evo_rpe --delta 10 --delta_unit m --all_pairs`) of vo.tum against
+/// truth.tum in `dir`, if evo is installed: its RMSE, m.
+fn evo_rpe_m(dir: &Path) -> Option<f64> {
+    let output = std::process::Command::new("evo_rpe")
+        .args(["tum", "truth.tum", "vo.tum", "--delta", "10", "--delta_unit", "m", "--all_pairs"])
+        .current_dir(dir)
+        .output()
+        .ok()?;
+    let text = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "evo_rpe failed: {text}{}", String::from_utf8_lossy(&output.stderr));
+    let line = text.lines().find(|l| l.trim_start().starts_with("rmse"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
 /// Simulates `seconds` of `scenario` with hardware-synchronised cameras and returns the VO's accuracy.
 fn simulated_without_skew(scenario: &str, seconds: &str) -> serde_json::Value {
-    let dir = tempfile::tempdir().unwrap();
+    simulated_without_skew_in(&tempfile::tempdir().unwrap(), scenario, seconds)
+}
+
+/// [`simulated_without_skew`], its files in `dir`.
+fn simulated_without_skew_in(dir: &tempfile::TempDir, scenario: &str, seconds: &str) -> serde_json::Value {
     common::simulate(dir.path(), scenario, seconds, (640, 360), &["--sync", "hardware"]);
     let graph = format!(
         "[nodes.replay]\nop = \"mcap.replay\"\npath = \"walk.mcap\"\n[nodes.rectify]\nop = \"rectify\"\ncalibration = \"rig.yaml\"\ninputs.stereo = \"replay.stereo\"\n{}",
@@ -93,9 +111,16 @@ fn simulated_without_skew(scenario: &str, seconds: &str) -> serde_json::Value {
 
 #[test]
 fn a_simulated_walk_without_skew_drifts_little() {
-    let accuracy = simulated_without_skew("parking-loop", "20");
+    let dir = tempfile::tempdir().unwrap();
+    let accuracy = simulated_without_skew_in(&dir, "parking-loop", "20");
     let end = accuracy["end_error_percent"].as_f64().unwrap();
     assert!(end < 0.5, "end-point error {end:.2}% over {:.1} m", accuracy["distance_m"]);
+    // The evo-compatible RPE is evo's own, to 0.1%.
+    let ours = accuracy["rpe_evo_m"].as_f64().expect("an RPE over 10 m pairs");
+    match evo_rpe_m(dir.path()) {
+        Some(evo) => assert!((ours - evo).abs() <= 1e-3 * evo.max(1e-9), "flow {ours:.6} m, evo {evo:.6} m"),
+        None => eprintln!("skipped the evo RPE check: `evo_rpe` is not installed (pip install evo)"),
+    }
 }
 
 #[test]

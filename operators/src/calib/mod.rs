@@ -80,6 +80,26 @@ struct CameraInfo {
 }
 
 impl CameraInfo {
+    /// The YAML ROS's camera_calibration_parsers reads and writes, for camera `name`.
+    fn to_yaml(&self, name: &str) -> String {
+        let list = |values: &[f64]| values.iter().map(|v| format!("{v:?}")).collect::<Vec<_>>().join(", ");
+        let matrix = |key: &str, rows: usize, values: &[f64]| {
+            let cols = values.len() / rows.max(1);
+            format!("{key}:\n  rows: {rows}\n  cols: {cols}\n  data: [{}]\n", list(values))
+        };
+        // ROS names the models by their coefficients: 5 plumb_bob, 8 or more rational_polynomial.
+        let model = if self.d.len() >= 8 { "rational_polynomial" } else { "plumb_bob" };
+        format!(
+            "image_width: {}\nimage_height: {}\ncamera_name: {name}\n{}distortion_model: {model}\n{}{}{}",
+            self.size.0,
+            self.size.1,
+            matrix("camera_matrix", 3, &self.k),
+            matrix("distortion_coefficients", 1, &self.d),
+            matrix("rectification_matrix", 3, &self.r),
+            matrix("projection_matrix", 3, &self.p),
+        )
+    }
+
     fn read(path: &Path) -> Result<Self, CalibrationError> {
         let text =
             flow_engine::files::read_text(path, flow_engine::files::MAX_TEXT_BYTES).map_err(|e| error(path, e))?;
@@ -212,12 +232,40 @@ impl StereoCalibration {
         })
     }
 
-    /// A calibration file, or a ROS camera_info pair when `ros_right` names the right camera's file.
-    pub fn load(path: &Path, ros_right: Option<&Path>) -> Result<Self, CalibrationError> {
-        match ros_right {
-            Some(right) => Self::read_ros_pair(path, right),
-            None => Self::read(path),
+    /// Both cameras as ROS camera_info YAML files, as camera_calibration
+    /// writes them (what ROS drivers and `image_proc` load), at `left` and `right`.
+    pub fn write_camera_info(&self, left: &Path, right: &Path) -> Result<(), CalibrationError> {
+        let c = &self.cameras;
+        let cameras = [
+            (
+                left,
+                "left",
+                CameraInfo {
+                    size: c.image_size,
+                    k: c.m1.clone(),
+                    d: c.d1.clone(),
+                    r: self.r1.clone(),
+                    p: self.p1.clone(),
+                },
+            ),
+            (
+                right,
+                "right",
+                CameraInfo {
+                    size: c.image_size,
+                    k: c.m2.clone(),
+                    d: c.d2.clone(),
+                    r: self.r2.clone(),
+                    p: self.p2.clone(),
+                },
+            ),
+        ];
+        for (path, name, info) in cameras {
+            let partial = partial_name(path);
+            std::fs::write(&partial, info.to_yaml(name)).map_err(|e| error(path, format!("cannot write it: {e}")))?;
+            std::fs::rename(&partial, path).map_err(|e| error(path, format!("cannot replace it: {e}")))?;
         }
+        Ok(())
     }
 
     /// Both cameras as viewers take them (camera_info's K, D, R, P).
@@ -243,29 +291,30 @@ impl StereoCalibration {
 
     /// Reads an OpenCV FileStorage YAML (or XML) file with the stereo sample's keys.
     pub fn read(path: &Path) -> Result<Self, CalibrationError> {
-        match flow_engine::files::open_regular(path, flow_engine::files::MAX_TEXT_BYTES) {
-            Err(flow_engine::files::FileError::Missing { .. }) => {
-                return Err(error(path, "no such file; make one with `calibrate.stereo`"));
-            }
-            Err(other) => return Err(error(path, other)),
-            Ok(_) => {}
-        }
-        let fs = FileStorage::new(path, opencv::core::FileStorage_READ, "").map_err(|e| error(path, e))?;
-        let mat = |key: &str| -> Result<Vec<f64>, CalibrationError> {
-            let node = fs.get(key).map_err(|e| error(path, e))?;
-            if node.empty().unwrap_or(true) {
+        Self::read_split(path, path, None)
+    }
+
+    /// Reads the stereo sample's two files, `intrinsics` (M1 D1 M2 D2) and
+    /// `extrinsics` (R T R1 R2 P1 P2 Q); the image size from either, else `size`.
+    pub fn read_split(
+        intrinsics: &Path,
+        extrinsics: &Path,
+        size: Option<(u32, u32)>,
+    ) -> Result<Self, CalibrationError> {
+        let (inner, outer) = (Storage::open(intrinsics)?, Storage::open(extrinsics)?);
+        let (fs, path) = (&outer.fs, extrinsics);
+        let image_size = match (inner.size()?, outer.size()?, size) {
+            (Some(found), _, _) | (None, Some(found), _) | (None, None, Some(found)) => found,
+            (None, None, None) => {
                 return Err(error(
-                    path,
-                    format!("the key `{key}` is missing (expected M1 D1 M2 D2 R T R1 R2 P1 P2 Q)"),
+                    intrinsics,
+                    "`image_width` and `image_height` are missing (OpenCV's stereo sample does not store them: \
+                     give `image_size = [WIDTH, HEIGHT]`)",
                 ));
             }
-            values(&node.mat().map_err(|e| error(path, e))?).map_err(|e| error(path, e))
         };
-        let int = |key: &str| fs.get(key).and_then(|n| n.to_i32()).map_err(|e| error(path, e));
-        let (width, height) = (int("image_width")?, int("image_height")?);
-        if width <= 0 || height <= 0 {
-            return Err(error(path, "`image_width` and `image_height` are missing"));
-        }
+        let [m1, d1, m2, d2] = inner.intrinsics()?;
+        let mat = |key: &str| outer.mat(key);
         let bias = fs
             .get("accel_bias")
             .ok()
@@ -273,15 +322,7 @@ impl StereoCalibration {
             .and_then(|n| n.mat().ok())
             .and_then(|m| values(&m).ok());
         let calibration = Self {
-            cameras: Cameras {
-                image_size: (width as u32, height as u32),
-                m1: mat("M1")?,
-                d1: mat("D1")?,
-                m2: mat("M2")?,
-                d2: mat("D2")?,
-                r: mat("R")?,
-                t: mat("T")?,
-            },
+            cameras: Cameras { image_size, m1, d1, m2, d2, r: mat("R")?, t: mat("T")? },
             r1: mat("R1")?,
             r2: mat("R2")?,
             p1: mat("P1")?,
@@ -296,16 +337,16 @@ impl StereoCalibration {
                 })
                 .collect(),
         };
-        for (key, values, len) in [
-            ("M1", &calibration.cameras.m1, 9),
-            ("M2", &calibration.cameras.m2, 9),
-            ("P1", &calibration.p1, 12),
-            ("P2", &calibration.p2, 12),
-            ("R1", &calibration.r1, 9),
-            ("R2", &calibration.r2, 9),
+        for (key, values, len, file) in [
+            ("M1", &calibration.cameras.m1, 9, intrinsics),
+            ("M2", &calibration.cameras.m2, 9, intrinsics),
+            ("P1", &calibration.p1, 12, path),
+            ("P2", &calibration.p2, 12, path),
+            ("R1", &calibration.r1, 9, path),
+            ("R2", &calibration.r2, 9, path),
         ] {
             if values.len() != len {
-                return Err(error(path, format!("`{key}` has {} values, expected {len}", values.len())));
+                return Err(error(file, format!("`{key}` has {} values, expected {len}", values.len())));
             }
         }
         Ok(calibration)
@@ -360,6 +401,60 @@ impl StereoCalibration {
     }
 }
 
+/// An OpenCV FileStorage file open for reading, with the keys flow reads.
+struct Storage {
+    fs: FileStorage,
+    path: std::path::PathBuf,
+}
+
+impl Storage {
+    fn open(path: &Path) -> Result<Self, CalibrationError> {
+        match flow_engine::files::open_regular(path, flow_engine::files::MAX_TEXT_BYTES) {
+            Err(flow_engine::files::FileError::Missing { .. }) => {
+                return Err(error(path, "no such file; make one with `calibrate.stereo`"));
+            }
+            Err(other) => return Err(error(path, other)),
+            Ok(_) => {}
+        }
+        let fs = FileStorage::new(path, opencv::core::FileStorage_READ, "").map_err(|e| error(path, e))?;
+        Ok(Self { fs, path: path.to_path_buf() })
+    }
+
+    /// Matrix `key`'s values, row-major.
+    fn mat(&self, key: &str) -> Result<Vec<f64>, CalibrationError> {
+        let path = &self.path;
+        let node = self.fs.get(key).map_err(|e| error(path, e))?;
+        if node.empty().unwrap_or(true) {
+            return Err(error(path, format!("the key `{key}` is missing (expected M1 D1 M2 D2 R T R1 R2 P1 P2 Q)")));
+        }
+        values(&node.mat().map_err(|e| error(path, e))?).map_err(|e| error(path, e))
+    }
+
+    /// The image size, where the file has one.
+    fn size(&self) -> Result<Option<(u32, u32)>, CalibrationError> {
+        let int = |key: &str| self.fs.get(key).and_then(|n| n.to_i32()).map_err(|e| error(&self.path, e));
+        let (width, height) = (int("image_width")?, int("image_height")?);
+        Ok((width > 0 && height > 0).then_some((width as u32, height as u32)))
+    }
+
+    /// Both cameras' matrices and distortions: M1 D1 M2 D2.
+    fn intrinsics(&self) -> Result<[Vec<f64>; 4], CalibrationError> {
+        Ok([self.mat("M1")?, self.mat("D1")?, self.mat("M2")?, self.mat("D2")?])
+    }
+}
+
+/// Both cameras' intrinsics (M1 D1 M2 D2) from an OpenCV FileStorage file:
+/// a stereo calibration, or the stereo sample's intrinsics.yml.
+pub fn read_intrinsics(path: &Path) -> Result<[Vec<f64>; 4], CalibrationError> {
+    let intrinsics = Storage::open(path)?.intrinsics()?;
+    for (key, values) in [("M1", &intrinsics[0]), ("M2", &intrinsics[2])] {
+        if values.len() != 9 {
+            return Err(error(path, format!("`{key}` has {} values, expected 9", values.len())));
+        }
+    }
+    Ok(intrinsics)
+}
+
 /// `calib.partial.yaml` for `calib.yaml`.
 fn partial_name(path: &Path) -> std::path::PathBuf {
     let stem = path.file_stem().unwrap_or_default().to_string_lossy();
@@ -384,7 +479,7 @@ mod tests {
             .replace("318.0, 0.0, 0.0, 480.0", "318.0, -57.6, 0.0, 480.0");
         std::fs::write(dir.join("left.yaml"), LEFT).unwrap();
         std::fs::write(dir.join("right.yaml"), right).unwrap();
-        let c = StereoCalibration::load(&dir.join("left.yaml"), Some(&dir.join("right.yaml"))).unwrap();
+        let c = StereoCalibration::read_ros_pair(&dir.join("left.yaml"), &dir.join("right.yaml")).unwrap();
         assert_eq!(c.cameras.image_size, (640, 360));
         let (f, cu, cv, baseline) = c.rectified();
         assert_eq!((f, cu, cv), (480.0, 318.0, 181.0));
@@ -396,6 +491,15 @@ mod tests {
         c.write(&dir.join("stereo.yaml"), &[]).unwrap();
         let again = StereoCalibration::read(&dir.join("stereo.yaml")).unwrap();
         assert!((again.cameras.t[0] - c.cameras.t[0]).abs() < 1e-12 && again.p2 == c.p2);
+        // And through ROS's: written as camera_info, read back the same.
+        c.write_camera_info(&dir.join("l.yaml"), &dir.join("r.yaml")).unwrap();
+        let written = std::fs::read_to_string(dir.join("l.yaml")).unwrap();
+        assert_eq!(written, LEFT, "the layout camera_calibration_parsers writes");
+        let back = StereoCalibration::read_ros_pair(&dir.join("l.yaml"), &dir.join("r.yaml")).unwrap();
+        assert_eq!(
+            (back.cameras.m2.clone(), back.p2.clone(), back.rectified()),
+            (c.cameras.m2.clone(), c.p2.clone(), c.rectified())
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

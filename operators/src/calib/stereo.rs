@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Payload, PortSpec, PortType,
-    Sink,
+    Problems, Sink,
 };
 use opencv::calib3d;
 use opencv::core::{Mat, Point2f, Point3f, Size, TermCriteria, TermCriteria_Type, Vector};
@@ -12,7 +12,7 @@ use opencv::imgproc;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::{Cameras, StereoCalibration, values};
+use super::{Cameras, StereoCalibration, matrix, read_intrinsics, values};
 use crate::cv::gray_mat;
 
 /// OpenCV calibration flags `calibrate.stereo` accepts.
@@ -35,6 +35,10 @@ pub enum CalibFlag {
     FixK5,
     /// CALIB_FIX_PRINCIPAL_POINT.
     FixPrincipalPoint,
+    /// CALIB_FIX_INTRINSIC: keep `intrinsics` as they are, find only the cameras' relative pose.
+    FixIntrinsic,
+    /// CALIB_USE_INTRINSIC_GUESS: start from `intrinsics` and refine them.
+    UseIntrinsicGuess,
 }
 
 impl CalibFlag {
@@ -48,7 +52,14 @@ impl CalibFlag {
             CalibFlag::FixK4 => calib3d::CALIB_FIX_K4,
             CalibFlag::FixK5 => calib3d::CALIB_FIX_K5,
             CalibFlag::FixPrincipalPoint => calib3d::CALIB_FIX_PRINCIPAL_POINT,
+            CalibFlag::FixIntrinsic => calib3d::CALIB_FIX_INTRINSIC,
+            CalibFlag::UseIntrinsicGuess => calib3d::CALIB_USE_INTRINSIC_GUESS,
         }
+    }
+
+    /// Whether the flag starts from given intrinsics.
+    fn needs_intrinsics(self) -> bool {
+        matches!(self, CalibFlag::FixIntrinsic | CalibFlag::UseIntrinsicGuess)
     }
 }
 
@@ -58,7 +69,9 @@ impl CalibFlag {
 /// desynchronised: the dissertation's rule), then runs stereoCalibrate and
 /// stereoRectify and writes OpenCV's FileStorage YAML (M1 D1 M2 D2 R T R1 R2
 /// P1 P2 Q, image size, and the report: rms, epipolar error, views used and
-/// rejected, baseline). Logs the same report when the stream ends.
+/// rejected, baseline), and both cameras as ROS camera_info YAML beside it
+/// (`NAME-left.yaml`, `NAME-right.yaml`). Logs the same report when the
+/// stream ends.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CalibrateStereo {
@@ -84,9 +97,15 @@ pub struct CalibrateStereo {
     #[serde(default = "default_views")]
     #[schemars(range(min = 3, max = 1000))]
     pub max_views: usize,
-    /// OpenCV calibration flags.
+    /// OpenCV calibration flags: fix_aspect_ratio, zero_tangent_dist, same_focal_length,
+    /// rational_model, fix_k3, fix_k4, fix_k5, fix_principal_point, fix_intrinsic, use_intrinsic_guess.
     #[serde(default)]
     pub flags: Vec<CalibFlag>,
+    /// Both cameras' intrinsics (M1 D1 M2 D2, from a calibration file or OpenCV's
+    /// intrinsics.yml) to start from, with `fix_intrinsic` or `use_intrinsic_guess`:
+    /// the usual recipe is to calibrate each camera alone, then the pair with them fixed.
+    #[serde(default)]
+    pub intrinsics: Option<PathBuf>,
     /// stereoRectify's alpha: 0 keeps only valid pixels, 1 keeps every source pixel, -1 OpenCV's default.
     #[serde(default)]
     #[schemars(range(min = -1.0, max = 1.0))]
@@ -118,14 +137,43 @@ impl BuiltinOperator for CalibrateStereo {
     }
 
     fn check(&self, ctx: &BuildContext) -> Result<(), BuildError> {
-        crate::output::check(ctx, &self.path, "calibration/stereo.yaml")
+        let mut problems = Problems::default();
+        problems.merge(crate::output::check(ctx, &self.path, "calibration/stereo.yaml"));
+        let starts_from_given = self.flags.iter().any(|f| f.needs_intrinsics());
+        match &self.intrinsics {
+            Some(path) => {
+                problems.require(starts_from_given, || {
+                    BuildError::param(
+                        "intrinsics",
+                        "given intrinsics need `fix_intrinsic` or `use_intrinsic_guess` in `flags`",
+                    )
+                });
+                if let Err(e) = read_intrinsics(&ctx.resolve(path)) {
+                    problems.push(BuildError::param("intrinsics", e.to_string()));
+                }
+            }
+            None => problems.require(!starts_from_given, || {
+                BuildError::param(
+                    "flags",
+                    "`fix_intrinsic` and `use_intrinsic_guess` start from `intrinsics`: give the file",
+                )
+            }),
+        }
+        problems.finish()
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
         let path = ctx.resolve(&self.path);
+        let intrinsics = match &self.intrinsics {
+            Some(file) => {
+                Some(read_intrinsics(&ctx.resolve(file)).map_err(|e| BuildError::param("intrinsics", e.to_string()))?)
+            }
+            None => None,
+        };
         Ok(NodeImpl::Sink(Box::new(Calibrator {
             config: self,
             path,
+            intrinsics,
             views: Vec::new(),
             previous: None,
             rejected_moving: 0,
@@ -133,6 +181,13 @@ impl BuiltinOperator for CalibrateStereo {
             size: None,
         })))
     }
+}
+
+/// Where the ROS camera_info files of calibration `path` go: `rig-left.yaml`
+/// and `rig-right.yaml` beside `rig.yaml`.
+pub fn camera_info_paths(path: &std::path::Path) -> [PathBuf; 2] {
+    let stem = path.file_stem().unwrap_or_default().to_string_lossy();
+    ["left", "right"].map(|side| path.with_file_name(format!("{stem}-{side}.yaml")))
 }
 
 /// One view: the board's corners in both images.
@@ -144,6 +199,8 @@ struct View {
 struct Calibrator {
     config: CalibrateStereo,
     path: PathBuf,
+    /// M1 D1 M2 D2 to start from.
+    intrinsics: Option<[Vec<f64>; 4]>,
     views: Vec<View>,
     previous: Option<Vector<Point2f>>,
     rejected_moving: u64,
@@ -209,7 +266,10 @@ impl Calibrator {
         let objects: Vector<Vector<Point3f>> = chosen.iter().map(|_| board.clone()).collect();
         let lefts: Vector<Vector<Point2f>> = chosen.iter().map(|v| v.left.clone()).collect();
         let rights: Vector<Vector<Point2f>> = chosen.iter().map(|v| v.right.clone()).collect();
-        let (mut m1, mut d1, mut m2, mut d2) = (Mat::default(), Mat::default(), Mat::default(), Mat::default());
+        let (mut m1, mut d1, mut m2, mut d2) = match &self.intrinsics {
+            Some([m1, d1, m2, d2]) => (matrix(m1, 3)?, matrix(d1, 1)?, matrix(m2, 3)?, matrix(d2, 1)?),
+            None => (Mat::default(), Mat::default(), Mat::default(), Mat::default()),
+        };
         let (mut r, mut t, mut e, mut f) = (Mat::default(), Mat::default(), Mat::default(), Mat::default());
         let flags = self.config.flags.iter().fold(0, |bits, flag| bits | flag.bits());
         let criteria = TermCriteria::new(TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32, 100, 1e-5)?;
@@ -316,6 +376,8 @@ impl Sink for Calibrator {
             ("baseline", report.baseline),
         ];
         calibration.write(&self.path, &lines)?;
+        let [left_info, right_info] = camera_info_paths(&self.path);
+        calibration.write_camera_info(&left_info, &right_info)?;
         tracing::info!(
             path = %self.path.display(),
             rms = report.rms,
@@ -327,14 +389,16 @@ impl Sink for Calibrator {
             "stereo calibration written"
         );
         eprintln!(
-            "calibration: rms {:.4} px, epipolar error {:.4} px, {} views used ({} moving and {} without the board rejected), baseline {:.4}; written to {}",
+            "calibration: rms {:.4} px, epipolar error {:.4} px, {} views used ({} moving and {} without the board rejected), baseline {:.4}; written to {} (ROS camera_info: {}, {})",
             report.rms,
             report.epipolar_error,
             report.views_used,
             report.rejected_moving,
             report.not_found,
             report.baseline,
-            self.path.display()
+            self.path.display(),
+            left_info.display(),
+            right_info.display()
         );
         Ok(())
     }

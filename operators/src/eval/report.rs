@@ -142,13 +142,19 @@ impl Report {
             return;
         }
         md.push_str("\n## Trajectories\n\nLoop closure: distance between the first and last positions, over the distance the method itself travelled. Against the truth (both from the same start): end-point error over the true distance, ATE (RMS after rigid alignment), RPE over ");
-        let _ = write!(md, "{:.0} m of travel.\n\n", self.inputs.rpe_delta_m);
-        md.push_str("| method | poses | distance | loop closure | LCE % | NRMSE (straight) | end error | end error % | ATE | RPE % | RPE °/m |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+        let _ = write!(
+            md,
+            "{:.0} m of travel along the truth, starting at each pose: RMS translation error in percent of the stretch, \
+             RMS rotation error in degrees per metre; RPE (evo): evo_rpe's definition, `--delta {} --delta_unit m --all_pairs` \
+             (pairs along the estimate's path, the RMS translation error in metres).\n\n",
+            self.inputs.rpe_delta_m, self.inputs.rpe_delta_m
+        );
+        md.push_str("| method | poses | distance | loop closure | LCE % | NRMSE (straight) | end error | end error % | ATE | RPE % | RPE °/m | RPE (evo) |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
         for (name, t) in &self.trajectories {
             let a = t.accuracy.as_ref();
             let _ = writeln!(
                 md,
-                "| {name} | {} | {:.2} m | {:.2} m | {:.2}% | {} | {} | {} | {} | {} | {} |",
+                "| {name} | {} | {:.2} m | {:.2} m | {:.2}% | {} | {} | {} | {} | {} | {} | {} |",
                 t.poses,
                 t.distance_m,
                 t.loop_closure_m,
@@ -159,6 +165,7 @@ impl Report {
                 number(a.map(|a| a.ate_m), " m"),
                 number(a.and_then(|a| a.rpe_percent), "%"),
                 number(a.and_then(|a| a.rpe_deg_per_m), ""),
+                number(a.and_then(|a| a.rpe_evo_m), " m"),
             );
         }
         md.push_str("\n![trajectories, top view](trajectories.svg)\n");

@@ -129,8 +129,13 @@ fn read_lines(path: &Path) -> Result<(Vec<Stamped>, Format), EvalError> {
         .map_err(|e| EvalError::file(path, e))?;
     let mut poses = Vec::new();
     let mut format = Format::Tum;
+    // EuRoC's CSV (its ground truth, and estimates in its layout): ns stamps, the quaternion w first.
+    let mut euroc = false;
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();
+        if line.starts_with('#') && line.contains("q_RS_w") {
+            euroc = true;
+        }
         if line.is_empty() || line.starts_with('#') || line.starts_with("stamp") {
             continue;
         }
@@ -141,6 +146,13 @@ fn read_lines(path: &Path) -> Result<(Vec<Stamped>, Format), EvalError> {
             .collect::<Result<_, _>>()
             .map_err(|_| EvalError::line(path, i + 1, format!("not a list of numbers: `{line}`")))?;
         let pose = match values.len() {
+            8 | 17 if euroc || values.len() == 17 => Stamped {
+                stamp_s: values[0] * 1e-9,
+                pose: Isometry3::from_parts(
+                    Translation3::new(values[1], values[2], values[3]),
+                    UnitQuaternion::from_quaternion(Quaternion::new(values[4], values[5], values[6], values[7])),
+                ),
+            },
             8 => Stamped {
                 stamp_s: values[0],
                 pose: Isometry3::from_parts(
@@ -164,7 +176,10 @@ fn read_lines(path: &Path) -> Result<(Vec<Stamped>, Format), EvalError> {
                 return Err(EvalError::line(
                     path,
                     i + 1,
-                    format!("{n} numbers; TUM and CSV lines have 8 (stamp x y z qx qy qz qw), KITTI lines 12"),
+                    format!(
+                        "{n} numbers; TUM and CSV lines have 8 (stamp x y z qx qy qz qw), KITTI lines 12, \
+                         EuRoC's ground truth 17 (ns x y z qw qx qy qz ...)"
+                    ),
                 ));
             }
         };
@@ -242,6 +257,10 @@ pub struct Accuracy {
     pub rpe_deg_per_m: Option<f64>,
     /// The stretch RPE is measured over, m.
     pub rpe_delta_m: f64,
+    /// The relative pose error as evo computes it (`evo_rpe --delta D --delta_unit m
+    /// --all_pairs`): pairs `rpe_delta_m` (±10%) apart along the estimate's path, each pose a
+    /// start, RMS of the error's translation, m.
+    pub rpe_evo_m: Option<f64>,
 }
 
 impl Accuracy {
@@ -269,23 +288,31 @@ impl Accuracy {
         let ate_m =
             (pe.iter().zip(&pt).map(|(e, t)| (alignment * e - t).norm_squared()).sum::<f64>() / pe.len() as f64).sqrt();
         let end_error_m = (pe[pe.len() - 1] - pt[pt.len() - 1]).norm();
+        let relative_error = |i: usize, j: usize| (tru[i].inverse() * tru[j]).inverse() * (est[i].inverse() * est[j]);
         // RPE: from each pose, the first later pose `rpe_delta_m` further along the true path.
-        let along: Vec<f64> = std::iter::once(0.0)
-            .chain(pt.windows(2).scan(0.0, |s, w| {
-                *s += (w[1] - w[0]).norm();
-                Some(*s)
-            }))
-            .collect();
+        let along = accumulated(&pt);
         let (mut translation2, mut rotation2, mut count) = (0.0, 0.0, 0usize);
         for i in 0..pt.len() {
             let Some(j) = (i..pt.len()).find(|&j| along[j] - along[i] >= rpe_delta_m) else { break };
             let stretch = along[j] - along[i];
-            let error = (tru[i].inverse() * tru[j]).inverse() * (est[i].inverse() * est[j]);
+            let error = relative_error(i, j);
             translation2 += (error.translation.vector.norm() / stretch * 100.0).powi(2);
             rotation2 += (error.rotation.angle().to_degrees() / stretch).powi(2);
             count += 1;
         }
         let rms = |s: f64| (count > 0).then(|| (s / count as f64).sqrt());
+        // evo's: from each pose, the pose whose distance along the estimate's path is nearest
+        // `rpe_delta_m`, if within 10% of it (evo's default tolerance).
+        let along_estimate = accumulated(&pe);
+        let evo_squares: Vec<f64> = (0..pe.len().saturating_sub(1))
+            .filter_map(|i| {
+                let off = |j: usize| (along_estimate[j] - along_estimate[i] - rpe_delta_m).abs();
+                let j = (i + 1..pe.len()).min_by(|&a, &b| off(a).total_cmp(&off(b)))?;
+                (off(j) <= 0.1 * rpe_delta_m).then(|| relative_error(i, j).translation.vector.norm_squared())
+            })
+            .collect();
+        let rpe_evo_m =
+            (!evo_squares.is_empty()).then(|| (evo_squares.iter().sum::<f64>() / evo_squares.len() as f64).sqrt());
         Some(Self {
             poses: pairs.len(),
             distance_m,
@@ -296,8 +323,19 @@ impl Accuracy {
             rpe_percent: rms(translation2),
             rpe_deg_per_m: rms(rotation2),
             rpe_delta_m,
+            rpe_evo_m,
         })
     }
+}
+
+/// The distance along a path of positions to each of them, m.
+fn accumulated(positions: &[Point3<f64>]) -> Vec<f64> {
+    std::iter::once(0.0)
+        .chain(positions.windows(2).scan(0.0, |s, w| {
+            *s += (w[1] - w[0]).norm();
+            Some(*s)
+        }))
+        .collect()
 }
 
 /// What moves an estimate whose first pose is `e0` onto a truth at `t0`.
@@ -426,6 +464,24 @@ mod tests {
         assert_eq!(read(&path).unwrap().iter().map(|p| p.stamp_s).collect::<Vec<_>>(), [0.5, 0.7, 1.25]);
         std::fs::write(kitti_times_path(&path), "0.5\n").unwrap();
         assert!(read(&path).unwrap_err().to_string().contains("1 times for the 3 poses"));
+    }
+
+    #[test]
+    fn euroc_csv_is_read_in_its_own_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let truth = "#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z [], \
+                     v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], b_w_RS_S_y [rad s^-1], \
+                     b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], b_a_RS_S_z [m s^-2]\n\
+                     1403636579758555392,4.688,-1.786,0.783,0.534,-0.153,-0.827,-0.082,-0.027,0.033,-0.808,-0.003,0.021,0.078,-0.025,0.136,0.076\n";
+        std::fs::write(dir.path().join("data.csv"), truth).unwrap();
+        let poses = read(&dir.path().join("data.csv")).unwrap();
+        assert!((poses[0].stamp_s - 1_403_636_579.758_555_4).abs() < 1e-6);
+        assert_eq!(poses[0].pose.translation.vector.x, 4.688);
+        let q = poses[0].pose.rotation.quaternion();
+        assert!(
+            (q.w - 0.534 / (0.534f64.powi(2) + 0.153f64.powi(2) + 0.827f64.powi(2) + 0.082f64.powi(2)).sqrt()).abs()
+                < 1e-9
+        );
     }
 
     #[test]

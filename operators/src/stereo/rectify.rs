@@ -30,7 +30,8 @@ pub enum Interpolation {
 }
 
 /// Undistorts and rectifies stereo pairs with a stereo calibration (OpenCV's
-/// FileStorage YAML, as `calibrate.stereo` writes it). The maps are computed
+/// FileStorage YAML, as `calibrate.stereo` writes it; OpenCV's stereo
+/// sample's intrinsics.yml + extrinsics.yml; or a ROS camera_info pair). The maps are computed
 /// once, in OpenCV's fixed-point form; each frame is then only two remaps.
 /// `scale` below 1 downsizes the output (the projections are scaled with it).
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
@@ -42,6 +43,12 @@ pub struct Rectify {
     /// The right camera's ROS camera_info YAML, when `calibration` is the left one's.
     #[serde(default)]
     pub right_camera_info: Option<PathBuf>,
+    /// OpenCV's stereo sample's extrinsics.yml (R T R1 R2 P1 P2 Q), when `calibration` is its intrinsics.yml (M1 D1 M2 D2).
+    #[serde(default)]
+    pub extrinsics: Option<PathBuf>,
+    /// The calibration's image size `[width, height]`, for files that do not store it (OpenCV's stereo sample's).
+    #[serde(default)]
+    pub image_size: Option<[u32; 2]>,
     /// Output size relative to the calibration's image size.
     #[serde(default = "one")]
     #[schemars(range(min = 0.05, max = 1.0))]
@@ -94,9 +101,22 @@ impl BuiltinOperator for Rectify {
 
 impl Rectify {
     fn load(&self, ctx: &BuildContext) -> Result<StereoCalibration, BuildError> {
-        let right = self.right_camera_info.as_ref().map(|p| ctx.resolve(p));
-        StereoCalibration::load(&ctx.resolve(&self.calibration), right.as_deref())
-            .map_err(|e| BuildError::param("calibration", e.to_string()))
+        let calibration = ctx.resolve(&self.calibration);
+        let loaded = match (&self.right_camera_info, &self.extrinsics) {
+            (Some(_), Some(_)) => {
+                return Err(BuildError::param(
+                    "extrinsics",
+                    "give either `right_camera_info` (ROS) or `extrinsics` (OpenCV), not both",
+                ));
+            }
+            (Some(right), None) => StereoCalibration::read_ros_pair(&calibration, &ctx.resolve(right)),
+            (None, Some(extrinsics)) => {
+                let size = self.image_size.map(|[w, h]| (w, h));
+                StereoCalibration::read_split(&calibration, &ctx.resolve(extrinsics), size)
+            }
+            (None, None) => StereoCalibration::read(&calibration),
+        };
+        loaded.map_err(|e| BuildError::param("calibration", e.to_string()))
     }
 }
 
