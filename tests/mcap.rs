@@ -156,6 +156,8 @@ fn ros2_bags_replay_with_a_topic_mapping() {
         image = "/camera/compressed"
         imu = "/imu"
         gps = "/gps/fix"
+        left_info = "/left/camera_info"
+        right_info = "/right/camera_info"
         [nodes.log]
         op = "debug.json"
         path = "ros.json"
@@ -182,6 +184,9 @@ fn ros2_bags_replay_with_a_topic_mapping() {
     let stereo = records.iter().find(|r| r["input"] == "in0").unwrap();
     assert_eq!(stereo["value"]["skew_ns"], 3_000_000, "skew from the two header stamps");
     assert_eq!(stereo["value"]["left"]["width"], 16);
+    let geometry = &stereo["value"]["geometry"];
+    assert_eq!((geometry["focal_px"].as_f64(), geometry["cu"].as_f64()), (Some(400.0), Some(8.0)), "{geometry}");
+    assert!((geometry["baseline_m"].as_f64().unwrap() - 0.1).abs() < 1e-12, "from the projections: {geometry}");
     let image = records.iter().find(|r| r["input"] == "in1").unwrap();
     assert_eq!(image["value"]["digest"], stereo["value"]["left"]["digest"], "the PNG decodes to the same pixels");
     let stamps: Vec<i64> = records.iter().map(|r| r["stamp_ns"].as_i64().unwrap()).collect();

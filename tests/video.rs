@@ -67,6 +67,62 @@ fn a_video_pair_and_a_side_by_side_video_go_through_the_offline_chain() {
 }
 
 #[test]
+fn the_offline_graph_runs_on_videos_with_the_phones_recording() {
+    // The dissertation's data: two camera videos and the phone's samples. The shipped
+    // offline graph, its cameras swapped for video.replay; the phone still from the recording.
+    if !python_mcap() || !python_has("cv2", "opencv-python-headless") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir_all(dir.path().join("graphs")).unwrap();
+    std::fs::create_dir_all(dir.path().join("data")).unwrap();
+    let sim = flow_in(
+        dir.path(),
+        &["sim", "parking-loop", "--seconds", "8", "--width", "640", "--height", "360", "--images", "raw"]
+            .into_iter()
+            .chain(["--calibration", "data/sample-rig.yaml", "-o", "data/sample.mcap", "-q"])
+            .collect::<Vec<_>>(),
+    );
+    assert!(sim.status.success(), "{}", stderr(&sim));
+    python("make_videos.py", &[&dir.path().join("data/sample.mcap"), &dir.path().join("data"), Path::new("30")]);
+    let offline = std::fs::read_to_string(common::root().join("graphs/offline.toml")).unwrap();
+    let cameras = "[nodes.cameras]\nop = \"video.replay\"\nleft = \"../data/left.avi\"\nright = \"../data/right.avi\"\n\
+                   times = \"../data/times.csv\"\n\n[nodes.rectify]";
+    let from_videos = offline.replacen("[nodes.rectify]", cameras, 1).replacen(
+        "inputs.stereo = \"replay.stereo\"",
+        "inputs.stereo = \"cameras.stereo\"",
+        1,
+    );
+    assert!(from_videos.contains("cameras.stereo"), "the graph's rectify reads the replay");
+    std::fs::write(dir.path().join("graphs/videos.toml"), from_videos).unwrap();
+    let output = flow_in(dir.path(), &["run", "--quiet", "graphs/videos.toml"]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let out = dir.path().join("out/offline");
+    let lines = |name: &str| std::fs::read_to_string(out.join(name)).unwrap().lines().count();
+    assert_eq!(lines("vo.tum"), 240, "a pose per video frame");
+    let eval = flow_in(
+        dir.path(),
+        &[
+            "eval",
+            "--truth",
+            "out/offline/truth.tum",
+            "--anchor",
+            "none",
+            "--estimate",
+            "weighted=out/offline/weighted.tum",
+            "-o",
+            "out/eval",
+        ],
+    );
+    assert!(eval.status.success(), "{}", stderr(&eval));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out/eval/report.json")).unwrap()).unwrap();
+    let weighted = report["trajectories"].as_array().unwrap().iter().find(|t| t[0] == "weighted").unwrap();
+    let ate = weighted[1]["accuracy"]["ate_m"].as_f64().unwrap();
+    assert!(ate < 1.0, "the weighted fusion on videos stays within a metre, as on the recording: {ate}");
+}
+
+#[test]
 fn videos_that_cannot_be_read_are_errors_at_their_keys() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("notes.avi"), "not a video").unwrap();

@@ -37,6 +37,12 @@ IMU_DEF = definition(
         ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z"),
     ],
 )
+ROI_DEF = "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify"
+CAMERA_INFO_DEF = definition(
+    "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\n"
+    "float64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi",
+    [("std_msgs/Header", HEADER_DEF), (TIME, TIME_DEF), ("sensor_msgs/RegionOfInterest", ROI_DEF)],
+)
 NAVSAT_DEF = definition(
     "std_msgs/Header header\nsensor_msgs/NavSatStatus status\nfloat64 latitude\nfloat64 longitude\nfloat64 altitude\n"
     "float64[9] position_covariance\nuint8 position_covariance_type",
@@ -64,7 +70,16 @@ def main(path):
         compressed = writer.register_msgdef("sensor_msgs/msg/CompressedImage", COMPRESSED_DEF)
         imu = writer.register_msgdef("sensor_msgs/msg/Imu", IMU_DEF)
         navsat = writer.register_msgdef("sensor_msgs/msg/NavSatFix", NAVSAT_DEF)
+        camera_info = writer.register_msgdef("sensor_msgs/msg/CameraInfo", CAMERA_INFO_DEF)
         start = 1_700_000_000 * 10**9
+        # The rectified cameras (image_rect): f = 400 px, principal point (8, 4), baseline 0.1 m.
+        for topic, tx in (("/left/camera_info", 0.0), ("/right/camera_info", -40.0)):
+            info = {"header": header(start - 1, topic.split("/")[1]), "height": height, "width": width,
+                    "distortion_model": "plumb_bob", "d": [0.0] * 5,
+                    "k": [400.0, 0, 8.0, 0, 400.0, 4.0, 0, 0, 1], "r": [1.0, 0, 0, 0, 1, 0, 0, 0, 1],
+                    "p": [400.0, 0, 8.0, tx, 0, 400.0, 4.0, 0, 0, 0, 1, 0], "binning_x": 0, "binning_y": 0,
+                    "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}
+            writer.write_message(topic, camera_info, info, log_time=start - 1, publish_time=start - 1)
         for i in range(10):
             t = start + i * 50_000_000
             pixels = bytes((x + y + i) % 256 for y in range(height) for x in range(width))

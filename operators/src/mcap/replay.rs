@@ -5,7 +5,7 @@ use std::collections::{BTreeMap, BinaryHeap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use flow_engine::payload::{Acceleration, GpsFix, Image, Orientation, PixelFormat, Pose, StereoPair};
+use flow_engine::payload::{Acceleration, GpsFix, Image, Orientation, PixelFormat, Pose, StereoGeometry, StereoPair};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType,
     Ports, Problems, Source, SourceStatus, Timestamp,
@@ -82,6 +82,15 @@ pub struct McapReplay {
     /// Topic of sensor_msgs/msg/Imu, feeding `orientation` and `acceleration` (ROS 2 bags).
     #[serde(default)]
     pub imu: String,
+    /// Topic of the left camera's sensor_msgs/msg/CameraInfo (or foxglove.CameraCalibration),
+    /// for recordings of rectified images (`image_rect`): with `right_info`, every pair carries
+    /// the stereo geometry of the two projections, so `vo.stereo` and `pointcloud` need no
+    /// calibration file.
+    #[serde(default)]
+    pub left_info: String,
+    /// Topic of the right camera's CameraInfo, likewise.
+    #[serde(default)]
+    pub right_info: String,
     /// Topic of true rotation samples (simulations; flow.RotationVector).
     #[serde(default = "topics::true_orientation")]
     pub true_orientation: String,
@@ -244,6 +253,7 @@ impl BuiltinOperator for McapReplay {
             expected,
             undecodable: 0,
             unused: Unused::default(),
+            projections: [None; 2],
         })))
     }
 }
@@ -262,7 +272,7 @@ impl McapReplay {
     }
 
     /// The topic parameters, with their defaults.
-    fn topic_params<'a>(&'a self) -> [(&'static str, &'a str, &'static str); 14] {
+    fn topic_params<'a>(&'a self) -> [(&'static str, &'a str, &'static str); 16] {
         let param = |field: &'static str, topic: &'a str| (field, topic, table::by_param(field).map_or("", |t| t.name));
         [
             param("left", &self.left),
@@ -279,6 +289,8 @@ impl McapReplay {
             param("true_acceleration", &self.true_acceleration),
             param("true_gps", &self.true_gps),
             param("imu", &self.imu),
+            param("left_info", &self.left_info),
+            param("right_info", &self.right_info),
         ]
     }
 
@@ -290,6 +302,8 @@ impl McapReplay {
                 "left" => Route::Left,
                 "right" => Route::Right,
                 "imu" => Route::Imu,
+                "left_info" => Route::Projection(0),
+                "right_info" => Route::Projection(1),
                 _ => match (Out::ALL.iter().find(|o| o.spec().name == param), table::by_param(param)) {
                     (Some(out), Some(entry)) => Route::Read(*out, entry.carries),
                     _ => continue,
@@ -347,6 +361,7 @@ fn expected_messages(reader: &McapReader, config: &McapReplay) -> Option<u64> {
                 // A pair is one message; an IMU sample two.
                 Route::Right => 0,
                 Route::Imu => 2 * count,
+                Route::Projection(_) => 0,
                 Route::Left | Route::Read(..) => count,
             }
         })
@@ -372,6 +387,8 @@ enum Route {
     Right,
     /// ROS 2 Imu samples: `orientation` and `acceleration`.
     Imu,
+    /// A camera's calibration (0 left, 1 right), whose projection gives the pairs' geometry.
+    Projection(usize),
     /// Decoded as the table says, on this output.
     Read(Out, Carries),
 }
@@ -403,6 +420,8 @@ struct Replay {
     undecodable: u64,
     /// Messages read but not used in this loop, by why.
     unused: Unused,
+    /// The newest projection matrix (P, 3x4) of each camera, from `left_info` / `right_info`.
+    projections: [Option<[f64; 12]>; 2],
 }
 
 /// Messages that decoded but were not replayed, counted for the loop's report.
@@ -552,6 +571,19 @@ impl Replay {
         self.first_log = None;
     }
 
+    /// The rectified pairs' geometry from both cameras' projections, once both are known:
+    /// P1 = [f 0 cu 0; 0 f cv 0; 0 0 1 0], P2's fourth column -f·baseline.
+    fn geometry(&self) -> Option<StereoGeometry> {
+        let [Some(left), Some(right)] = self.projections else { return None };
+        let baseline_m = -right[3] / right[0];
+        (left[0] > 0.0 && baseline_m.is_finite() && baseline_m > 0.0).then_some(StereoGeometry {
+            focal_px: left[0],
+            cu: left[2],
+            cv: left[6],
+            baseline_m,
+        })
+    }
+
     /// Says at once what a damaged part of the file held.
     fn warn_new_damage(&mut self) {
         let Some(reader) = self.reader.as_mut() else { return };
@@ -623,6 +655,11 @@ impl Replay {
                 if let Some(acceleration) = acceleration {
                     out.send_at(Out::Acceleration, stamp, Payload::Acceleration(acceleration))?;
                 }
+                return Ok(SourceStatus::Continue);
+            }
+            Route::Projection(side) => {
+                self.projections[side] =
+                    Some(decode_projection(schema, data).ok_or_else(|| wrong("a camera calibration"))??);
                 return Ok(SourceStatus::Continue);
             }
             Route::Read(port, carries) => (port, carries),
@@ -700,10 +737,25 @@ impl Replay {
         let (left, right) = (self.pending_left.take().expect("checked"), self.pending_right.take().expect("checked"));
         // A pair is stamped with its left image's capture, as live capture stamps it.
         let stamp = self.stamp(left.stamp_ns);
-        let pair = StereoPair { left: left.image, right: right.image, skew_ns: Some(skew), geometry: None };
+        let pair = StereoPair { left: left.image, right: right.image, skew_ns: Some(skew), geometry: self.geometry() };
         out.send_at(Out::Stereo, stamp, Payload::Stereo(Arc::new(pair)))?;
         Ok(SourceStatus::Continue)
     }
+}
+
+/// A camera calibration's projection matrix P (3x4, row-major): ROS's
+/// sensor_msgs/msg/CameraInfo or Foxglove's CameraCalibration; `None` for other schemas.
+fn decode_projection(schema: &str, data: &[u8]) -> Option<Result<[f64; 12], NodeError>> {
+    let result = match schema {
+        "sensor_msgs/msg/CameraInfo" => {
+            ros2::decode::<ros2::CameraInfo>(data).map(|info| info.p).map_err(NodeError::from)
+        }
+        "foxglove.CameraCalibration" => foxglove::messages::CameraCalibration::decode(data)
+            .map_err(NodeError::from)
+            .and_then(|c| <[f64; 12]>::try_from(c.p.as_slice()).map_err(|_| "P does not have 12 values".into())),
+        _ => return None,
+    };
+    Some(result)
 }
 
 /// The camera's pose of a `PoseInFrame`: of the rig's (`base`) where `of_rig`.

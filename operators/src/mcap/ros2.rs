@@ -77,6 +77,34 @@ pub(super) struct Imu {
     pub linear_acceleration_covariance: [f64; 9],
 }
 
+/// sensor_msgs/msg/RegionOfInterest
+#[derive(Debug, Deserialize)]
+#[allow(dead_code)] // part of the wire format
+pub(super) struct RegionOfInterest {
+    pub x_offset: u32,
+    pub y_offset: u32,
+    pub height: u32,
+    pub width: u32,
+    pub do_rectify: bool,
+}
+
+/// sensor_msgs/msg/CameraInfo
+#[derive(Debug, Deserialize)]
+#[allow(dead_code)] // part of the wire format
+pub(super) struct CameraInfo {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub distortion_model: String,
+    pub d: Vec<f64>,
+    pub k: [f64; 9],
+    pub r: [f64; 9],
+    pub p: [f64; 12],
+    pub binning_x: u32,
+    pub binning_y: u32,
+    pub roi: RegionOfInterest,
+}
+
 /// sensor_msgs/msg/NavSatStatus
 #[derive(Debug, Deserialize)]
 #[allow(dead_code)] // part of the wire format

@@ -89,7 +89,12 @@ fn summary(payload: &Payload) -> Value {
         Payload::Scalar(v) => json!(v),
         Payload::Image(image) => image_summary(image),
         Payload::Stereo(pair) => {
-            json!({ "left": image_summary(&pair.left), "right": image_summary(&pair.right), "skew_ns": pair.skew_ns })
+            let mut value = json!({ "left": image_summary(&pair.left), "right": image_summary(&pair.right), "skew_ns": pair.skew_ns });
+            if let Some(g) = pair.geometry {
+                value["geometry"] =
+                    json!({ "focal_px": g.focal_px, "cu": g.cu, "cv": g.cv, "baseline_m": g.baseline_m });
+            }
+            value
         }
         Payload::Disparity(d) => json!({ "map": image_summary(&d.map), "density": d.density }),
         Payload::Bytes(blob) => {
