@@ -8,7 +8,9 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{flow_in, python, python_has, python_mcap, simulate, stderr, stdout};
+use common::{
+    distance, flow_in, path_length, python, python_has, python_mcap, simulate, stderr, stdout, tum_positions,
+};
 
 fn write(dir: &Path, name: &str, text: &str) {
     std::fs::write(dir.join(name), text).unwrap();
@@ -219,21 +221,6 @@ fn odometry(dir: &Path, bag: &Path, name: &str) -> String {
     std::fs::read_to_string(dir.join(format!("{name}.tum"))).unwrap()
 }
 
-/// The last position of a TUM trajectory, and the path's length.
-fn end_and_length(tum: &str) -> ([f64; 3], f64) {
-    let positions: Vec<[f64; 3]> = tum
-        .lines()
-        .filter(|l| !l.starts_with('#'))
-        .map(|l| {
-            let v: Vec<f64> = l.split_whitespace().skip(1).take(3).map(|x| x.parse().unwrap()).collect();
-            [v[0], v[1], v[2]]
-        })
-        .collect();
-    let distance = |a: &[f64; 3], b: &[f64; 3]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
-    let length = positions.windows(2).map(|w| distance(&w[0], &w[1])).sum();
-    (*positions.last().unwrap(), length)
-}
-
 #[test]
 fn colour_yuv_bayer_jpeg_and_split_lz4_bags_go_through_rectify_matching_and_odometry() {
     if !python_mcap() || !python_has("rosbags, cv2", "rosbags opencv-python-headless") {
@@ -242,7 +229,8 @@ fn colour_yuv_bayer_jpeg_and_split_lz4_bags_go_through_rectify_matching_and_odom
     let dir = tempfile::tempdir().unwrap();
     simulate(dir.path(), "parking-loop", "3", (640, 360), &["--images", "raw", "--sync", "hardware"]);
     let gray = odometry_of_bag(dir.path(), "mono8");
-    let (gray_end, length) = end_and_length(&gray);
+    let gray_poses = tum_positions(&gray);
+    let (gray_end, length) = (*gray_poses.last().unwrap(), path_length(&gray_poses));
     assert!(length > 1.0, "the walk moved: {length} m");
     // Gray in these encodings converts back to exactly the gray pixels.
     for encoding in ["bgr8", "rgb8", "bgra8"] {
@@ -253,8 +241,7 @@ fn colour_yuv_bayer_jpeg_and_split_lz4_bags_go_through_rectify_matching_and_odom
     for encoding in ["yuv422_yuy2", "yuv422", "bayer_rggb8", "bayer_gbrg8", "jpeg"] {
         let tum = odometry_of_bag(dir.path(), encoding);
         assert_eq!(tum.lines().count(), gray.lines().count(), "{encoding}: a pose per pair");
-        let (end, _) = end_and_length(&tum);
-        let apart = end.iter().zip(&gray_end).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+        let apart = distance(tum_positions(&tum).last().unwrap(), &gray_end);
         assert!(apart < 0.05 * length, "{encoding} ends {apart:.3} m from the gray bag's odometry over {length:.1} m");
     }
     // The same bag split into three LZ4-chunked files (the official mcap writer), as a bag directory.

@@ -6,7 +6,7 @@ mod common;
 
 use std::path::Path;
 
-use common::{flow_in, python, python_has, python_mcap, simulate, stderr};
+use common::{distance, flow_in, path_length, python, python_has, python_mcap, simulate, stderr, tum_positions};
 
 /// `source` (a node's TOML body) through rectify → VO into `NAME.tum`; the trajectory.
 fn odometry(dir: &Path, name: &str, source: &str) -> String {
@@ -22,21 +22,6 @@ fn odometry(dir: &Path, name: &str, source: &str) -> String {
     std::fs::read_to_string(dir.join(format!("{name}.tum"))).unwrap()
 }
 
-/// Each pose's time and position.
-fn poses(tum: &str) -> Vec<[f64; 4]> {
-    tum.lines()
-        .filter(|l| !l.starts_with('#'))
-        .map(|l| {
-            let v: Vec<f64> = l.split_whitespace().take(4).map(|x| x.parse().unwrap()).collect();
-            [v[0], v[1], v[2], v[3]]
-        })
-        .collect()
-}
-
-fn distance(a: &[f64; 4], b: &[f64; 4]) -> f64 {
-    (1..4).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
-}
-
 #[test]
 fn a_video_pair_and_a_side_by_side_video_go_through_the_offline_chain() {
     if !python_mcap() || !python_has("cv2", "opencv-python-headless") {
@@ -45,24 +30,24 @@ fn a_video_pair_and_a_side_by_side_video_go_through_the_offline_chain() {
     let dir = tempfile::tempdir().unwrap();
     simulate(dir.path(), "parking-loop", "3", (640, 360), &["--images", "raw", "--sync", "hardware"]);
     python("make_videos.py", &[&dir.path().join("walk.mcap"), dir.path(), Path::new("30")]);
-    let recorded = poses(&odometry(dir.path(), "recorded", "op = \"mcap.replay\"\npath = \"walk.mcap\""));
-    let length: f64 = recorded.windows(2).map(|w| distance(&w[0], &w[1])).sum();
+    let recorded = tum_positions(&odometry(dir.path(), "recorded", "op = \"mcap.replay\"\npath = \"walk.mcap\""));
+    let length = path_length(&recorded);
     assert!(length > 1.0, "the walk moved: {length} m");
     let sources = [
         ("pair", "op = \"video.replay\"\nleft = \"left.avi\"\nright = \"right.avi\"\ntimes = \"times.csv\""),
         ("sbs", "op = \"video.replay\"\nleft = \"sbs.avi\"\nlayout = \"side-by-side\""),
     ];
     for (name, source) in sources {
-        let replayed = poses(&odometry(dir.path(), name, source));
+        let replayed = tum_positions(&odometry(dir.path(), name, source));
         assert_eq!(replayed.len(), recorded.len(), "{name}: a pose per frame");
         // Motion JPEG changes pixels a little; the odometry stays close to the recording's.
         let apart = distance(replayed.last().unwrap(), recorded.last().unwrap());
         assert!(apart < 0.05 * length, "{name} ends {apart:.3} m from the recording's odometry over {length:.1} m");
     }
     // With a times file the stamps are the capture times; without one, the frames' presentation times.
-    let pair = poses(&std::fs::read_to_string(dir.path().join("pair.tum")).unwrap());
+    let pair = tum_positions(&std::fs::read_to_string(dir.path().join("pair.tum")).unwrap());
     assert!(pair.iter().zip(&recorded).all(|(a, b)| (a[0] - b[0]).abs() < 1e-6), "capture times from times.csv");
-    let sbs = poses(&std::fs::read_to_string(dir.path().join("sbs.tum")).unwrap());
+    let sbs = tum_positions(&std::fs::read_to_string(dir.path().join("sbs.tum")).unwrap());
     assert!((sbs[1][0] - sbs[0][0] - 1.0 / 30.0).abs() < 1e-3, "30 fps presentation times: {:?}", &sbs[..2]);
 }
 

@@ -104,3 +104,24 @@ pub fn python(script: &str, args: &[&Path]) -> String {
     assert!(output.status.success(), "{script} failed: {}", String::from_utf8_lossy(&output.stderr));
     String::from_utf8(output.stdout).unwrap()
 }
+
+/// Each pose of a TUM trajectory as (time, x, y, z).
+pub fn tum_positions(tum: &str) -> Vec<[f64; 4]> {
+    tum.lines()
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let v: Vec<f64> = l.split_whitespace().take(4).map(|x| x.parse().unwrap()).collect();
+            [v[0], v[1], v[2], v[3]]
+        })
+        .collect()
+}
+
+/// The distance between two positions of [`tum_positions`], m.
+pub fn distance(a: &[f64; 4], b: &[f64; 4]) -> f64 {
+    (1..4).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
+}
+
+/// The length of the path through [`tum_positions`], m.
+pub fn path_length(positions: &[[f64; 4]]) -> f64 {
+    positions.windows(2).map(|w| distance(&w[0], &w[1])).sum()
+}

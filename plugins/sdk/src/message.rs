@@ -38,28 +38,28 @@ pub enum PixelFormat {
 }
 
 impl PixelFormat {
-    const ALL: [PixelFormat; 12] = [
-        PixelFormat::Gray8,
-        PixelFormat::Gray16,
-        PixelFormat::Rgb8,
-        PixelFormat::Bgr8,
-        PixelFormat::Rgba8,
-        PixelFormat::Bgra8,
-        PixelFormat::Yuyv,
-        PixelFormat::Uyvy,
-        PixelFormat::BayerRggb8,
-        PixelFormat::BayerBggr8,
-        PixelFormat::BayerGbrg8,
-        PixelFormat::BayerGrbg8,
-    ];
-
     /// Bytes per pixel (YUV 4:2:2 shares its chroma between two pixels).
     pub fn bytes_per_pixel(self) -> usize {
         abi::pixel_format::bytes_per_pixel(self as u32).expect("every format has an ABI code")
     }
 
     fn from_code(code: u32) -> Result<Self, Error> {
-        Self::ALL.into_iter().find(|f| *f as u32 == code).ok_or_else(|| format!("unknown pixel format {code}").into())
+        use abi::pixel_format::*;
+        Ok(match code {
+            GRAY8 => PixelFormat::Gray8,
+            GRAY16 => PixelFormat::Gray16,
+            RGB8 => PixelFormat::Rgb8,
+            BGR8 => PixelFormat::Bgr8,
+            RGBA8 => PixelFormat::Rgba8,
+            BGRA8 => PixelFormat::Bgra8,
+            YUYV => PixelFormat::Yuyv,
+            UYVY => PixelFormat::Uyvy,
+            BAYER_RGGB8 => PixelFormat::BayerRggb8,
+            BAYER_BGGR8 => PixelFormat::BayerBggr8,
+            BAYER_GBRG8 => PixelFormat::BayerGbrg8,
+            BAYER_GRBG8 => PixelFormat::BayerGrbg8,
+            other => return Err(format!("unknown pixel format {other}").into()),
+        })
     }
 }
 
