@@ -170,6 +170,9 @@ fn rectify_reads_the_two_files_of_opencvs_stereo_sample() {
     assert!(one.status.success(), "{}", stderr(&one));
     let sizeless = rectified("sizeless", "calibration = \"intrinsics.yml\"\nextrinsics = \"extrinsics.yml\"");
     assert!(stderr(&sizeless).contains("image_size = [WIDTH, HEIGHT]"), "says what is missing: {}", stderr(&sizeless));
+    let zero =
+        rectified("zero", "calibration = \"intrinsics.yml\"\nextrinsics = \"extrinsics.yml\"\nimage_size = [0, 180]");
+    assert!(stderr(&zero).contains("both above 0"), "{}", stderr(&zero));
     let two =
         rectified("two", "calibration = \"intrinsics.yml\"\nextrinsics = \"extrinsics.yml\"\nimage_size = [320, 180]");
     assert!(two.status.success(), "{}", stderr(&two));

@@ -61,7 +61,8 @@ pub fn files(path: &Path) -> Result<Vec<PathBuf>, BagError> {
         return Err(BagError::NotABag(path.to_path_buf()));
     }
     let metadata_error = |error: String| BagError::Metadata { path: metadata_path.clone(), error };
-    let text = std::fs::read_to_string(&metadata_path).map_err(|e| metadata_error(e.to_string()))?;
+    let text = flow_engine::files::read_text(&metadata_path, flow_engine::files::MAX_TEXT_BYTES)
+        .map_err(|e| metadata_error(e.to_string()))?;
     let metadata: Metadata = serde_saphyr::from_str(&text).map_err(|e| metadata_error(e.to_string()))?;
     let information = metadata.rosbag2_bagfile_information;
     if information.storage_identifier != "mcap" {
@@ -125,6 +126,9 @@ mod tests {
         let missing = files(dir.path()).unwrap_err().to_string();
         assert!(missing.contains("run_1.mcap") && missing.contains("missing"), "{missing}");
         std::fs::write(&metadata, "rosbag2_bagfile_information: [").unwrap();
+        assert!(matches!(files(dir.path()), Err(BagError::Metadata { .. })));
+        // A metadata file far larger than any real one is refused, not read into memory.
+        std::fs::File::create(&metadata).unwrap().set_len(1 << 30).unwrap();
         assert!(matches!(files(dir.path()), Err(BagError::Metadata { .. })));
     }
 }

@@ -571,17 +571,10 @@ impl Replay {
         self.first_log = None;
     }
 
-    /// The rectified pairs' geometry from both cameras' projections, once both are known:
-    /// P1 = [f 0 cu 0; 0 f cv 0; 0 0 1 0], P2's fourth column -f·baseline.
+    /// The rectified pairs' geometry, once both cameras' projections are known.
     fn geometry(&self) -> Option<StereoGeometry> {
-        let [Some(left), Some(right)] = self.projections else { return None };
-        let baseline_m = -right[3] / right[0];
-        (left[0] > 0.0 && baseline_m.is_finite() && baseline_m > 0.0).then_some(StereoGeometry {
-            focal_px: left[0],
-            cu: left[2],
-            cv: left[6],
-            baseline_m,
-        })
+        let [Some(left), Some(right)] = &self.projections else { return None };
+        geometry_of(left, right)
     }
 
     /// Says at once what a damaged part of the file held.
@@ -743,6 +736,20 @@ impl Replay {
     }
 }
 
+/// Rectified stereo geometry from the cameras' projections: P1 = [f 0 cu 0;
+/// 0 f cv 0; 0 0 1 0], P2's fourth column -f·baseline. A calibration with NaN
+/// or zero in it gives none (pairs then need a calibration file).
+fn geometry_of(left: &[f64; 12], right: &[f64; 12]) -> Option<StereoGeometry> {
+    let baseline_m = -right[3] / right[0];
+    let finite = left.iter().chain(right).all(|v| v.is_finite());
+    (finite && left[0] > 0.0 && baseline_m > 0.0).then_some(StereoGeometry {
+        focal_px: left[0],
+        cu: left[2],
+        cv: left[6],
+        baseline_m,
+    })
+}
+
 /// A camera calibration's projection matrix P (3x4, row-major): ROS's
 /// sensor_msgs/msg/CameraInfo or Foxglove's CameraCalibration; `None` for other schemas.
 fn decode_projection(schema: &str, data: &[u8]) -> Option<Result<[f64; 12], NodeError>> {
@@ -864,4 +871,23 @@ fn decode_gps(schema: &str, data: &[u8]) -> Option<Result<Option<StampedFix>, No
         _ => return None,
     };
     Some(result)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::geometry_of;
+
+    #[test]
+    fn projections_give_a_geometry_unless_they_are_broken() {
+        let left = [400.0, 0.0, 8.0, 0.0, 0.0, 400.0, 4.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+        let mut right = left;
+        right[3] = -40.0;
+        let g = geometry_of(&left, &right).unwrap();
+        assert_eq!((g.focal_px, g.cu, g.cv, g.baseline_m), (400.0, 8.0, 4.0, 0.1));
+        let mut nan = left;
+        nan[2] = f64::NAN;
+        assert!(geometry_of(&nan, &right).is_none(), "NaN");
+        assert!(geometry_of(&left, &[0.0; 12]).is_none(), "an empty P");
+        assert!(geometry_of(&left, &left).is_none(), "no baseline");
+    }
 }

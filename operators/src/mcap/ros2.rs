@@ -135,10 +135,11 @@ impl Imu {
     /// the message says it has no orientation (`orientation_covariance[0] =
     /// -1`), and no acceleration where it has none.
     pub(super) fn gravity_free(&self) -> Option<(Orientation, Option<Acceleration>)> {
-        if self.orientation_covariance[0] == -1.0 {
+        let q = &self.orientation;
+        // -1: ROS's "no orientation"; a NaN or zero quaternion is none either.
+        if self.orientation_covariance[0] == -1.0 || ![q.w, q.x, q.y, q.z].iter().all(|v| v.is_finite()) {
             return None;
         }
-        let q = &self.orientation;
         let rotation = UnitQuaternion::try_new(NaQuaternion::new(q.w, q.x, q.y, q.z), 1e-9)?;
         let variance = [0, 4, 8].map(|i| self.orientation_covariance[i]).into_iter().fold(0.0, f64::max);
         let accuracy_rad = (variance > 0.0).then(|| variance.sqrt());
@@ -159,4 +160,33 @@ impl NavSatStatus {
 /// Decodes a CDR message (with its 4-byte encapsulation header).
 pub(super) fn decode<'de, T: Deserialize<'de>>(data: &'de [u8]) -> Result<T, cdr::Error> {
     cdr::deserialize(data)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn imu(orientation: [f64; 4], covariance: f64) -> Imu {
+        let [w, x, y, z] = orientation;
+        let header = Header { stamp: Time { sec: 0, nanosec: 0 }, frame_id: String::new() };
+        Imu {
+            header,
+            orientation: Quaternion { x, y, z, w },
+            orientation_covariance: [covariance, 0.0, 0.0, 0.0, covariance, 0.0, 0.0, 0.0, covariance],
+            angular_velocity: Vector3 { x: 0.0, y: 0.0, z: 0.0 },
+            angular_velocity_covariance: [0.0; 9],
+            linear_acceleration: Vector3 { x: 0.0, y: 0.0, z: 9.80665 },
+            linear_acceleration_covariance: [0.0; 9],
+        }
+    }
+
+    #[test]
+    fn imu_samples_without_a_usable_orientation_are_none() {
+        let (orientation, acceleration) = imu([1.0, 0.0, 0.0, 0.0], 0.01).gravity_free().unwrap();
+        assert!((orientation.accuracy_rad.unwrap() - 0.1).abs() < 1e-12);
+        assert!(acceleration.unwrap().linear.norm() < 1e-12, "a still IMU, gravity taken out");
+        assert!(imu([1.0, 0.0, 0.0, 0.0], -1.0).gravity_free().is_none(), "ROS's no orientation");
+        assert!(imu([f64::NAN, 0.0, 0.0, 0.0], 0.0).gravity_free().is_none(), "NaN");
+        assert!(imu([0.0; 4], 0.0).gravity_free().is_none(), "a zero quaternion");
+    }
 }

@@ -68,7 +68,7 @@ impl VideoReplay {
     fn times(&self, ctx: &BuildContext) -> Result<Option<Vec<(i64, i64)>>, BuildError> {
         let Some(path) = &self.times else { return Ok(None) };
         let path = ctx.resolve(path);
-        let text = std::fs::read_to_string(&path)
+        let text = flow_engine::files::read_text(&path, flow_engine::files::MAX_TEXT_BYTES)
             .map_err(|e| BuildError::param("times", format!("cannot read `{}`: {e}", path.display())))?;
         parse_times(&text).map(Some).map_err(|e| BuildError::param("times", format!("{}: {e}", path.display())))
     }

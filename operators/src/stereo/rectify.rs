@@ -111,6 +111,12 @@ impl Rectify {
             }
             (Some(right), None) => StereoCalibration::read_ros_pair(&calibration, &ctx.resolve(right)),
             (None, Some(extrinsics)) => {
+                if self.image_size.is_some_and(|[w, h]| w == 0 || h == 0) {
+                    return Err(BuildError::param(
+                        "image_size",
+                        "the image size must be [WIDTH, HEIGHT], both above 0",
+                    ));
+                }
                 let size = self.image_size.map(|[w, h]| (w, h));
                 StereoCalibration::read_split(&calibration, &ctx.resolve(extrinsics), size)
             }
