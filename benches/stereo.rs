@@ -1,10 +1,11 @@
 //! Stereo matching cost per 1280x720 pair: `cargo bench --bench stereo`.
 //!
-//! Times `rectify` (both images), `stereo.bm` (64 disparities, block 15) and
-//! `stereo.sgbm` through the
-//! operator, single-threaded and with 2 OpenCV threads, against OpenCV's own
-//! `compute` on the same images in the same run (the operator's overhead is
-//! the difference); then `rectify` and `stereo.bm` fed colour, YUYV and
+//! Times flow's block matcher (64 disparities, blocks 15 and 21; its
+//! AVX-512 and portable searches, on 1 and 2 row bands) against OpenCV's
+//! StereoBM on 1 and 2 threads, on the same images in the same run; then
+//! `rectify` (both images), `stereo.bm` and `stereo.sgbm` through the
+//! operator, single-threaded and with 2 threads (OpenCV's, and the native
+//! matcher's bands); then `rectify` and `stereo.bm` fed colour, YUYV and
 //! Bayer pairs beside gray ones, and OpenCV's conversions of those formats
 //! alone (to gray for matching and odometry, to BGR for rectification).
 
@@ -75,15 +76,35 @@ fn mat(image: &Image) -> opencv::core::Mat {
 }
 
 /// OpenCV alone: StereoBM::compute on Mats made once, output reused.
-fn time_opencv_bm(pair: &StereoPair, runs: u32) -> f64 {
+fn time_opencv_bm(pair: &StereoPair, block_size: i32, runs: u32) -> f64 {
     use opencv::calib3d::{StereoBM, StereoMatcherTrait};
     use opencv::core::{CV_8UC1, Mat};
     use opencv::prelude::MatTraitConst;
     let (left, right) = (mat(&pair.left), mat(&pair.right));
     assert_eq!(left.typ(), CV_8UC1);
-    let mut bm = StereoBM::create(64, 15).unwrap();
+    let mut bm = StereoBM::create(64, block_size).unwrap();
     let mut disparity = Mat::default();
     median_ms(runs, || bm.compute(&left, &right, &mut disparity).unwrap())
+}
+
+/// The native matcher alone, on the same pair, output reused.
+fn time_native_bm(pair: &StereoPair, block_size: i32, threads: usize, portable: bool, runs: u32) -> f64 {
+    use flow_operators::block_match::{BlockMatchParams, BlockMatcher, GrayView};
+    use flow_operators::stereo::bm::StereoBm;
+    let params = BlockMatchParams { block_size, ..StereoBm::default().block_match_params() };
+    let bm = BlockMatcher::new(params, threads).unwrap();
+    let mut bm = if portable { bm.portable() } else { bm };
+    fn view(image: &Image) -> GrayView<'_> {
+        GrayView {
+            data: image.data(),
+            width: image.width() as usize,
+            height: image.height() as usize,
+            stride: image.stride(),
+        }
+    }
+    let (left, right) = (view(&pair.left), view(&pair.right));
+    let mut disparity = vec![0i16; left.width * left.height];
+    median_ms(runs, || bm.compute(left, right, &mut disparity).unwrap())
 }
 
 /// OpenCV's conversion of both images of a pair in `format` to gray and to
@@ -188,11 +209,24 @@ fn main() {
     let sgbm = "num_disparities = 64\nblock_size = 5\np1 = 200\np2 = 800\nmode = \"sgbm3way\"\n";
     println!("stereo matching per 1280x720 pair, ms (median of 30)\n");
     println!("{:<22} {:>10} {:>10}", "", "1 thread", "2 threads");
-    flow_operators::stereo::set_opencv_threads(1).unwrap();
-    let raw_one = time_opencv_bm(&pair, 30);
-    flow_operators::stereo::set_opencv_threads(2).unwrap();
-    let raw_two = time_opencv_bm(&pair, 30);
-    println!("{:<22} {raw_one:>10.1} {raw_two:>10.1}", "OpenCV StereoBM alone");
+    for block in [15, 21] {
+        flow_operators::stereo::set_opencv_threads(1).unwrap();
+        let opencv_one = time_opencv_bm(&pair, block, 30);
+        flow_operators::stereo::set_opencv_threads(2).unwrap();
+        let opencv_two = time_opencv_bm(&pair, block, 30);
+        let native = |threads, portable| time_native_bm(&pair, block, threads, portable, 30);
+        let (native_one, native_two) = (native(1, false), native(2, false));
+        let (portable_one, portable_two) = (native(1, true), native(2, true));
+        println!("{:<22} {opencv_one:>10.1} {opencv_two:>10.1}", format!("OpenCV StereoBM {block}"));
+        println!("{:<22} {native_one:>10.1} {native_two:>10.1}", format!("native StereoBM {block}"));
+        println!("{:<22} {portable_one:>10.1} {portable_two:>10.1}", "  portable search");
+        println!(
+            "{:<22} {:>9.2}x {:>9.2}x",
+            "  speed-up over OpenCV",
+            opencv_one / native_one,
+            opencv_two / native_two
+        );
+    }
     let dir = std::env::temp_dir();
     let calibration = calibration(&dir);
     flow_operators::stereo::set_opencv_threads(1).unwrap();
@@ -201,16 +235,19 @@ fn main() {
     let remap_two = time_opencv_remap(&pair, &calibration, 30);
     println!("{:<22} {remap_one:>10.1} {remap_two:>10.1}", "OpenCV remap alone (2)");
     let rectify = format!("calibration = {:?}\n", calibration.to_str().unwrap());
-    for (op, params, output) in [
-        ("rectify", rectify.as_str(), PortType::Stereo),
-        ("stereo.bm", bm, PortType::Disparity),
-        ("stereo.sgbm", sgbm, PortType::Disparity),
+    let opencv_bm = format!("{bm}engine = \"opencv\"\n");
+    for (label, op, params, output) in [
+        ("rectify", "rectify", rectify.as_str(), PortType::Stereo),
+        ("stereo.bm", "stereo.bm", bm, PortType::Disparity),
+        ("stereo.bm (OpenCV's)", "stereo.bm", opencv_bm.as_str(), PortType::Disparity),
+        ("stereo.sgbm", "stereo.sgbm", sgbm, PortType::Disparity),
     ] {
         flow_operators::stereo::set_opencv_threads(1).unwrap();
         let one = time_operator(op, params, output, &pair, 30);
         flow_operators::stereo::set_opencv_threads(2).unwrap();
-        let two = time_operator(op, params, output, &pair, 30);
-        println!("{op:<22} {one:>10.1} {two:>10.1}");
+        let two_params = if op == "stereo.bm" { format!("{params}threads = 2\n") } else { params.to_string() };
+        let two = time_operator(op, &two_params, output, &pair, 30);
+        println!("{label:<22} {one:>10.1} {two:>10.1}");
     }
     println!("\nby pixel format, 1 thread, ms per pair: the operators, and OpenCV's conversions alone\n");
     println!("{:<22} {:>10} {:>10} {:>10} {:>10}", "", "rectify", "stereo.bm", "to gray", "to BGR");

@@ -10,6 +10,8 @@ use std::ffi::c_void;
 
 use flow_engine::NodeError;
 use flow_engine::payload::{Image, PixelFormat};
+
+use crate::block_match::GrayView;
 use opencv::boxed_ref::BoxedRef;
 use opencv::core::{CV_8UC1, CV_8UC2, CV_8UC3, CV_8UC4, CV_16UC1, Mat, Vector};
 use opencv::imgcodecs::{IMWRITE_JPEG_QUALITY, imencode};
@@ -98,6 +100,20 @@ pub(crate) fn gray_mat(image: &Image) -> Result<BoxedRef<'_, Mat>, NodeError> {
         PixelFormat::BayerGrbg8 => COLOR_BayerGRBG2GRAY,
     };
     converted(image, code)
+}
+
+/// The pixels of an 8-bit gray `Mat` (from [`gray_mat`]), for flow's own matcher.
+pub(crate) fn gray_view(mat: &impl MatTraitConst) -> Result<GrayView<'_>, NodeError> {
+    if mat.typ() != CV_8UC1 {
+        return Err("expected an 8-bit gray image".into());
+    }
+    let (height, width) = (mat.rows() as usize, mat.cols() as usize);
+    let stride = mat.step1(0)?;
+    let len = height.checked_sub(1).map_or(0, |rows| rows * stride + width);
+    // SAFETY: a Mat of `height` rows `stride` bytes apart, `width` bytes each,
+    // holds `len` bytes from its data pointer, for as long as it lives.
+    let data = unsafe { std::slice::from_raw_parts(mat.data(), len) };
+    Ok(GrayView { data, width, height, stride })
 }
 
 /// OpenCV's conversion of a format to BGR; `None` for gray and BGR(A),

@@ -7,6 +7,7 @@
 
 #![warn(missing_docs)]
 
+pub mod block_match;
 #[cfg(feature = "opencv")]
 pub mod calib;
 #[cfg(feature = "opencv")]

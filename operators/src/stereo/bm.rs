@@ -1,28 +1,39 @@
-//! `stereo.bm`: OpenCV's block matcher (Konolige), every parameter exposed.
+//! `stereo.bm`: the block matcher (Konolige) of OpenCV, computed by flow's own
+//! implementation (the same disparities, faster) or by OpenCV's.
 
-use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeImpl, NodeKind, PortSpec, Problems};
+use flow_engine::{
+    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
+    Problems, Transform,
+};
 use opencv::calib3d::{StereoBM, StereoBMTrait, StereoMatcherTrait};
 use opencv::core::{Ptr, Rect};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+pub use crate::block_match::PreFilter;
+use crate::block_match::{BlockMatchError, BlockMatchParams, BlockMatcher};
+use crate::cv::{gray_mat, gray_view};
+
 use super::{Matcher, Window, check_window, matcher_inputs, matcher_outputs};
 
-/// StereoBM's prefilter.
+/// Which implementation of the block matcher runs.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
-pub enum PreFilter {
-    /// Normalised response (PREFILTER_NORMALIZED_RESPONSE).
-    NormalizedResponse,
-    /// Horizontal Sobel (PREFILTER_XSOBEL), OpenCV's default.
+pub enum BmEngine {
+    /// flow's own (`flow_operators::block_match`): OpenCV's disparities pixel
+    /// for pixel, with AVX-512 where the CPU has it, in row bands on `threads`.
     #[default]
-    Xsobel,
+    Native,
+    /// OpenCV's StereoBM, on OpenCV's thread pool.
+    Opencv,
 }
 
-/// Computes a disparity map with OpenCV's StereoBM from rectified gray pairs,
-/// and its density (percent of matched pixels over the region BM can fill).
-/// Defaults are OpenCV's. BM is far more sensitive to bad rectification (and
-/// so to desynchronised pairs) than SGBM, which is why the density filter uses it.
+/// Computes a disparity map with OpenCV's block matching algorithm (StereoBM)
+/// from rectified pairs, and its density (percent of matched pixels over the
+/// region BM can fill). Defaults are OpenCV's. BM is far more sensitive to bad
+/// rectification (and so to desynchronised pairs) than SGBM, which is why the
+/// density filter uses it. `engine` picks flow's implementation (default) or
+/// OpenCV's; both give the same disparities.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct StereoBm {
@@ -63,9 +74,16 @@ pub struct StereoBm {
     pub roi1: [i32; 4],
     /// Valid region of the right image.
     pub roi2: [i32; 4],
+    /// flow's implementation (`native`) or OpenCV's (`opencv`).
+    pub engine: BmEngine,
+    /// Row bands the native matcher computes at once, each on its own thread
+    /// (OpenCV's uses OpenCV's thread pool instead).
+    #[schemars(range(min = 1, max = 64))]
+    pub threads: usize,
 }
 
 impl Default for StereoBm {
+    /// OpenCV's defaults, flow's matcher on one thread.
     fn default() -> Self {
         Self {
             num_disparities: 64,
@@ -82,6 +100,8 @@ impl Default for StereoBm {
             smaller_block_size: 0,
             roi1: [0; 4],
             roi2: [0; 4],
+            engine: BmEngine::Native,
+            threads: 1,
         }
     }
 }
@@ -104,16 +124,76 @@ impl BuiltinOperator for StereoBm {
         problems.require(self.pre_filter_size % 2 == 1, || {
             BuildError::param("pre_filter_size", "`pre_filter_size` must be odd")
         });
-        problems.finish()
+        problems.require((1..=64).contains(&self.threads), || {
+            BuildError::param("threads", "`threads` must be between 1 and 64")
+        });
+        problems.finish()?;
+        if self.engine == BmEngine::Native {
+            if self.disp12_max_diff >= 0 {
+                return Err(BuildError::param(
+                    "disp12_max_diff",
+                    "the left-right check needs `engine = \"opencv\"`: OpenCV's reads costs it never computed \
+                     for unmatched pixels, so no other matcher can give its results",
+                ));
+            }
+            return match self.block_match_params().check() {
+                Err(e @ BlockMatchError::Param { name, .. }) => Err(BuildError::param(name, e.to_string())),
+                Err(e) => Err(BuildError::new(e.to_string())),
+                Ok(()) => Ok(()),
+            };
+        }
+        Ok(())
     }
 
     fn build(self, _ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        let window = self.window();
+        if self.engine == BmEngine::Native {
+            let matcher = BlockMatcher::new(self.block_match_params(), self.threads)
+                .map_err(|e| BuildError::new(e.to_string()))?;
+            return Ok(NodeImpl::Transform(Box::new(NativeMatcher { matcher, window })));
+        }
         let matcher = self.matcher().map_err(|e| BuildError::new(format!("OpenCV refused the parameters: {e}")))?;
-        Ok(NodeImpl::Transform(Box::new(Matcher { matcher, window: self.window() })))
+        Ok(NodeImpl::Transform(Box::new(Matcher { matcher, window })))
+    }
+}
+
+/// `stereo.bm` with flow's matcher.
+struct NativeMatcher {
+    matcher: BlockMatcher,
+    window: Window,
+}
+
+impl Transform for NativeMatcher {
+    fn process(&mut self, _input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
+        let Payload::Stereo(pair) = &msg.payload else { return Err("stereo matching takes stereo pairs".into()) };
+        let (left, right) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
+        let (width, height) = (pair.left.width(), pair.left.height());
+        let mut disparity = vec![0i16; width as usize * height as usize];
+        self.matcher.compute(gray_view(&left)?, gray_view(&right)?, &mut disparity).map_err(|e| e.to_string())?;
+        let data = disparity.iter().flat_map(|d| d.to_ne_bytes()).collect();
+        self.window.send(pair, data, out)
     }
 }
 
 impl StereoBm {
+    /// The parameters flow's matcher takes from this node's.
+    pub fn block_match_params(&self) -> BlockMatchParams {
+        BlockMatchParams {
+            min_disparity: self.min_disparity,
+            num_disparities: self.num_disparities,
+            block_size: self.block_size,
+            pre_filter: self.pre_filter_type,
+            pre_filter_size: self.pre_filter_size,
+            pre_filter_cap: self.pre_filter_cap,
+            texture_threshold: self.texture_threshold,
+            uniqueness_ratio: self.uniqueness_ratio,
+            speckle_window_size: self.speckle_window_size,
+            speckle_range: self.speckle_range,
+            roi1: self.roi1,
+            roi2: self.roi2,
+        }
+    }
+
     fn window(&self) -> Window {
         Window { min_disparity: self.min_disparity, num_disparities: self.num_disparities, block_size: self.block_size }
     }

@@ -1,5 +1,6 @@
-//! Stereo matching with OpenCV: `stereo.bm` and `stereo.sgbm`, and what they
-//! share: the matcher node and the density of a disparity map.
+//! Stereo matching: `stereo.bm` (flow's block matcher or OpenCV's) and
+//! `stereo.sgbm`, and what they share: the matcher node and the density of a
+//! disparity map.
 
 pub mod bm;
 pub mod pointcloud;
@@ -8,7 +9,7 @@ pub mod sgbm;
 
 use std::sync::Arc;
 
-use flow_engine::payload::{Disparity, Image, PixelFormat};
+use flow_engine::payload::{Disparity, Image, PixelFormat, StereoPair};
 use flow_engine::{BuildError, Message, NodeError, Outputs, Payload, PortSpec, PortType, Problems, Transform};
 use opencv::calib3d::StereoMatcherTrait;
 use opencv::core::CV_16SC1;
@@ -24,6 +25,15 @@ pub(crate) struct Window {
 }
 
 impl Window {
+    /// Sends `pair`'s disparity map (16-bit fixed point, row-major bytes) with its density.
+    pub(crate) fn send(&self, pair: &StereoPair, data: Vec<u8>, out: &mut Outputs) -> Result<(), NodeError> {
+        let (width, height) = (pair.left.width(), pair.left.height());
+        let density = self.density(&data, width, height);
+        let map = Image::packed(width, height, PixelFormat::Gray16, data)?;
+        let disparity = Disparity { map, density, left: Some(pair.left.clone()) };
+        Ok(out.send(0, Payload::Disparity(Arc::new(disparity)))?)
+    }
+
     /// Percentage of matched pixels over the region the matcher can fill: the
     /// left `min + num − 1` columns have no candidates in the right image, and a
     /// half block is lost at every border.
@@ -82,10 +92,7 @@ impl<M: StereoMatcherTrait + Send> Transform for Matcher<M> {
         let (width, height) = (pair.left.width(), pair.left.height());
         let data = OutputPixels::new(width, height, 2)
             .fill(CV_16SC1, |disparity| self.matcher.compute(&left, &right, disparity))?;
-        let density = self.window.density(&data, width, height);
-        let map = Image::packed(width, height, PixelFormat::Gray16, data)?;
-        let disparity = Disparity { map, density, left: Some(pair.left.clone()) };
-        Ok(out.send(0, Payload::Disparity(Arc::new(disparity)))?)
+        self.window.send(pair, data, out)
     }
 }
 
