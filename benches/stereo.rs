@@ -31,10 +31,11 @@ fn pair(width: u32, height: u32) -> StereoPair {
     }
 }
 
-fn time_operator(op: &str, params: &str, output: PortType, pair: &StereoPair, runs: u32) -> f64 {
+/// One operator on `threads` of its own (OpenCV's pool, the native matcher's bands).
+fn time_operator(op: &str, params: &str, output: PortType, pair: &StereoPair, threads: usize, runs: u32) -> f64 {
     let registry = flow_operators::builtin_registry();
     let params: toml::Table = toml::from_str(params).unwrap();
-    let ctx = BuildContext::standalone("bench", std::path::Path::new("."));
+    let ctx = BuildContext { threads, ..BuildContext::standalone("bench", std::path::Path::new(".")) };
     let NodeImpl::Transform(mut node) = registry.get(op).unwrap().factory.build(&params, &ctx).unwrap() else {
         panic!()
     };
@@ -242,20 +243,16 @@ fn main() {
         ("stereo.bm (OpenCV's)", "stereo.bm", opencv_bm.as_str(), PortType::Disparity),
         ("stereo.sgbm", "stereo.sgbm", sgbm, PortType::Disparity),
     ] {
-        flow_operators::stereo::set_opencv_threads(1).unwrap();
-        let one = time_operator(op, params, output, &pair, 30);
-        flow_operators::stereo::set_opencv_threads(2).unwrap();
-        let two_params = if op == "stereo.bm" { format!("{params}threads = 2\n") } else { params.to_string() };
-        let two = time_operator(op, &two_params, output, &pair, 30);
+        let one = time_operator(op, params, output, &pair, 1, 30);
+        let two = time_operator(op, params, output, &pair, 2, 30);
         println!("{label:<22} {one:>10.1} {two:>10.1}");
     }
     println!("\nby pixel format, 1 thread, ms per pair: the operators, and OpenCV's conversions alone\n");
     println!("{:<22} {:>10} {:>10} {:>10} {:>10}", "", "rectify", "stereo.bm", "to gray", "to BGR");
-    flow_operators::stereo::set_opencv_threads(1).unwrap();
     for format in [PixelFormat::Gray8, PixelFormat::Bgr8, PixelFormat::Yuyv, PixelFormat::BayerRggb8] {
         let input = pair_in(&pair, format);
-        let rectify_ms = time_operator("rectify", &rectify, PortType::Stereo, &input, 30);
-        let bm_ms = time_operator("stereo.bm", bm, PortType::Disparity, &input, 30);
+        let rectify_ms = time_operator("rectify", &rectify, PortType::Stereo, &input, 1, 30);
+        let bm_ms = time_operator("stereo.bm", bm, PortType::Disparity, &input, 1, 30);
         let (gray, bgr) = match format {
             PixelFormat::Gray8 => ("-".to_string(), "-".to_string()),
             other => {

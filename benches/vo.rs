@@ -2,26 +2,32 @@
 //!
 //! Runs `vo.stereo` on the KITTI 06 frames in ../shared/data (1226x370, when
 //! present) and on a simulated 1280x720 walk rectified with its true
-//! calibration, with OpenCV on one thread and on two, and reports the
-//! operator's median and mean ms per frame. The full offline chain at 720p
-//! (rectify + StereoBM + density filter + VO) is timed the same way, against
-//! the dissertation's 3862.7 ms per frame.
+//! calibration, with one engine worker and with two, and reports the
+//! operator's median and mean ms per frame. The engine shares the cores
+//! between its workers and the nodes' own threads (OpenCV's pool, the native
+//! matcher's bands): one worker on two cores gives each node two threads,
+//! two workers one each. The full offline chain at 720p (rectify + StereoBM +
+//! density filter + VO) is timed the same way, against the dissertation's
+//! 3862.7 ms per frame.
 
 use flow_engine::{GraphSpec, RunOptions, SourceFile, compile};
 
-/// Median and mean ms per call of each named node.
-fn run(graph: &str, nodes: &[&str]) -> Vec<(f64, f64)> {
+/// Median and mean ms per call of each named node, on `workers` engine
+/// workers, and the first node's calls per second of the whole run.
+fn run(graph: &str, nodes: &[&str], workers: usize) -> (Vec<(f64, f64)>, f64) {
     let registry = flow_operators::builtin_registry();
     let spec = GraphSpec::parse(SourceFile { path: "bench.toml".into(), text: graph.into() }).unwrap();
     let plan = compile(spec, &registry).unwrap_or_else(|e| panic!("{e}"));
-    let report = flow_engine::run(&plan, &RunOptions { workers: Some(1), ..RunOptions::default() }).unwrap();
-    nodes
+    let report = flow_engine::run(&plan, &RunOptions { workers: Some(workers), ..RunOptions::default() }).unwrap();
+    let times = nodes
         .iter()
         .map(|n| {
             let p = &report.node(n).unwrap().processing;
             (p.p50_us / 1e3, p.mean_us / 1e3)
         })
-        .collect()
+        .collect();
+    let rate = nodes.first().map_or(0.0, |n| report.node(n).unwrap().processing.count as f64 / report.wall_s);
+    (times, rate)
 }
 
 fn main() {
@@ -45,7 +51,7 @@ fn main() {
         "[nodes.cam]\nop = \"sim.rig\"\nscenario = \"parking-loop\"\nwidth = 1280\nheight = 720\nduration_s = 4.0\nskew = \"hardware\"\n[nodes.rec]\nop = \"mcap.record\"\npath = {:?}\nimages = \"raw\"\ninputs.stereo = \"cam.stereo\"\n",
         recording.to_str().unwrap()
     );
-    run(&record, &[]);
+    run(&record, &[], 1);
     let sim_node = format!(
         "[nodes.cam]\nop = \"mcap.replay\"\npath = {:?}\n[nodes.rectify]\nop = \"rectify\"\ncalibration = {:?}\ninputs.stereo = \"cam.stereo\"\n",
         recording.to_str().unwrap(),
@@ -54,8 +60,8 @@ fn main() {
     let vo = "[nodes.vo]\nop = \"vo.stereo\"\ninputs.stereo = \"STEREO\"\n[nodes.sink]\nop = \"null\"\ninputs.in = \"vo.pose\"\n";
     let chain = "[nodes.bm]\nop = \"stereo.bm\"\nnum_disparities = 64\nblock_size = 15\ninputs.stereo = \"rectify.stereo\"\n[nodes.filter]\nop = \"filter.density\"\ninputs.stereo = \"rectify.stereo\"\ninputs.disparity = \"bm.disparity\"\n";
     let kitti = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/kitti06_0-50");
-    println!("vo.stereo per frame, ms (median / mean; one engine worker)\n");
-    println!("{:<34} {:>16} {:>16}", "", "1 OpenCV thread", "2 OpenCV threads");
+    println!("vo.stereo per frame, ms (median / mean)\n");
+    println!("{:<34} {:>16} {:>16}", "", "1 worker", "2 workers");
     let mut rows: Vec<(String, String, Vec<&str>)> = Vec::new();
     if kitti.is_dir() {
         let graph = format!(
@@ -75,27 +81,21 @@ fn main() {
     let full = format!("{sim_node}{chain}{}", vo.replace("STEREO", "filter.stereo"));
     for (name, graph, nodes) in &rows {
         let cells: Vec<String> = [1, 2]
-            .map(|threads| {
-                flow_operators::stereo::set_opencv_threads(threads).unwrap();
-                let (p50, mean) = run(graph, nodes)[0];
+            .map(|workers| {
+                let (p50, mean) = run(graph, nodes, workers).0[0];
                 format!("{p50:.1} / {mean:.1}")
             })
             .to_vec();
         println!("{name:<34} {:>16} {:>16}", cells[0], cells[1]);
     }
-    println!("\noffline chain at 1280x720, ms per frame (mean), 1 / 2 OpenCV threads:");
-    for threads in [1, 2] {
-        flow_operators::stereo::set_opencv_threads(threads).unwrap();
-        let stages = run(&full, &["rectify", "bm", "filter", "vo"]);
+    println!("\noffline chain at 1280x720, ms per frame (mean), 1 / 2 workers:");
+    for workers in [1, 2] {
+        let (stages, fps) = run(&full, &["rectify", "bm", "filter", "vo"], workers);
         let total: f64 = stages.iter().map(|(_, mean)| mean).sum();
         let kept_note = "vo runs on kept frames only";
         println!(
-            "  {threads} thread(s): rectify {:.1} + BM {:.1} + filter {:.2} + VO {:.1} = {total:.1} ms ({:.1} fps; dissertation 3862.7 ms, 0.26 fps; {kept_note})",
-            stages[0].1,
-            stages[1].1,
-            stages[2].1,
-            stages[3].1,
-            1000.0 / total
+            "  {workers} worker(s): rectify {:.1} + BM {:.1} + filter {:.2} + VO {:.1} = {total:.1} ms; {fps:.1} frames/s through the chain (dissertation 3862.7 ms, 0.26 fps; {kept_note})",
+            stages[0].1, stages[1].1, stages[2].1, stages[3].1,
         );
     }
 }

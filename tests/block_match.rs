@@ -265,7 +265,7 @@ fn the_native_engine_refuses_the_left_right_check_and_names_the_way_out() {
     assert!(build("disp12_max_diff = 1\nengine = \"opencv\"").is_none());
     let capped = build("pre_filter_cap = 64").expect("refused");
     assert!(capped.contains("`pre_filter_cap` must be within 1..=63"), "{capped}");
-    assert!(build("threads = 0").expect("refused").contains("`threads`"));
+    assert!(build("threads = 65").expect("refused").contains("`threads` must be at most 64"));
 }
 
 /// OpenCV's defaults, as `stereo.bm` has them.

@@ -231,3 +231,23 @@ fn phone_replay_plays_a_recording_into_the_server() {
     let count = |input: &str| records.iter().filter(|r| r["input"] == input).count();
     assert_eq!((count("in0"), count("in1"), count("in2")), (200, 2, 200), "100 Hz for 2 s and two fixes");
 }
+
+#[test]
+fn a_quiet_phone_does_not_hold_back_a_merge_with_a_faster_input() {
+    // Ticks at 50 Hz merged with the phone's GPS, which sends nothing: the
+    // phone tells the graph how far its time has got, so no tick waits for a
+    // fix. Without that, each tick would wait out the 5 s lateness bound.
+    let dir = tempfile::tempdir().unwrap();
+    let port = test_port(6);
+    let graph = format!(
+        "[nodes.ticks]\nop = \"test.ticker\"\nrate_hz = 50.0\ncount = 20\n[nodes.phone]\nop = \"phone.tcp\"\nport = {port}\nidle_exit_s = 1.0\n[nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"ticks.out\"\ninputs.in1 = {{ from = \"phone.gps\", lateness_ms = 5000 }}\n"
+    );
+    std::fs::write(dir.path().join("quiet.toml"), graph).unwrap();
+    let output = common::flow_in(dir.path(), &["run", "--quiet", "--metrics", "metrics.json", "quiet.toml"]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap()).unwrap();
+    let log = metrics["nodes"].as_array().unwrap().iter().find(|n| n["name"] == "log").unwrap();
+    assert_eq!(log["messages_in"], 20, "{log}");
+    assert_eq!(log["lateness_skips"], 0, "no tick waited for the phone: {log}");
+}

@@ -24,22 +24,23 @@ chunk_kib = 16
 inputs.stereo = "cams.stereo"
 "#;
 
-/// A counter blocked on a full queue into a merge that waits for a node
-/// that never sends: nothing moves until the stop's drain runs out.
+/// A counter blocked on a full queue into a merge that waits for a live
+/// source ticking once in 1000 s, allowed a day's lateness: the counter's
+/// stamps are later than the ticker's clock will reach, so nothing moves until
+/// the stop's drain runs out.
 const STALLED: &str = r#"
 [nodes.c]
 op = "test.counter"
 count = 1000000
-[nodes.fail]
-op = "test.fail"
-every = 1
-on_error = "skip"
-inputs.in = "c.out"
+start_ns = 4000000000000000000
+[nodes.tick]
+op = "test.ticker"
+rate_hz = 0.001
 [nodes.log]
 op = "debug.json"
 path = "out.json"
 inputs.in0 = { from = "c.out", capacity = 2 }
-inputs.in1 = "fail.out"
+inputs.in1 = { from = "tick.out", lateness_ms = 86400000 }
 "#;
 
 /// A simulated rig recording for longer than any test waits.

@@ -85,6 +85,29 @@ impl MergeInput {
     }
 }
 
+impl MergeInput {
+    /// The smallest stamp this input may still deliver (`None`: it has
+    /// ended), and whether it took a head to know.
+    fn settled(&mut self) -> (Option<i64>, bool) {
+        if self.done {
+            return (None, false);
+        }
+        if let Some(head) = &self.head {
+            return (Some(head.header.stamp.nanos), false);
+        }
+        // The order of may_precede: ask to be woken, read the watermark, then
+        // look at the queue, so a message queued meanwhile is seen.
+        self.edge.wants_watermark.store(true, Ordering::SeqCst);
+        let watermark = self.watermark.load(Ordering::SeqCst);
+        self.refill();
+        match &self.head {
+            Some(head) => (Some(head.header.stamp.nanos), true),
+            None if self.done => (None, false),
+            None => (Some(watermark), false),
+        }
+    }
+}
+
 /// What a merge did besides delivering.
 #[derive(Debug, Default, Clone, Copy)]
 pub(crate) struct MergeCounters {
@@ -163,6 +186,23 @@ impl Merge {
         self.last_stamp = self.last_stamp.max(msg.header.stamp.nanos);
         self.waiting_since = None;
         Poll::Ready(self.inputs[index].port, msg)
+    }
+
+    /// The smallest stamp any input may still deliver (`None`: all have
+    /// ended), and whether a message arrived meanwhile (then poll again). A
+    /// node that stamps its outputs with its inputs' sends nothing older.
+    pub(crate) fn settled(&mut self) -> (Option<i64>, bool) {
+        let mut arrived = false;
+        let mut settled: Option<i64> = None;
+        for input in &mut self.inputs {
+            let (stamp, took) = input.settled();
+            arrived |= took;
+            settled = match (settled, stamp) {
+                (Some(a), Some(b)) => Some(a.min(b)),
+                (a, b) => a.or(b),
+            };
+        }
+        (settled, arrived)
     }
 
     /// Tells every producer that nothing more will be read.

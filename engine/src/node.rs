@@ -106,6 +106,17 @@ pub trait Transform: Send {
     fn finish(&mut self, _out: &mut Outputs) -> Result<(), NodeError> {
         Ok(())
     }
+
+    /// Whether everything this transform sends carries the stamp of the
+    /// message it is processing ([`Outputs::send`]). The engine then moves the
+    /// node's watermark along with its inputs' while it waits, so a merge
+    /// downstream learns that nothing older will come without waiting for the
+    /// node's next output. A transform that holds messages and sends them later
+    /// with older stamps ([`Outputs::send_at`]), or sends from
+    /// [`Transform::finish`], must return `false`.
+    fn sends_input_stamps(&self) -> bool {
+        true
+    }
 }
 
 /// Consumes messages: files, reports, displays.
@@ -221,11 +232,35 @@ impl Outputs {
     /// Sends `payload` on output `port` with capture time `stamp` (for sources,
     /// and for operators that make new timestamps).
     pub fn send_at(&mut self, port: impl PortIndex, stamp: Timestamp, payload: Payload) -> Result<(), SendError> {
+        if self.pacer.is_some() {
+            // A paced source knows its next stamp before it is due: saying so
+            // lets merges downstream deliver what sorts before it meanwhile.
+            self.advance(stamp.nanos);
+        }
         if let Some(pacer) = &mut self.pacer {
             pacer.wait_until_due(stamp.nanos);
         }
         let origin = self.current.map_or_else(engine_now_ns, |(_, origin)| origin);
         self.emit(port.index(), stamp, origin, payload)
+    }
+
+    /// Promises that nothing this node sends from now on is stamped before
+    /// `nanos`, without sending anything: merges downstream stop waiting on
+    /// this node for older messages. For sources whose outputs are quieter
+    /// than their knowledge, e.g. a live source between samples (its clock
+    /// minus the longest delay it accepts). Stamps sent later must keep the
+    /// promise, as they must stay in order.
+    pub fn advance(&mut self, nanos: i64) {
+        if self.watermark.fetch_max(nanos, Ordering::AcqRel) < nanos {
+            self.watermark_raised();
+        }
+    }
+
+    /// Sends `payload` on output `port` stamped like the earlier message
+    /// `of`, its capture time and origin both (for operators that hold
+    /// messages and send them later: latencies still count from the capture).
+    pub fn send_as(&mut self, port: impl PortIndex, of: &Header, payload: Payload) -> Result<(), SendError> {
+        self.emit(port.index(), of.stamp, of.origin_ns, payload)
     }
 
     fn emit(&mut self, port: usize, stamp: Timestamp, origin_ns: u64, payload: Payload) -> Result<(), SendError> {
@@ -254,10 +289,14 @@ impl Outputs {
             self.blocked_ns += waited;
         }
         // Consumers of this node's other ports may be waiting on the watermark.
+        self.watermark_raised();
+        Ok(())
+    }
+
+    fn watermark_raised(&self) {
         for (_, edge) in self.ports.iter().flat_map(|p| &p.edges) {
             edge.watermark_raised();
         }
-        Ok(())
     }
 
     /// For a task: whether every `block` edge has room for one more message.

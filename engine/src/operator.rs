@@ -102,6 +102,9 @@ pub struct BuildContext {
     pub stop: StopToken,
     /// The run's live counters, for sinks that show them while it runs.
     pub metrics: LiveMetrics,
+    /// Threads the node may use for parallel work of its own (the cores per
+    /// worker, [`RunOptions::threads_per_node`](crate::RunOptions::threads_per_node)).
+    pub threads: usize,
 }
 
 impl BuildContext {
@@ -114,6 +117,7 @@ impl BuildContext {
             wired_inputs: vec![true; 16],
             stop: StopToken::default(),
             metrics: LiveMetrics::default(),
+            threads: 1,
         }
     }
 

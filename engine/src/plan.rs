@@ -412,23 +412,30 @@ impl Plan {
     /// The context tier of `flow check`: every node's operator checks what
     /// its parameters refer to (files, devices), without starting anything.
     pub fn check_context(&self) -> Result<(), Diagnostics> {
-        self.each_node(&StopToken::default(), &LiveMetrics::default(), |node, ctx| {
+        self.each_node(&StopToken::default(), &LiveMetrics::default(), 1, |node, ctx| {
             node.op.factory.check(&node.params, ctx)
         })
         .map(|_| ())
     }
 
     /// Builds every node, after checking them all: no node opens an output
-    /// while another's parameters are still wrong. `stop` is the run's token.
-    pub fn build_nodes(&self, stop: &StopToken, metrics: &LiveMetrics) -> Result<Vec<NodeImpl>, Diagnostics> {
+    /// while another's parameters are still wrong. `stop` is the run's token;
+    /// `threads` what each node may use of its own ([`BuildContext::threads`]).
+    pub fn build_nodes(
+        &self,
+        stop: &StopToken,
+        metrics: &LiveMetrics,
+        threads: usize,
+    ) -> Result<Vec<NodeImpl>, Diagnostics> {
         self.check_context()?;
-        self.each_node(stop, metrics, |node, ctx| node.op.factory.build(&node.params, ctx))
+        self.each_node(stop, metrics, threads, |node, ctx| node.op.factory.build(&node.params, ctx))
     }
 
     fn each_node<T>(
         &self,
         stop: &StopToken,
         metrics: &LiveMetrics,
+        threads: usize,
         mut f: impl FnMut(&PlannedNode, &BuildContext) -> Result<T, BuildError>,
     ) -> Result<Vec<T>, Diagnostics> {
         let mut wired: Vec<Vec<bool>> = self.nodes.iter().map(|n| vec![false; n.op.inputs.len()]).collect();
@@ -445,6 +452,7 @@ impl Plan {
                 wired_inputs,
                 stop: stop.clone(),
                 metrics: metrics.clone(),
+                threads,
             };
             match f(node, &ctx) {
                 Ok(value) => built.push(value),

@@ -18,6 +18,7 @@ use crate::merge::{Merge, MergeInput, Poll};
 use crate::message::{Message, engine_now_ns};
 use crate::metrics::{EdgeReport, NodeFailure, NodeMetrics, NodeReport, RunReport};
 use crate::node::{NodeError, NodeImpl, OutputPort, Outputs, Source, SourceStatus, StopToken};
+use crate::operator::NodeKind;
 use crate::pacing::Pacer;
 use crate::plan::Plan;
 use crate::queue::{Edge, EdgeCounters};
@@ -34,6 +35,28 @@ pub struct RunOptions {
     pub speed: Option<f64>,
     /// Worker threads for transforms and sinks; `None`: one per core.
     pub workers: Option<usize>,
+}
+
+impl RunOptions {
+    /// The worker threads a run of `plan` gets: `workers`, or one per core,
+    /// but never more than it has tasks (more would only sleep).
+    pub fn worker_threads(&self, plan: &Plan) -> usize {
+        let tasks = plan.nodes.iter().filter(|n| !matches!(n.op.kind, NodeKind::Source { .. })).count();
+        self.workers.unwrap_or_else(cores).clamp(1, tasks.max(1))
+    }
+
+    /// The threads one node may use for parallel work of its own (OpenCV's
+    /// loops, a matcher's row bands): the cores per worker, at least one. So
+    /// adding a worker takes threads from the nodes instead of adding
+    /// threads that compete for the same cores.
+    pub fn threads_per_node(&self, plan: &Plan) -> usize {
+        (cores() / self.worker_threads(plan)).max(1)
+    }
+}
+
+/// The machine's cores (2 when it cannot say).
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get())
 }
 
 /// How far the sources have got.
@@ -89,11 +112,12 @@ pub enum StartError {
 /// Builds every node of `plan` and starts them.
 pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, StartError> {
     let stop = StopToken::default();
-    let built = plan.build_nodes(&stop, &options.metrics)?;
+    let built = plan.build_nodes(&stop, &options.metrics, options.threads_per_node(plan))?;
     stop.mark_started();
     let watermarks: Vec<Arc<AtomicI64>> = plan.nodes.iter().map(|_| Arc::new(AtomicI64::new(i64::MIN))).collect();
 
     // Every node but the sources is a task.
+    let workers = options.worker_threads(plan);
     let mut task_of = Vec::new();
     let mut tasks = 0;
     for node in &built {
@@ -102,11 +126,6 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, StartError> {
             tasks - 1
         }));
     }
-    // More workers than tasks would only sleep.
-    let workers = options
-        .workers
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()))
-        .clamp(1, tasks.max(1));
     let pool = Pool::new(tasks, workers);
 
     let mut outputs: Vec<Vec<OutputPort>> = plan
@@ -445,6 +464,9 @@ impl TaskBody for NodeTask {
                     }
                 }
                 Poll::Pending(deadline) => {
+                    if self.follow_inputs() {
+                        continue;
+                    }
                     if let Some(deadline) = deadline {
                         timers.add(deadline, task);
                     }
@@ -461,6 +483,25 @@ impl TaskBody for NodeTask {
 }
 
 impl NodeTask {
+    /// Whether the node is a transform that sends its inputs' stamps.
+    fn sends_input_stamps(&self) -> bool {
+        matches!(&self.node, NodeImpl::Transform(t) if t.sends_input_stamps())
+    }
+
+    /// For a transform that sends its inputs' stamps: raises its watermark to
+    /// what its inputs may still deliver, so merges downstream need not wait
+    /// for its next output. `true` if a message arrived meanwhile.
+    fn follow_inputs(&mut self) -> bool {
+        if !self.sends_input_stamps() {
+            return false;
+        }
+        let (settled, arrived) = self.merge.settled();
+        if let Some(stamp) = settled {
+            self.outputs.advance(stamp);
+        }
+        arrived
+    }
+
     /// Hands one message to the operator; `false` when the node must stop.
     fn handle(&mut self, port: usize, msg: &Message) -> bool {
         self.runner.metrics.messages_in += 1;
@@ -468,6 +509,10 @@ impl NodeTask {
         let (runner, outputs) = (&mut self.runner, &mut self.outputs);
         match &mut self.node {
             NodeImpl::Transform(transform) => {
+                if transform.sends_input_stamps() {
+                    // Nothing it sends from now on is older than this message.
+                    outputs.advance(msg.header.stamp.nanos);
+                }
                 outputs.set_current(&msg.header);
                 runner.call(outputs, |out| transform.process(port, msg, out)).is_some()
             }

@@ -121,11 +121,13 @@ struct Fixture {
     seen: Seen,
     sent: Arc<AtomicU64>,
     max_in_flight: Arc<AtomicU64>,
+    /// What `sparse` has sent.
+    sparse_sent: Arc<AtomicU64>,
 }
 
 /// Operators: `src` (10 000 numbers, period 10), `odd` (5 000, period 20,
 /// offset 5), `live` (live numbers every ms, until stopped), `silent` (a live
-/// source that never sends), `jitter`, `fail` (errors on every 7th),
+/// source that never sends), `sparse` (stamps 0 and 2 s), `jitter`, `fail` (errors on every 7th),
 /// `boom` (panics), `record` (two inputs), `slow` (1 ms per message).
 fn fixture() -> Fixture {
     let seen: Seen = Arc::default();
@@ -155,6 +157,16 @@ fn fixture() -> Fixture {
         .unwrap();
     registry
         .add(descriptor("live", NodeKind::Source { live: true }, vec![], out(), numbers(0, 1, 0, true, &unshared)))
+        .unwrap();
+    let sparse_sent = Arc::new(AtomicU64::new(0));
+    registry
+        .add(descriptor(
+            "sparse",
+            NodeKind::Source { live: false },
+            vec![],
+            out(),
+            numbers(2, 2_000_000_000, 0, false, &sparse_sent),
+        ))
         .unwrap();
     registry
         .add(descriptor(
@@ -226,7 +238,7 @@ fn fixture() -> Fixture {
     registry
         .add(record("slow", Duration::from_micros(200), &seen, Some((sent.clone(), max_in_flight.clone()))))
         .unwrap();
-    Fixture { registry, seen, sent, max_in_flight }
+    Fixture { registry, seen, sent, max_in_flight, sparse_sent }
 }
 
 fn plan(registry: &Registry, graph: &str) -> flow_engine::Plan {
@@ -476,6 +488,42 @@ fn a_silent_live_input_does_not_stall_the_merge() {
     let sink = report.node("sink").unwrap();
     assert!(sink.messages_in > 10, "only {} messages got through", sink.messages_in);
     assert!(sink.lateness_skips > 0, "moving on must be counted");
+}
+
+/// Runs `src` and `sparse` paced into `record`, `sparse` through `slow_path`
+/// (its output's name), and checks that the merge did not wait for
+/// `sparse`'s second message: `sparse` sends stamp 0, then 2 s in real time
+/// later, stamp 2 s. All of `src` (stamps below 0.1 ms) sorts between the two.
+fn check_the_merge_does_not_wait_for_the_sparse_input(nodes: &str, slow_path: &str) {
+    let f = fixture();
+    let graph = format!(
+        "[nodes.fast]\nop = \"src\"\n[nodes.slow]\nop = \"sparse\"\n{nodes}\n[nodes.sink]\nop = \"record\"\ninputs.a = \"fast.out\"\ninputs.b = \"{slow_path}\"\n"
+    );
+    let running =
+        flow_engine::start(&plan(&f.registry, &graph), &RunOptions { speed: Some(1.0), ..Default::default() }).unwrap();
+    let before_the_second = 10_001;
+    while f.seen.lock().unwrap().len() < before_the_second {
+        assert!(f.sparse_sent.load(Ordering::SeqCst) < 2, "the merge waited for the paced source's next message");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    assert!(running.wait().failures.is_empty());
+    let seen = f.seen.lock().unwrap();
+    assert_eq!(seen.len(), 10_002);
+    assert!(seen.windows(2).all(|w| w[0].1 <= w[1].1), "still in timestamp order");
+}
+
+#[test]
+fn a_paced_source_tells_merges_its_next_stamp_before_it_waits_for_it() {
+    check_the_merge_does_not_wait_for_the_sparse_input("", "slow.out");
+}
+
+#[test]
+fn a_transform_waiting_for_input_passes_on_how_far_its_inputs_have_got() {
+    // Two transforms between `sparse` and the merge: their watermarks follow
+    // their inputs' while they wait, so the merge need not wait for their next output.
+    let nodes =
+        "[nodes.a]\nop = \"jitter\"\ninputs.in = \"slow.out\"\n[nodes.b]\nop = \"jitter\"\ninputs.in = \"a.out\"\n";
+    check_the_merge_does_not_wait_for_the_sparse_input(nodes, "b.out");
 }
 
 #[test]

@@ -227,6 +227,11 @@ impl Transform for PluginNode {
     fn finish(&mut self, out: &mut Outputs) -> Result<(), NodeError> {
         self.call(None, Some(out))
     }
+
+    /// A plugin stamps its outputs itself.
+    fn sends_input_stamps(&self) -> bool {
+        false
+    }
 }
 
 impl Sink for PluginNode {

@@ -14,8 +14,8 @@ use std::sync::Arc;
 
 use flow_engine::payload::{GpsFix, Pose};
 use flow_engine::{
-    BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
-    PortType, Ports, Problems, Timestamp, Transform,
+    BuildContext, BuildError, BuiltinOperator, Header, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload,
+    PortSpec, PortType, Ports, Problems, Timestamp, Transform,
 };
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use schemars::JsonSchema;
@@ -211,7 +211,7 @@ struct Fuser {
     /// Declination, radians east, once known.
     declination: Option<f64>,
     /// Frames waiting for the phone to catch up: stamp and VO motion.
-    frames: VecDeque<(Timestamp, Isometry3<f64>)>,
+    frames: VecDeque<(Header, Isometry3<f64>)>,
     /// Recent phone orientations on the camera clock (magnetic north).
     orientations: VecDeque<(i64, UnitQuaternion<f64>)>,
     /// The newest fix not yet applied to a frame: camera-clock stamp, ENU, accuracy.
@@ -253,9 +253,10 @@ impl Fuser {
         Ok(frame)
     }
 
-    /// Emits a fused pose, and where the local frame is placed, its position as a fix.
-    fn send(&self, out: &mut Outputs, stamp: Timestamp, pose: Isometry3<f64>) -> Result<(), NodeError> {
-        out.send_at(Out::Pose, stamp, Payload::Pose(Arc::new(Pose { transform: pose, frame: "enu".into() })))?;
+    /// Emits a fused pose stamped like `of` (capture time and origin), and
+    /// where the local frame is placed, its position as a fix.
+    fn send(&self, out: &mut Outputs, of: &Header, pose: Isometry3<f64>) -> Result<(), NodeError> {
+        out.send_as(Out::Pose, of, Payload::Pose(Arc::new(Pose { transform: pose, frame: "enu".into() })))?;
         if let Some(frame) = &self.frame {
             let t = pose.translation.vector;
             let (latitude_deg, longitude_deg, altitude_m) = frame.to_geodetic(t.x, t.y, t.z);
@@ -267,14 +268,15 @@ impl Fuser {
                 speed_mps: None,
                 bearing_deg: None,
             };
-            out.send_at(Out::Fix, stamp, Payload::Gps(Arc::new(fix)))?;
+            out.send_as(Out::Fix, of, Payload::Gps(Arc::new(fix)))?;
         }
         Ok(())
     }
 
     /// Emits every waiting frame the phone has caught up with (all of them when `flush`).
     fn drain(&mut self, out: &mut Outputs, flush: bool) -> Result<(), NodeError> {
-        while let Some(&(stamp, motion)) = self.frames.front() {
+        while let Some(&(header, motion)) = self.frames.front() {
+            let stamp = header.stamp;
             let caught_up = self.orientations.back().is_some_and(|(s, _)| *s >= stamp.nanos);
             // Without a declination the phone's heading is magnetic: wait for the first fix.
             let georeferenced = self.declination.is_some() || !self.waits_for_fix;
@@ -288,7 +290,7 @@ impl Fuser {
             }
             let input = FrameInput { motion, phone: self.phone_at(stamp.nanos), fix };
             let pose = self.estimator.frame(&input);
-            self.send(out, stamp, pose)?;
+            self.send(out, &header, pose)?;
             // Orientations older than this frame's neighbours are no longer needed.
             while self.orientations.len() > 2 && self.orientations[1].0 <= stamp.nanos {
                 self.orientations.pop_front();
@@ -309,7 +311,7 @@ fn mount(pitch_deg: f64, yaw_deg: f64, roll_deg: f64) -> UnitQuaternion<f64> {
 impl Transform for Fuser {
     fn process(&mut self, input: usize, msg: &Message, out: &mut Outputs) -> Result<(), NodeError> {
         match (&msg.payload, In::of(input)?) {
-            (Payload::Pose(motion), In::Motion) => self.frames.push_back((msg.header.stamp, motion.transform)),
+            (Payload::Pose(motion), In::Motion) => self.frames.push_back((msg.header, motion.transform)),
             (Payload::Orientation(o), In::Orientation) => {
                 self.orientations.push_back((msg.header.stamp.nanos - self.offset_ns, o.rotation));
             }
@@ -323,7 +325,7 @@ impl Transform for Fuser {
                     let rotation = self.phone_at(t).unwrap_or_else(UnitQuaternion::identity);
                     let pose = Isometry3::from_parts(Translation3::from(position), rotation);
                     let stamp = Timestamp { nanos: t, ..msg.header.stamp };
-                    self.send(out, stamp, pose)?;
+                    self.send(out, &Header { stamp, ..msg.header }, pose)?;
                 }
                 self.fix = Some((t, position, fix.accuracy_m));
             }
@@ -333,6 +335,11 @@ impl Transform for Fuser {
             self.drain(out, false)?;
         }
         Ok(())
+    }
+
+    /// Frames wait for the phone and go out with their own stamps.
+    fn sends_input_stamps(&self) -> bool {
+        false
     }
 
     fn finish(&mut self, out: &mut Outputs) -> Result<(), NodeError> {

@@ -99,6 +99,10 @@ pub struct PhoneCounts {
     pub refused: u64,
     /// Connections closed for silence.
     pub timed_out: u64,
+    /// Samples that arrived more than `max_delay_ms` after they were taken,
+    /// stamped at the latest time promised to the graph instead.
+    #[serde(default)]
+    pub late: u64,
 }
 
 impl MessageKind for PhoneStatus {

@@ -61,6 +61,13 @@ pub struct PhoneTcp {
     /// End the stream once no phone has been connected for this long, s; 0: run until stopped.
     #[schemars(range(min = 0.0))]
     pub idle_exit_s: f64,
+    /// How long after it was taken a sample may arrive and keep its stamp, ms.
+    /// The graph is told that nothing older will come, so merges downstream
+    /// (fusion, recorders) wait at most this long for the phone, not for its
+    /// next sample (GPS: a second). A later sample is counted (`late`) and
+    /// stamped at that promise.
+    #[schemars(range(min = 0.0, max = 10000.0))]
+    pub max_delay_ms: f64,
 }
 
 impl Default for PhoneTcp {
@@ -74,6 +81,7 @@ impl Default for PhoneTcp {
             idle_timeout_s: 10.0,
             queue: 4096,
             idle_exit_s: 0.0,
+            max_delay_ms: 50.0,
         }
     }
 }
@@ -143,6 +151,7 @@ struct Shared {
     dropped: AtomicU64,
     refused: AtomicU64,
     timed_out: AtomicU64,
+    late: AtomicU64,
     /// Connections open per peer address.
     per_address: Mutex<HashMap<IpAddr, usize>>,
 }
@@ -177,6 +186,7 @@ struct PhoneServer {
     shared: Arc<Shared>,
     threads: Vec<JoinHandle<()>>,
     devices: HashMap<u64, Device>,
+    /// The latest stamp sent or promised: no sample is stamped before it.
     last_stamp: i64,
     idle_since: Instant,
 }
@@ -335,6 +345,7 @@ impl PhoneServer {
             dropped: s.dropped.load(Ordering::Relaxed),
             refused: s.refused.load(Ordering::Relaxed),
             timed_out: s.timed_out.load(Ordering::Relaxed),
+            late: s.late.load(Ordering::Relaxed),
         }
     }
 
@@ -384,7 +395,11 @@ impl PhoneServer {
                     let name = device.name.clone();
                     self.status(out, PhoneStatus::Clock { device: name, offset_ms: offset as f64 / 1e6 })?;
                 }
-                // Stamps must not go back: a late-estimated offset or another phone's clock could.
+                // Stamps must not go back: a late sample, a late-estimated
+                // offset or another phone's clock could.
+                if stamp < self.last_stamp {
+                    self.shared.late.fetch_add(1, Ordering::Relaxed);
+                }
                 let stamp = Timestamp { nanos: stamp.max(self.last_stamp), clock: Clock::Host };
                 self.last_stamp = stamp.nanos;
                 let (port, payload) = match sample {
@@ -424,6 +439,9 @@ impl PhoneServer {
         }
     }
 }
+
+/// How often the graph hears how far the phones' time has got, at the least.
+const PROMISE_EVERY: Duration = Duration::from_millis(10);
 
 impl Source for PhoneServer {
     fn start(&mut self, _stop: &StopToken) -> Result<(), NodeError> {
@@ -504,7 +522,13 @@ impl Source for PhoneServer {
     }
 
     fn produce(&mut self, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
-        match self.receiver.recv_timeout(Duration::from_millis(50)) {
+        // Samples still on their way are at most `max_delay_ms` old.
+        let promised = engine_now_ns() as i64 - (self.config.max_delay_ms * 1e6) as i64;
+        if promised > self.last_stamp {
+            self.last_stamp = promised;
+            out.advance(promised);
+        }
+        match self.receiver.recv_timeout(PROMISE_EVERY) {
             Ok(event) => {
                 self.handle(event, out)?;
                 Ok(SourceStatus::Continue)

@@ -14,7 +14,7 @@ pub use crate::block_match::PreFilter;
 use crate::block_match::{BlockMatchError, BlockMatchParams, BlockMatcher};
 use crate::cv::{gray_mat, gray_view};
 
-use super::{Matcher, Window, check_window, matcher_inputs, matcher_outputs};
+use super::{Matcher, Window, check_window, matcher_inputs, matcher_outputs, share_cores};
 
 /// Which implementation of the block matcher runs.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
@@ -77,13 +77,14 @@ pub struct StereoBm {
     /// flow's implementation (`native`) or OpenCV's (`opencv`).
     pub engine: BmEngine,
     /// Row bands the native matcher computes at once, each on its own thread
-    /// (OpenCV's uses OpenCV's thread pool instead).
-    #[schemars(range(min = 1, max = 64))]
+    /// (OpenCV's uses OpenCV's thread pool instead); 0: the node's share of
+    /// the cores (cores / workers: 2 with one worker on two cores, 1 with two).
+    #[schemars(range(min = 0, max = 64))]
     pub threads: usize,
 }
 
 impl Default for StereoBm {
-    /// OpenCV's defaults, flow's matcher on one thread.
+    /// OpenCV's defaults, flow's matcher on the node's share of the cores.
     fn default() -> Self {
         Self {
             num_disparities: 64,
@@ -101,7 +102,7 @@ impl Default for StereoBm {
             roi1: [0; 4],
             roi2: [0; 4],
             engine: BmEngine::Native,
-            threads: 1,
+            threads: 0,
         }
     }
 }
@@ -124,9 +125,7 @@ impl BuiltinOperator for StereoBm {
         problems.require(self.pre_filter_size % 2 == 1, || {
             BuildError::param("pre_filter_size", "`pre_filter_size` must be odd")
         });
-        problems.require((1..=64).contains(&self.threads), || {
-            BuildError::param("threads", "`threads` must be between 1 and 64")
-        });
+        problems.require(self.threads <= 64, || BuildError::param("threads", "`threads` must be at most 64"));
         problems.finish()?;
         if self.engine == BmEngine::Native {
             if self.disp12_max_diff >= 0 {
@@ -145,11 +144,13 @@ impl BuiltinOperator for StereoBm {
         Ok(())
     }
 
-    fn build(self, _ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+    fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        share_cores(ctx)?;
         let window = self.window();
         if self.engine == BmEngine::Native {
-            let matcher = BlockMatcher::new(self.block_match_params(), self.threads)
-                .map_err(|e| BuildError::new(e.to_string()))?;
+            let threads = if self.threads == 0 { ctx.threads } else { self.threads };
+            let matcher =
+                BlockMatcher::new(self.block_match_params(), threads).map_err(|e| BuildError::new(e.to_string()))?;
             return Ok(NodeImpl::Transform(Box::new(NativeMatcher { matcher, window })));
         }
         let matcher = self.matcher().map_err(|e| BuildError::new(format!("OpenCV refused the parameters: {e}")))?;

@@ -10,7 +10,9 @@ pub mod sgbm;
 use std::sync::Arc;
 
 use flow_engine::payload::{Disparity, Image, PixelFormat, StereoPair};
-use flow_engine::{BuildError, Message, NodeError, Outputs, Payload, PortSpec, PortType, Problems, Transform};
+use flow_engine::{
+    BuildContext, BuildError, Message, NodeError, Outputs, Payload, PortSpec, PortType, Problems, Transform,
+};
 use opencv::calib3d::StereoMatcherTrait;
 use opencv::core::CV_16SC1;
 
@@ -99,4 +101,13 @@ impl<M: StereoMatcherTrait + Send> Transform for Matcher<M> {
 /// Sets how many threads OpenCV's parallel loops use (process-wide; 0 = OpenCV's default).
 pub fn set_opencv_threads(threads: i32) -> Result<(), NodeError> {
     Ok(opencv::core::set_num_threads(threads)?)
+}
+
+/// Gives OpenCV's parallel loops the node's share of the cores
+/// ([`BuildContext::threads`]), so that OpenCV's pool and the engine's
+/// workers do not compete for the same cores. The setting is process-wide:
+/// every OpenCV node of a run asks for the same.
+pub(crate) fn share_cores(ctx: &BuildContext) -> Result<(), BuildError> {
+    let threads = i32::try_from(ctx.threads).unwrap_or(i32::MAX);
+    set_opencv_threads(threads).map_err(|e| BuildError::new(format!("setting OpenCV's threads: {e}")))
 }

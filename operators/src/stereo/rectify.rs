@@ -79,6 +79,7 @@ impl BuiltinOperator for Rectify {
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        super::share_cores(ctx)?;
         let calibration = self.load(ctx)?;
         let maps = Maps::new(&calibration, self.scale)
             .map_err(|e| BuildError::new(format!("computing the rectification maps: {e}")))?;

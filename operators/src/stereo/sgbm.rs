@@ -103,7 +103,8 @@ impl BuiltinOperator for StereoSgbm {
         problems.finish()
     }
 
-    fn build(self, _ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+    fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        super::share_cores(ctx)?;
         let mode = match self.mode {
             SgbmMode::Sgbm => opencv::calib3d::StereoSGBM_MODE_SGBM,
             SgbmMode::Hh => opencv::calib3d::StereoSGBM_MODE_HH,

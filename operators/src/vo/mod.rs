@@ -181,6 +181,7 @@ impl BuiltinOperator for StereoVo {
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        crate::stereo::share_cores(ctx)?;
         let fallback = self.geometry(ctx)?;
         let tracker = TrackerConfig {
             fast_threshold: self.fast_threshold,
