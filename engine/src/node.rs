@@ -230,15 +230,19 @@ impl Outputs {
     }
 
     /// Sends `payload` on output `port` with capture time `stamp` (for sources,
-    /// and for operators that make new timestamps).
+    /// and for operators that make new timestamps). A paced source waits here
+    /// until the stamp is due; if the run stops first, nothing is sent.
     pub fn send_at(&mut self, port: impl PortIndex, stamp: Timestamp, payload: Payload) -> Result<(), SendError> {
         if self.pacer.is_some() {
             // A paced source knows its next stamp before it is due: saying so
             // lets merges downstream deliver what sorts before it meanwhile.
             self.advance(stamp.nanos);
         }
-        if let Some(pacer) = &mut self.pacer {
-            pacer.wait_until_due(stamp.nanos);
+        if let Some(pacer) = &mut self.pacer
+            && !pacer.wait_until_due(stamp.nanos)
+        {
+            // The run stopped before the message was due: a replay stops where it was.
+            return Ok(());
         }
         let origin = self.current.map_or_else(engine_now_ns, |(_, origin)| origin);
         self.emit(port.index(), stamp, origin, payload)

@@ -190,7 +190,7 @@ pub fn start(plan: &Plan, options: &RunOptions) -> Result<Running, StartError> {
         let merge = Merge::new(node_inputs);
         match node {
             NodeImpl::Source(source) => {
-                let pacer = options.speed.filter(|_| !planned.live).map(Pacer::new);
+                let pacer = options.speed.filter(|_| !planned.live).map(|speed| Pacer::new(speed, stop.clone()));
                 let outputs = Outputs::new(ports, watermarks[id].clone(), pacer);
                 let counter = Arc::new(AtomicU64::new(0));
                 sent.push(counter.clone());
