@@ -72,20 +72,13 @@ impl MergeInput {
         if self.head.is_some() || self.done || self.unordered {
             return false;
         }
-        // Ask to be woken by the producer's next watermark, then read it, then
-        // look at the queue again: the producer raises its watermark before
-        // queueing and checks the request after, so nothing slips between.
-        self.edge.wants_watermark.store(true, Ordering::SeqCst);
-        let watermark = self.watermark.load(Ordering::SeqCst);
-        self.refill();
+        let watermark = self.watch();
         match &self.head {
             Some(head) => (head.header.stamp.nanos, my_index) < (stamp, index),
             None => !self.done && (watermark < stamp || (watermark == stamp && my_index < index)),
         }
     }
-}
 
-impl MergeInput {
     /// The smallest stamp this input may still deliver (`None`: it has
     /// ended), and whether it took a head to know.
     fn settled(&mut self) -> (Option<i64>, bool) {
@@ -95,16 +88,23 @@ impl MergeInput {
         if let Some(head) = &self.head {
             return (Some(head.header.stamp.nanos), false);
         }
-        // The order of may_precede: ask to be woken, read the watermark, then
-        // look at the queue, so a message queued meanwhile is seen.
-        self.edge.wants_watermark.store(true, Ordering::SeqCst);
-        let watermark = self.watermark.load(Ordering::SeqCst);
-        self.refill();
+        let watermark = self.watch();
         match &self.head {
             Some(head) => (Some(head.header.stamp.nanos), true),
             None if self.done => (None, false),
             None => (Some(watermark), false),
         }
+    }
+
+    /// For an input without a head: the producer's watermark, after asking to
+    /// be woken by its next one, then a look at the queue (which may take a
+    /// head). The producer raises its watermark before queueing and checks the
+    /// request after, so nothing slips between.
+    fn watch(&mut self) -> i64 {
+        self.edge.wants_watermark.store(true, Ordering::SeqCst);
+        let watermark = self.watermark.load(Ordering::SeqCst);
+        self.refill();
+        watermark
     }
 }
 
@@ -193,15 +193,15 @@ impl Merge {
     /// node that stamps its outputs with its inputs' sends nothing older.
     pub(crate) fn settled(&mut self) -> (Option<i64>, bool) {
         let mut arrived = false;
-        let mut settled: Option<i64> = None;
-        for input in &mut self.inputs {
-            let (stamp, took) = input.settled();
-            arrived |= took;
-            settled = match (settled, stamp) {
-                (Some(a), Some(b)) => Some(a.min(b)),
-                (a, b) => a.or(b),
-            };
-        }
+        let settled = self
+            .inputs
+            .iter_mut()
+            .filter_map(|input| {
+                let (stamp, took) = input.settled();
+                arrived |= took;
+                stamp
+            })
+            .min();
         (settled, arrived)
     }
 
