@@ -251,3 +251,25 @@ fn a_quiet_phone_does_not_hold_back_a_merge_with_a_faster_input() {
     assert_eq!(log["messages_in"], 20, "{log}");
     assert_eq!(log["lateness_skips"], 0, "no tick waited for the phone: {log}");
 }
+
+#[test]
+fn a_sample_later_than_max_delay_is_counted_and_keeps_the_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = test_port(7);
+    let server = phone_server(dir.path(), "127.0.0.1", port, "max_delay_ms = 50");
+    let mut phone = connect(port);
+    writeln!(phone, r#"{{"type":"gps","t":1000000000,"lat":-29.72,"lon":-53.71}}"#).unwrap();
+    // Taken 10 ms after the first by the phone's clock, but arriving 300 ms
+    // later: past the 50 ms the graph was promised.
+    std::thread::sleep(Duration::from_millis(300));
+    writeln!(phone, r#"{{"type":"gps","t":1010000000,"lat":-29.72,"lon":-53.71}}"#).unwrap();
+    drop(phone);
+    let (fixes, counts) = end_counts(server, dir.path());
+    assert_eq!(fixes, 2, "a late sample is kept: {counts}");
+    assert_eq!(counts["late"], 1, "{counts}");
+    let records: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out.json")).unwrap()).unwrap();
+    let stamps: Vec<i64> =
+        records.iter().filter(|r| r["input"] == "in0").map(|r| r["stamp_ns"].as_i64().unwrap()).collect();
+    assert!(stamps[1] - stamps[0] >= 200_000_000, "stamped at the promise, not 10 ms after the first: {stamps:?}");
+}
