@@ -45,7 +45,8 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sources::images::ImagesReplay>();
     #[cfg(feature = "v4l")]
     registry.register::<capture::v4l2::V4l2Stereo>();
-    registry.register::<phone::server::PhoneTcp>();
+    registry.register::<phone::tcp::PhoneTcp>();
+    registry.register::<phone::web::PhoneWeb>();
     registry.register::<phone::send::PhoneSend>();
     registry.register::<sim::SimRig>();
     registry.register::<transforms::density::DensityFilter>();

@@ -63,6 +63,10 @@ pub enum PhoneStatus {
         device: String,
         /// Host minus phone clock, ms.
         offset_ms: f64,
+        /// How far off the offset may be, ms, where the transport measured it
+        /// (half the least round trip, `phone.web`).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        uncertainty_ms: Option<f64>,
     },
     /// A phone went away.
     Disconnected {
@@ -103,6 +107,10 @@ pub struct PhoneCounts {
     /// stamped at the latest time promised to the graph instead.
     #[serde(default)]
     pub late: u64,
+    /// Requests for something the server does not serve (`phone.web`: wrong
+    /// paths and methods, failed upgrades and TLS handshakes).
+    #[serde(default)]
+    pub bad_requests: u64,
 }
 
 impl MessageKind for PhoneStatus {

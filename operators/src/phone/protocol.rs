@@ -41,8 +41,47 @@ pub enum Sample {
         speed_mps: Option<f64>,
         /// Bearing from true north, degrees.
         bearing_deg: Option<f64>,
+        /// NMEA only: when the fix was taken, on the satellites' clock.
+        utc: Option<UtcTime>,
+    },
+    /// NMEA GSA: the dilution of precision of the fixes that follow.
+    Dilution {
+        /// Horizontal dilution of precision.
+        hdop: f64,
+    },
+    /// NMEA VTG: course and speed over ground, for the fixes that follow.
+    Course {
+        /// Ground speed, m/s.
+        speed_mps: Option<f64>,
+        /// Course from true north, degrees.
+        bearing_deg: Option<f64>,
+    },
+    /// NMEA ZDA: the date and time, UTC.
+    Date {
+        /// The time: the date included.
+        utc: UtcTime,
     },
 }
+
+/// A UTC time as NMEA gives it: always the time of day, the date where the
+/// sentence carries one (RMC, ZDA).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct UtcTime {
+    /// Since midnight, ns.
+    pub of_day_ns: i64,
+    /// Days since 1970-01-01.
+    pub days: Option<i64>,
+}
+
+impl UtcTime {
+    /// Nanoseconds since the Unix epoch, given the date.
+    pub fn unix_ns(self, days: i64) -> i64 {
+        days * DAY_NS + self.of_day_ns
+    }
+}
+
+/// One day, ns.
+pub const DAY_NS: i64 = 86_400_000_000_000;
 
 /// The sensors the protocol carries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -69,7 +108,8 @@ pub enum ParseError {
     /// An NMEA sentence whose checksum does not match.
     #[error("NMEA checksum mismatch")]
     Checksum,
-    /// A sentence type the protocol does not use (not GGA or RMC).
+    /// A sentence type the protocol does not use (GSV, ...), or one that
+    /// says the receiver has no fix: valid, and of no use.
     #[error("unsupported NMEA sentence `{0}`")]
     Unsupported(String),
 }
@@ -155,6 +195,7 @@ pub fn parse_line(line: &str) -> Result<Sample, ParseError> {
                 accuracy_m: accuracy.transpose()?,
                 speed_mps: speed.transpose()?,
                 bearing_deg: bearing.map(|b| finite(b, "bearing")).transpose()?,
+                utc: None,
             })
         }
         _ => {
@@ -209,7 +250,48 @@ fn nmea_angle(value: &str, hemisphere: &str, degree_digits: usize) -> Result<f64
     }
 }
 
-/// GGA and RMC sentences (any talker: GP, GN, GL, ...), checksum verified when present.
+/// `hhmmss` or `hhmmss.sss` to ns since midnight.
+fn nmea_time(value: &str) -> Result<i64, ParseError> {
+    let bad = || malformed("bad NMEA time of day");
+    let (whole, fraction) = value.split_once('.').unwrap_or((value, ""));
+    if whole.len() != 6 || !whole.bytes().all(|b| b.is_ascii_digit()) || !fraction.bytes().all(|b| b.is_ascii_digit()) {
+        return Err(bad());
+    }
+    let part = |range: std::ops::Range<usize>| whole[range].parse::<i64>().map_err(|_| bad());
+    let (h, m, s) = (part(0..2)?, part(2..4)?, part(4..6)?);
+    // 60 s: a leap second.
+    if h > 23 || m > 59 || s > 60 {
+        return Err(bad());
+    }
+    let digits = &fraction[..fraction.len().min(9)];
+    let nanos = if digits.is_empty() {
+        0
+    } else {
+        digits.parse::<i64>().map_err(|_| bad())? * 10i64.pow(9 - digits.len() as u32)
+    };
+    Ok(((h * 60 + m) * 60 + s) * 1_000_000_000 + nanos)
+}
+
+/// Days since 1970-01-01 of a calendar date (proleptic Gregorian), if it is one.
+fn days_from_civil(year: i64, month: i64, day: i64) -> Result<i64, ParseError> {
+    let leap = year % 4 == 0 && (year % 100 != 0 || year % 400 == 0);
+    let month_days = [31, if leap { 29 } else { 28 }, 31, 30, 31, 30, 31, 31, 30, 31, 30, 31];
+    if !(1..=12).contains(&month) || day < 1 || day > month_days[(month - 1) as usize] || !(1980..=2200).contains(&year)
+    {
+        return Err(malformed("bad NMEA date"));
+    }
+    // Howard Hinnant's days_from_civil: years start in March, so the leap day ends one.
+    let y = if month <= 2 { year - 1 } else { year };
+    let era = y.div_euclid(400);
+    let year_of_era = y - era * 400;
+    let day_of_year = (153 * ((month + 9) % 12) + 2) / 5 + day - 1;
+    let day_of_era = year_of_era * 365 + year_of_era / 4 - year_of_era / 100 + day_of_year;
+    Ok(era * 146_097 + day_of_era - 719_468)
+}
+
+/// GGA, RMC and GLL (positions), VTG (course and speed), GSA (HDOP) and
+/// ZDA (date) sentences from any talker (GP, GN, GL, ...), checksum verified
+/// when present.
 fn parse_nmea(line: &str) -> Result<Sample, ParseError> {
     let body = &line[1..];
     let body = match body.rsplit_once('*') {
@@ -225,40 +307,120 @@ fn parse_nmea(line: &str) -> Result<Sample, ParseError> {
     let fields: Vec<&str> = body.split(',').collect();
     let name = fields[0];
     let kind = name.get(2..).unwrap_or_default();
-    let number = |i: usize| fields.get(i).filter(|f| !f.is_empty()).and_then(|f| f.parse::<f64>().ok());
     let field = |i: usize| fields.get(i).copied().unwrap_or_default();
+    let number = |i: usize| -> Result<Option<f64>, ParseError> {
+        match field(i) {
+            "" => Ok(None),
+            text => text
+                .parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .map(Some)
+                .ok_or_else(|| malformed(format!("bad number in {kind}"))),
+        }
+    };
+    let time = |i: usize| -> Result<Option<i64>, ParseError> {
+        match field(i) {
+            "" => Ok(None),
+            text => nmea_time(text).map(Some),
+        }
+    };
+    let no_fix = || ParseError::Unsupported(format!("{kind} without a fix"));
+    let fix = |lat: usize, lon: usize, utc: Option<UtcTime>| -> Result<Sample, ParseError> {
+        Ok(Sample::Fix {
+            device_ns: None,
+            latitude_deg: nmea_angle(field(lat), field(lat + 1), 2)?,
+            longitude_deg: nmea_angle(field(lon), field(lon + 1), 3)?,
+            altitude_m: None,
+            accuracy_m: None,
+            speed_mps: None,
+            bearing_deg: None,
+            utc,
+        })
+    };
+    let of_day = |i: usize| -> Result<Option<UtcTime>, ParseError> {
+        Ok(time(i)?.map(|of_day_ns| UtcTime { of_day_ns, days: None }))
+    };
     match kind {
         "GGA" => {
             if field(6) == "0" || field(6).is_empty() {
-                return Err(malformed("GGA without a fix"));
+                return Err(no_fix());
             }
-            Ok(Sample::Fix {
-                device_ns: None,
-                latitude_deg: nmea_angle(field(2), field(3), 2)?,
-                longitude_deg: nmea_angle(field(4), field(5), 3)?,
-                altitude_m: number(9),
-                // HDOP times a typical 5 m user range error: a rough 1-sigma.
-                accuracy_m: number(8).map(|hdop| hdop * 5.0),
-                speed_mps: None,
-                bearing_deg: None,
-            })
+            let mut sample = fix(2, 4, of_day(1)?)?;
+            if let Sample::Fix { altitude_m, accuracy_m, .. } = &mut sample {
+                *altitude_m = number(9)?;
+                *accuracy_m = number(8)?.map(hdop_to_accuracy);
+            }
+            Ok(sample)
         }
         "RMC" => {
             if field(2) != "A" {
-                return Err(malformed("RMC without a valid fix"));
+                return Err(no_fix());
             }
-            Ok(Sample::Fix {
-                device_ns: None,
-                latitude_deg: nmea_angle(field(3), field(4), 2)?,
-                longitude_deg: nmea_angle(field(5), field(6), 3)?,
-                altitude_m: None,
-                accuracy_m: None,
-                speed_mps: number(7).map(|knots| knots * 0.514_444),
-                bearing_deg: number(8),
-            })
+            let date = field(9);
+            let days = match date.len() {
+                0 => None,
+                6 if date.bytes().all(|b| b.is_ascii_digit()) => {
+                    let part = |r: std::ops::Range<usize>| date[r].parse::<i64>().unwrap_or_default();
+                    // Two-digit years: GPS began in 1980.
+                    let year = part(4..6) + if part(4..6) >= 80 { 1900 } else { 2000 };
+                    Some(days_from_civil(year, part(2..4), part(0..2))?)
+                }
+                _ => return Err(malformed("bad RMC date")),
+            };
+            let utc = time(1)?.map(|of_day_ns| UtcTime { of_day_ns, days });
+            let mut sample = fix(3, 5, utc)?;
+            if let Sample::Fix { speed_mps, bearing_deg, .. } = &mut sample {
+                *speed_mps = number(7)?.map(knots_to_mps);
+                *bearing_deg = number(8)?;
+            }
+            Ok(sample)
+        }
+        "GLL" => {
+            if field(6) != "A" {
+                return Err(no_fix());
+            }
+            fix(1, 3, of_day(5)?)
+        }
+        "VTG" => {
+            // NMEA 2.3 marks each value with its unit (T, M, N, K) and adds a mode; N: not valid.
+            if field(9) == "N" {
+                return Err(no_fix());
+            }
+            let (bearing, knots, kmh) = if field(2) == "T" { (1, 5, 7) } else { (1, 3, 4) };
+            let speed = match number(kmh)? {
+                Some(kmh) => Some(kmh / 3.6),
+                None => number(knots)?.map(knots_to_mps),
+            };
+            Ok(Sample::Course { speed_mps: speed.filter(|s| *s >= 0.0), bearing_deg: number(bearing)? })
+        }
+        "GSA" => {
+            if field(2) == "1" || field(2).is_empty() {
+                return Err(no_fix());
+            }
+            // Mode, fix type, twelve satellite slots, then PDOP, HDOP, VDOP.
+            match number(16)? {
+                Some(hdop) if hdop > 0.0 => Ok(Sample::Dilution { hdop }),
+                _ => Err(no_fix()),
+            }
+        }
+        "ZDA" => {
+            let of_day_ns = time(1)?.ok_or_else(|| malformed("ZDA without a time"))?;
+            let part = |i: usize| field(i).parse::<i64>().map_err(|_| malformed("bad ZDA date"));
+            let days = days_from_civil(part(4)?, part(3)?, part(2)?)?;
+            Ok(Sample::Date { utc: UtcTime { of_day_ns, days: Some(days) } })
         }
         _ => Err(ParseError::Unsupported(name.chars().take(8).collect())),
     }
+}
+
+/// HDOP times a typical 5 m user range error: a rough 1-sigma.
+pub fn hdop_to_accuracy(hdop: f64) -> f64 {
+    hdop * 5.0
+}
+
+fn knots_to_mps(knots: f64) -> f64 {
+    knots * 0.514_444
 }
 
 #[cfg(test)]
