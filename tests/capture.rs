@@ -251,20 +251,32 @@ inputs.in1 = { from = "b.status", capacity = 64 }
 fn phone(port: u16, seconds: f64) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
         let mut stream = connect(port);
-        let t0 = Instant::now();
-        let mut i = 0u64;
-        while t0.elapsed().as_secs_f64() < seconds {
-            let t = t0.elapsed().as_nanos();
-            let _ =
-                writeln!(stream, r#"{{"type":"rotation_vector","t":{t},"values":[0.5,-0.5,0.5,0.5],"accuracy":0.05}}"#);
-            if i % 50 == 0 {
-                let _ =
-                    writeln!(stream, r#"{{"type":"gps","t":{t},"lat":-29.72,"lon":-53.71,"alt":95.0,"accuracy":4.0}}"#);
-            }
-            i += 1;
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        phone_samples(seconds, |line| writeln!(stream, "{line}").is_ok());
     })
+}
+
+/// A phone as `phone.web`'s page is one: the same lines, one per WebSocket message.
+fn web_phone(port: u16, seconds: f64) -> std::thread::JoinHandle<()> {
+    std::thread::spawn(move || {
+        let stream = connect(port);
+        let (mut socket, _) = tungstenite::client(format!("ws://127.0.0.1:{port}/ws"), stream).expect("the upgrade");
+        phone_samples(seconds, |line| socket.send(tungstenite::Message::text(line)).is_ok());
+    })
+}
+
+/// A rotation vector every 20 ms and a fix every second, for `seconds`, each line to `send`.
+fn phone_samples(seconds: f64, mut send: impl FnMut(String) -> bool) {
+    let t0 = Instant::now();
+    let mut i = 0u64;
+    while t0.elapsed().as_secs_f64() < seconds {
+        let t = t0.elapsed().as_nanos();
+        let _ = send(format!(r#"{{"type":"rotation_vector","t":{t},"values":[0.5,-0.5,0.5,0.5],"accuracy":0.05}}"#));
+        if i % 50 == 0 {
+            let _ = send(format!(r#"{{"type":"gps","t":{t},"lat":-29.72,"lon":-53.71,"alt":95.0,"accuracy":4.0}}"#));
+        }
+        i += 1;
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 /// A shipped graph with test.cameras in place of its V4L2 cameras and the phone on `port`, ending on its own.
@@ -278,6 +290,9 @@ fn with_fake_rig(graph: &str, port: u16, seconds: f64) -> String {
     // The live view on any free port, so parallel tests do not collide on 8765.
     text.replace(cams, &fake)
         .replace("port = 5555", &format!("port = {port}\nidle_exit_s = 1.0"))
+        // phone.web on this machine only, its certificate kept with the test.
+        .replace("port = 8443", &format!("port = {port}\nidle_exit_s = 1.0\ncertificate_dir = \"cert\""))
+        .replace("bind = \"0.0.0.0\"", "bind = \"127.0.0.1\"")
         .replace("op = \"foxglove.live\"", "op = \"foxglove.live\"\nport = 0")
 }
 
@@ -333,7 +348,7 @@ fn the_live_graph_runs_the_pipeline_and_reports_latency() {
     assert!(sim.status.success(), "{}", stderr(&sim));
     let port = test_port(3);
     std::fs::write(dir.path().join("graphs/live.toml"), with_fake_rig("live.toml", port, 4.0)).unwrap();
-    let sender = phone(port, 4.0);
+    let sender = web_phone(port, 4.0);
     let output = flow_in(dir.path(), &["run", "--quiet", "--metrics", "metrics.json", "graphs/live.toml"]);
     sender.join().unwrap();
     assert!(output.status.success(), "{}", stderr(&output));

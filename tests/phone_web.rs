@@ -12,7 +12,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use common::{connect, python, python_mcap, stderr, test_port};
+use common::{connect, interrupt, python, python_mcap, test_port};
 use serde_json::{Value, json};
 
 /// Chromium's DevTools protocol over its WebSocket, one command at a time.
@@ -91,14 +91,6 @@ fn chromium(profile: &Path) -> Option<(Child, String)> {
 
 fn unix_now_ns() -> i64 {
     SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_nanos() as i64
-}
-
-/// Sends SIGINT (as Ctrl-C) and checks that the run stopped in order (128 + SIGINT, nothing else wrong).
-fn interrupt(child: Child) {
-    // SAFETY: kill(2) with a pid this test spawned and a valid signal number.
-    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
-    let output = child.wait_with_output().unwrap();
-    assert_eq!(output.status.code(), Some(130), "{}", stderr(&output));
 }
 
 fn flow_graph(dir: &Path, port: u16, extra: &str) -> Child {

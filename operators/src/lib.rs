@@ -47,6 +47,8 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<capture::v4l2::V4l2Stereo>();
     registry.register::<phone::tcp::PhoneTcp>();
     registry.register::<phone::web::PhoneWeb>();
+    registry.register::<phone::udp::PhoneUdp>();
+    registry.register::<phone::client::PhoneClient>();
     registry.register::<phone::send::PhoneSend>();
     registry.register::<sim::SimRig>();
     registry.register::<transforms::density::DensityFilter>();

@@ -125,3 +125,12 @@ pub fn distance(a: &[f64; 4], b: &[f64; 4]) -> f64 {
 pub fn path_length(positions: &[[f64; 4]]) -> f64 {
     positions.windows(2).map(|w| distance(&w[0], &w[1])).sum()
 }
+
+/// Sends SIGINT (as Ctrl-C) to a `flow run` and checks that it stopped in
+/// order: the exit code shells expect after the signal (128 + 2).
+pub fn interrupt(child: std::process::Child) {
+    // SAFETY: kill(2) with a pid this test spawned and a valid signal number.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let output = child.wait_with_output().unwrap();
+    assert_eq!(output.status.code(), Some(130), "{}", stderr(&output));
+}

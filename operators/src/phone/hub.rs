@@ -1,21 +1,18 @@
-//! What every phone server shares, whatever carries the samples: the source
-//! half (a bounded queue of samples, stamped on the host clock, sent on the
-//! same ports with the same statuses and counts) and the connection
-//! bookkeeping its transports' threads use (admission limits, one [`Link`]
-//! per phone).
+//! The source half every phone server shares, whatever carries the samples:
+//! a bounded queue of samples from the transport's threads, stamped on the
+//! host clock, sent on the same ports with the same statuses and counts; and
+//! the parameters all servers take.
 //!
-//! A transport (`phone.tcp`'s lines, `phone.web`'s WebSocket) only turns
-//! bytes into protocol lines and hands them to its [`Link`].
+//! A transport (`phone.tcp`'s lines, `phone.web`'s WebSocket, ...) only turns
+//! bytes into protocol lines and hands them to its [`Link`](super::link::Link).
 
 use std::collections::HashMap;
-use std::io::ErrorKind;
-use std::net::{IpAddr, SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::net::{IpAddr, SocketAddr};
+use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
+use crossbeam_channel::{Receiver, Sender, bounded};
 use flow_engine::message::engine_now_ns;
 use flow_engine::payload::{Acceleration, GpsFix, Orientation};
 use flow_engine::{
@@ -24,9 +21,10 @@ use flow_engine::{
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::messages::{Gyroscope, MagneticField, PhoneCounts, PhoneStatus};
+use super::link::{Event, LineFormat, Shared};
+use super::messages::{Gyroscope, MagneticField, PhoneStatus};
 use super::nmea_clock::NmeaClock;
-use super::protocol::{ParseError, Sample, SensorKind, parse_line};
+use super::protocol::{Sample, SensorKind};
 
 /// The parameters every phone server takes (flattened into each operator's own).
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
@@ -103,265 +101,24 @@ flow_engine::ports! {
     }
 }
 
-/// Counters the connection threads update.
-#[derive(Default)]
-pub struct Shared {
-    stop: AtomicBool,
-    connected: AtomicUsize,
-    connections: AtomicU64,
-    lines: AtomicU64,
-    malformed: AtomicU64,
-    unsupported: AtomicU64,
-    /// Messages longer than the transport's limit.
-    pub oversize: AtomicU64,
-    dropped: AtomicU64,
-    refused: AtomicU64,
-    /// Connections closed for silence.
-    pub timed_out: AtomicU64,
-    late: AtomicU64,
-    /// Requests for something the server does not serve.
-    pub bad_requests: AtomicU64,
-    /// Connections open per peer address.
-    per_address: Mutex<HashMap<IpAddr, usize>>,
-}
-
-impl Shared {
-    /// Whether the server is stopping: connection threads end.
-    pub fn stopping(&self) -> bool {
-        self.stop.load(Ordering::Relaxed)
-    }
-
-    fn counts(&self) -> PhoneCounts {
-        PhoneCounts {
-            connections: self.connections.load(Ordering::Relaxed),
-            lines: self.lines.load(Ordering::Relaxed),
-            malformed: self.malformed.load(Ordering::Relaxed),
-            unsupported: self.unsupported.load(Ordering::Relaxed),
-            oversize: self.oversize.load(Ordering::Relaxed),
-            dropped: self.dropped.load(Ordering::Relaxed),
-            refused: self.refused.load(Ordering::Relaxed),
-            timed_out: self.timed_out.load(Ordering::Relaxed),
-            late: self.late.load(Ordering::Relaxed),
-            bad_requests: self.bad_requests.load(Ordering::Relaxed),
-        }
-    }
-}
-
-/// What a connection thread reports, about its connection (numbered from 0).
-pub enum Event {
-    /// A phone connected from `peer`.
+/// The parameters of the servers that read lines (`phone.tcp`, `phone.udp`).
+#[derive(Debug, Clone, Default, Deserialize, Serialize, JsonSchema)]
+#[serde(default)]
+pub struct LineParams {
+    /// HyperIMU's CSV columns in the order of the app's sensor list (e.g.
+    /// `["timestamp", "rotation_vector", "linear_acceleration", "gps"]`);
+    /// empty: flow's JSON lines and NMEA (HyperIMU's JSON is read either way).
+    pub hyperimu_columns: Vec<String>,
+    #[serde(flatten)]
     #[allow(missing_docs)]
-    Connected { connection: u64, peer: String },
-    /// A sample arrived at `received_ns` on the host clock.
-    #[allow(missing_docs)]
-    Line { connection: u64, sample: Sample, received_ns: i64 },
-    /// The transport measured the phone's clock itself (round trips):
-    /// host minus phone, within `uncertainty_ns`.
-    #[allow(missing_docs)]
-    Clock { connection: u64, offset_ns: i64, uncertainty_ns: i64 },
-    /// The phone went away, and why.
-    #[allow(missing_docs)]
-    Disconnected { connection: u64, reason: String },
+    pub server: ServerParams,
 }
 
-/// The source has gone: the connection thread ends.
-pub struct Gone;
-
-/// An admitted connection: counted against the limits until dropped.
-pub struct Slot {
-    shared: Arc<Shared>,
-    ip: IpAddr,
-}
-
-impl Slot {
-    /// The server's counters.
-    pub fn shared(&self) -> &Shared {
-        &self.shared
+impl LineParams {
+    /// Checks the parameters: the address to listen on at `port`, and the line format.
+    pub fn check(&self, port: u16) -> Result<(SocketAddr, LineFormat), BuildError> {
+        Ok((self.server.address(port)?, LineFormat::from_hyperimu_columns(&self.hyperimu_columns)?))
     }
-}
-
-impl Drop for Slot {
-    fn drop(&mut self) {
-        self.shared.connected.fetch_sub(1, Ordering::SeqCst);
-        let mut per_address = self.shared.per_address.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(open) = per_address.get_mut(&self.ip) {
-            *open -= 1;
-            if *open == 0 {
-                per_address.remove(&self.ip);
-            }
-        }
-    }
-}
-
-/// How many connections the server takes.
-#[derive(Clone, Copy)]
-pub struct Admission {
-    max_connections: usize,
-    max_per_address: usize,
-}
-
-impl From<&ServerParams> for Admission {
-    fn from(params: &ServerParams) -> Self {
-        Self { max_connections: params.max_connections, max_per_address: params.max_per_address }
-    }
-}
-
-impl Admission {
-    /// A slot for a connection from `ip`, or why there is none.
-    fn admit(self, shared: &Arc<Shared>, ip: IpAddr) -> Result<Slot, &'static str> {
-        if shared.connected.load(Ordering::SeqCst) >= self.max_connections {
-            return Err("too many phones connected");
-        }
-        let mut per_address = shared.per_address.lock().unwrap_or_else(|p| p.into_inner());
-        let open = per_address.entry(ip).or_insert(0);
-        if *open >= self.max_per_address {
-            return Err("too many connections from this address");
-        }
-        *open += 1;
-        shared.connected.fetch_add(1, Ordering::SeqCst);
-        Ok(Slot { shared: shared.clone(), ip })
-    }
-}
-
-/// One phone, as its connection thread reports it to the source.
-pub struct Link {
-    connection: u64,
-    shared: Arc<Shared>,
-    events: Sender<Event>,
-    slot: Option<Slot>,
-    name: &'static str,
-}
-
-impl Link {
-    /// A phone connected through `slot`: counted and reported.
-    pub fn open(slot: Slot, peer: SocketAddr, events: Sender<Event>, name: &'static str) -> Link {
-        let shared = slot.shared.clone();
-        let connection = shared.connections.fetch_add(1, Ordering::Relaxed);
-        let _ = events.send_timeout(Event::Connected { connection, peer: peer.to_string() }, Duration::from_secs(1));
-        Link { connection, shared, events, slot: Some(slot), name }
-    }
-
-    /// The server's counters.
-    pub fn shared(&self) -> &Shared {
-        &self.shared
-    }
-
-    /// Parses one protocol line (a TCP line or a WebSocket message) and queues
-    /// its sample; refusals are counted (and the first ten logged).
-    pub fn deliver(&self, line: &[u8]) -> Result<(), Gone> {
-        if line.iter().all(u8::is_ascii_whitespace) {
-            return Ok(());
-        }
-        let received_ns = engine_now_ns() as i64;
-        let shared = &self.shared;
-        shared.lines.fetch_add(1, Ordering::Relaxed);
-        let parsed =
-            std::str::from_utf8(line).map_err(|_| ParseError::Malformed("not UTF-8 text".into())).and_then(parse_line);
-        match parsed {
-            Ok(sample) => {
-                match self.events.try_send(Event::Line { connection: self.connection, sample, received_ns }) {
-                    Ok(()) => {}
-                    Err(TrySendError::Full(_)) => {
-                        shared.dropped.fetch_add(1, Ordering::Relaxed);
-                    }
-                    Err(TrySendError::Disconnected(_)) => return Err(Gone),
-                }
-            }
-            Err(ParseError::Unsupported(_)) => {
-                // Sentences such as GSV are valid NMEA the protocol does not use.
-                shared.unsupported.fetch_add(1, Ordering::Relaxed);
-            }
-            Err(error) => self.refuse(&error, line),
-        }
-        Ok(())
-    }
-
-    /// Counts a message that is not a sample, and logs the first ten.
-    pub fn refuse(&self, error: &dyn std::fmt::Display, message: &[u8]) {
-        let count = self.shared.malformed.fetch_add(1, Ordering::Relaxed);
-        if count < 10 {
-            let shown: String = String::from_utf8_lossy(message).chars().take(80).collect();
-            tracing::warn!(connection = self.connection, %error, message = %shown, "{}: refused a message", self.name);
-        }
-    }
-
-    /// Reports the phone's clock as the transport measured it.
-    pub fn clock(&self, offset_ns: i64, uncertainty_ns: i64) -> Result<(), Gone> {
-        let event = Event::Clock { connection: self.connection, offset_ns, uncertainty_ns };
-        match self.events.try_send(event) {
-            Err(TrySendError::Disconnected(_)) => Err(Gone),
-            // A full queue loses this estimate; a later one follows.
-            _ => Ok(()),
-        }
-    }
-
-    /// The phone went away: its slot is freed, then the source told why.
-    pub fn close(mut self, reason: String) {
-        drop(self.slot.take());
-        // Disconnections must arrive even when samples are being dropped.
-        let event = Event::Disconnected { connection: self.connection, reason };
-        let _ = self.events.send_timeout(event, Duration::from_secs(1));
-    }
-}
-
-/// Accepts connections on `listener` until the server stops: each admitted
-/// one is handed, with its slot, to `serve` on a thread of its own; refused
-/// ones are told why by `refuse` and counted.
-pub fn spawn_acceptor<S>(
-    name: &'static str,
-    listener: TcpListener,
-    shared: Arc<Shared>,
-    admission: Admission,
-    refuse: fn(&mut TcpStream, &str),
-    serve: S,
-) -> Result<JoinHandle<()>, NodeError>
-where
-    S: Fn(TcpStream, SocketAddr, Slot) + Clone + Send + 'static,
-{
-    listener.set_nonblocking(true)?;
-    let accept = move || {
-        let mut workers: Vec<JoinHandle<()>> = Vec::new();
-        let mut next = 0u64;
-        while !shared.stopping() {
-            match listener.accept() {
-                Ok((mut stream, peer)) => {
-                    let slot = match admission.admit(&shared, peer.ip()) {
-                        Ok(slot) => slot,
-                        Err(refusal) => {
-                            shared.refused.fetch_add(1, Ordering::Relaxed);
-                            let _ = stream.set_write_timeout(Some(Duration::from_millis(100)));
-                            refuse(&mut stream, refusal);
-                            continue;
-                        }
-                    };
-                    let _ = stream.set_nonblocking(false);
-                    workers.retain(|w| !w.is_finished());
-                    let serve = serve.clone();
-                    next += 1;
-                    let worker = std::thread::Builder::new()
-                        .name(format!("flow:{name}:{next}"))
-                        .spawn(move || serve(stream, peer, slot));
-                    match worker {
-                        Ok(worker) => workers.push(worker),
-                        // The system refused a thread: this phone is turned away (its slot freed), the others go on.
-                        Err(e) => tracing::warn!(error = %e, %peer, "{name}: cannot serve a connection"),
-                    }
-                }
-                Err(e) if e.kind() == ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(10)),
-                Err(e) => {
-                    tracing::warn!(error = %e, "{name}: accept failed");
-                    std::thread::sleep(Duration::from_millis(10));
-                }
-            }
-        }
-        for worker in workers {
-            let _ = worker.join();
-        }
-    };
-    std::thread::Builder::new()
-        .name(format!("flow:{name}:accept"))
-        .spawn(accept)
-        .map_err(|e| format!("{name} cannot start its accept thread: {e}").into())
 }
 
 /// Starts a transport's threads: given the counters and the event queue, it
@@ -484,7 +241,7 @@ impl PhoneHub {
             Event::Disconnected { connection, reason } => {
                 let device = self.devices.remove(&connection).map_or_else(String::new, |d| d.name);
                 tracing::info!(%device, %reason, "{name}: disconnected");
-                if self.shared.connected.load(Ordering::SeqCst) == 0 {
+                if self.shared.connected() == 0 {
                     self.idle_since = Instant::now();
                 }
                 self.status(out, PhoneStatus::Disconnected { device, reason, counts: self.shared.counts() })
@@ -541,7 +298,7 @@ impl PhoneHub {
         // Stamps must not go back: a late sample, a late-estimated
         // offset or another phone's clock could.
         if stamp < self.last_stamp {
-            self.shared.late.fetch_add(1, Ordering::Relaxed);
+            self.shared.count_late();
         }
         let stamp = Timestamp { nanos: stamp.max(self.last_stamp), clock: Clock::Host };
         self.last_stamp = stamp.nanos;
@@ -601,7 +358,7 @@ impl Source for PhoneHub {
                 Ok(SourceStatus::Continue)
             }
             Err(_) => {
-                let idle = self.shared.connected.load(Ordering::SeqCst) == 0
+                let idle = self.shared.connected() == 0
                     && self.receiver.is_empty()
                     && self.params.idle_exit_s > 0.0
                     && self.idle_since.elapsed().as_secs_f64() > self.params.idle_exit_s;
@@ -615,7 +372,7 @@ impl Source for PhoneHub {
     }
 
     fn stop(&mut self) -> Result<(), NodeError> {
-        self.shared.stop.store(true, Ordering::Relaxed);
+        self.shared.stop();
         for thread in self.threads.drain(..) {
             let _ = thread.join();
         }

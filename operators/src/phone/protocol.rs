@@ -464,6 +464,45 @@ mod tests {
     }
 
     #[test]
+    fn nmea_gll_vtg_gsa_zda_and_no_fix_sentences() {
+        let gll = parse_line("$GPGLL,4916.45,N,12311.12,W,225444.5,A").unwrap();
+        let Sample::Fix { latitude_deg, longitude_deg, utc: Some(utc), .. } = gll else { panic!("{gll:?}") };
+        assert!((latitude_deg - 49.274_166).abs() < 1e-5 && (longitude_deg + 123.185_333).abs() < 1e-5);
+        assert_eq!(utc, UtcTime { of_day_ns: (22 * 3600 + 54 * 60 + 44) * 1_000_000_000 + 500_000_000, days: None });
+        let vtg = parse_line("$GPVTG,054.7,T,034.4,M,005.5,N,010.2,K*48").unwrap();
+        assert!(
+            matches!(vtg, Sample::Course { speed_mps: Some(s), bearing_deg: Some(54.7) } if (s - 10.2 / 3.6).abs() < 1e-12)
+        );
+        // NMEA before 2.3 has no unit letters.
+        let old = parse_line("$GPVTG,054.7,034.4,005.5,010.2").unwrap();
+        assert!(matches!(old, Sample::Course { bearing_deg: Some(54.7), .. }));
+        assert_eq!(parse_line("$GPGSA,A,3,04,05,,09,12,,,24,,,,,2.5,1.3,2.1*39"), Ok(Sample::Dilution { hdop: 1.3 }));
+        let zda = parse_line("$GPZDA,201530.00,04,07,2002,00,00*60").unwrap();
+        // 2002-07-04 is day 11872 since 1970-01-01.
+        assert!(matches!(zda, Sample::Date { utc: UtcTime { days: Some(11872), .. } }));
+        let rmc = parse_line("$GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,230394,003.1,W*6A").unwrap();
+        // 1994-03-23: day 8847.
+        assert!(matches!(rmc, Sample::Fix { utc: Some(UtcTime { days: Some(8847), .. }), .. }));
+        // No fix yet: valid sentences of no use, not malformed.
+        for line in [
+            "$GPGGA,123519,,,,,0,00,,,M,,M,,",
+            "$GPGLL,,,,,225444,V,N",
+            "$GPGSA,A,1,,,,,,,,,,,,,,,",
+            "$GPVTG,,T,,M,,N,,K,N",
+            "$GPRMC,123519,V,,,,,,,230394,,",
+        ] {
+            assert!(matches!(parse_line(line), Err(ParseError::Unsupported(_))), "{line}");
+        }
+        for line in [
+            "$GPZDA,201530.00,31,02,2002,00,00",
+            "$GPGLL,4916.45,N,12311.12,W,25444,A",
+            "$GPGLL,4916.45,N,12311.12,W,246000,A",
+        ] {
+            assert!(matches!(parse_line(line), Err(ParseError::Malformed(_))), "{line}");
+        }
+    }
+
+    #[test]
     fn random_bytes_never_panic() {
         use rand::{RngExt, SeedableRng};
         // Valid lines with random bytes flipped, cut or spliced in, and pure noise.
@@ -472,6 +511,10 @@ mod tests {
             r#"{"type":"gps","t":7,"lat":-29.7,"lon":-53.7,"alt":95,"accuracy":4.5}"#,
             "$GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,*47",
             "$GPRMC,123519,A,4807.038,N,01131.000,E,022.4,084.4,230394,003.1,W*6A",
+            "$GPGLL,4916.45,N,12311.12,W,225444.5,A,A",
+            "$GPVTG,054.7,T,034.4,M,005.5,N,010.2,K*48",
+            "$GPGSA,A,3,04,05,,09,12,,,24,,,,,2.5,1.3,2.1*39",
+            "$GPZDA,201530.00,04,07,2002,00,00*60",
         ];
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(42);
         for i in 0..20_000 {

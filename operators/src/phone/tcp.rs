@@ -13,11 +13,13 @@ use flow_engine::{BuildContext, BuildError, BuiltinOperator, NodeImpl, NodeKind,
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::hub::{Admission, Gone, Link, Out, PhoneHub, ServerParams, Slot, StartTransport, spawn_acceptor};
+use super::hub::{LineParams, Out, PhoneHub, StartTransport};
+use super::link::{Admission, Gone, Link, Slot, spawn_acceptor};
 
 /// A TCP server for phone sensors: JSON lines (rotation vector, linear
 /// acceleration, accelerometer, gyroscope, magnetometer, GPS) or NMEA 0183
-/// sentences (GGA, RMC, GLL, VTG, GSA, ZDA), from one or more phones (over
+/// sentences (GGA, RMC, GLL, VTG, GSA, ZDA), or HyperIMU's CSV and JSON
+/// (its TCP stream), from one or more phones (over
 /// `adb reverse` or Wi-Fi). Each phone's clock offset to the host is
 /// estimated (the minimum of receive time minus device time) and samples are
 /// stamped on the host clock. Binds 127.0.0.1 unless `bind` says otherwise
@@ -33,12 +35,12 @@ pub struct PhoneTcp {
     pub max_line_bytes: usize,
     #[serde(flatten)]
     #[allow(missing_docs)]
-    pub server: ServerParams,
+    pub lines: LineParams,
 }
 
 impl Default for PhoneTcp {
     fn default() -> Self {
-        Self { port: 5555, max_line_bytes: 4096, server: ServerParams::default() }
+        Self { port: 5555, max_line_bytes: 4096, lines: LineParams::default() }
     }
 }
 
@@ -51,24 +53,26 @@ impl BuiltinOperator for PhoneTcp {
     }
 
     fn check(&self, _ctx: &BuildContext) -> Result<(), BuildError> {
-        self.server.address(self.port).map(|_| ())
+        self.lines.check(self.port).map(|_| ())
     }
 
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
         self.check(ctx)?;
-        let address = self.server.address(self.port)?;
-        let limits = Limits { max_line: self.max_line_bytes, idle_timeout: self.server.idle_timeout() };
-        let admission = Admission::from(&self.server);
+        let (address, format) = self.lines.check(self.port)?;
+        let server = self.lines.server;
+        let limits = Limits { max_line: self.max_line_bytes, idle_timeout: server.idle_timeout() };
+        let admission = Admission::from(&server);
         let transport: StartTransport = Box::new(move |shared, events| {
             let listener = TcpListener::bind(address)
                 .map_err(|e| format!("phone.tcp cannot listen on {address}: {e} (is another server on that port?)"))?;
             tracing::info!(%address, "phone.tcp: listening");
             let serve = move |stream: TcpStream, peer: SocketAddr, slot: Slot| {
-                serve(stream, Link::open(slot, peer, events.clone(), PhoneTcp::NAME), limits);
+                let link = Link::open(slot, peer, events.clone(), PhoneTcp::NAME).with_format(format.clone());
+                serve(stream, link, limits);
             };
             spawn_acceptor(PhoneTcp::NAME, listener, shared, admission, refuse, serve)
         });
-        Ok(NodeImpl::Source(Box::new(PhoneHub::new(PhoneTcp::NAME, self.server, transport))))
+        Ok(NodeImpl::Source(Box::new(PhoneHub::new(PhoneTcp::NAME, server, transport))))
     }
 }
 
@@ -79,14 +83,16 @@ fn refuse(stream: &mut TcpStream, refusal: &str) {
 
 /// What a connection may do.
 #[derive(Clone, Copy)]
-struct Limits {
-    max_line: usize,
-    idle_timeout: Option<Duration>,
+pub(super) struct Limits {
+    /// Longer lines are dropped.
+    pub max_line: usize,
+    /// Silent this long, the connection is closed.
+    pub idle_timeout: Option<Duration>,
 }
 
 /// Reads lines from one phone until it disconnects, falls silent for too
 /// long, or the server stops.
-fn serve(mut stream: TcpStream, link: Link, limits: Limits) {
+pub(super) fn serve(mut stream: TcpStream, link: Link, limits: Limits) {
     let _ = stream.set_read_timeout(Some(Duration::from_millis(100)));
     let mut lines = LineReader { line: Vec::with_capacity(256), discarding: false, max_line: limits.max_line };
     let mut buffer = [0u8; 8192];

@@ -9,12 +9,12 @@
 //! self-signed certificate ([`super::tls`]). The phone's clock is measured by
 //! ping/pong round trips over the socket; the least delayed bounds the error.
 
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
 use std::io::{ErrorKind, Read, Write};
 use std::net::{IpAddr, Ipv4Addr, SocketAddr, TcpListener, TcpStream, UdpSocket};
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use flow_engine::message::engine_now_ns;
@@ -24,7 +24,9 @@ use serde::{Deserialize, Serialize};
 use tungstenite::protocol::{Role, WebSocketConfig};
 use tungstenite::{Message, WebSocket};
 
-use super::hub::{Admission, Event, Link, Out, PhoneHub, ServerParams, Shared, Slot, StartTransport, spawn_acceptor};
+use super::apps::SensorLoggerPush;
+use super::hub::{Out, PhoneHub, ServerParams, StartTransport};
+use super::link::{Admission, Event, Link, Shared, Slot, spawn_acceptor};
 use super::tls;
 
 /// A web page for phone sensors: open the URL flow prints (or scan its QR
@@ -34,7 +36,8 @@ use super::tls;
 /// statuses as `phone.tcp`; several phones at once. Serves HTTP (secure on
 /// localhost: USB with `adb reverse`) and HTTPS with a self-signed
 /// certificate flow makes once and keeps (phones on the Wi-Fi accept it
-/// once). The phone's clock is measured by WebSocket round trips. Binds
+/// once). The phone's clock is measured by WebSocket round trips. Also
+/// takes Sensor Logger's HTTP pushes (`POST /sensorlogger`). Binds
 /// 127.0.0.1 unless `bind` says otherwise.
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(default)]
@@ -44,9 +47,12 @@ pub struct PhoneWeb {
     /// Longer WebSocket messages close the connection (counted as oversize), bytes.
     #[schemars(range(min = 256, max = 1048576))]
     pub max_message_bytes: usize,
+    /// Longer Sensor Logger pushes are refused (413), bytes.
+    #[schemars(range(min = 1024, max = 67108864))]
+    pub max_push_bytes: usize,
     /// Serve HTTPS as well as HTTP (with a self-signed certificate made on first use).
     pub https: bool,
-    /// Where the certificate is kept; empty: `$XDG_DATA_HOME/flow/phone.web` (else `~/.local/share/flow/phone.web`).
+    /// Where the certificate is kept (relative to the graph file); empty: `$XDG_DATA_HOME/flow/phone.web` (else `~/.local/share/flow/phone.web`).
     pub certificate_dir: String,
     /// How often the page's clock is measured, s (after a quick first few).
     #[schemars(range(min = 0.1, max = 60.0))]
@@ -61,6 +67,7 @@ impl Default for PhoneWeb {
         Self {
             port: 8443,
             max_message_bytes: 4096,
+            max_push_bytes: 4 << 20,
             https: true,
             certificate_dir: String::new(),
             ping_interval_s: 1.0,
@@ -84,10 +91,15 @@ impl BuiltinOperator for PhoneWeb {
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
         self.check(ctx)?;
         let address = self.server.address(self.port)?;
-        let certificate_dir =
-            if self.certificate_dir.is_empty() { tls::default_dir() } else { PathBuf::from(&self.certificate_dir) };
+        let certificate_dir = if self.certificate_dir.is_empty() {
+            tls::default_dir()
+        } else {
+            ctx.resolve(&PathBuf::from(&self.certificate_dir))
+        };
         let session = Session {
             max_message: self.max_message_bytes,
+            max_push: self.max_push_bytes,
+            max_pushers: self.server.max_connections,
             idle_timeout: self.server.idle_timeout(),
             ping_interval: Duration::from_secs_f64(self.ping_interval_s),
         };
@@ -97,8 +109,9 @@ impl BuiltinOperator for PhoneWeb {
                 .map_err(|e| format!("phone.web cannot listen on {address}: {e} (is another server on that port?)"))?;
             let tls = https.then(|| secure(&certificate_dir, address)).flatten();
             announce(address, tls.is_some());
+            let pushers = Pushers::default();
             let serve = move |stream: TcpStream, peer: SocketAddr, slot: Slot| {
-                let connection = Connection { slot, peer, events: events.clone(), session };
+                let connection = Connection { slot, pushers: pushers.clone(), peer, events: events.clone(), session };
                 connection.serve(stream, tls.clone());
             };
             spawn_acceptor(PhoneWeb::NAME, listener, shared, admission, refuse, serve)
@@ -187,17 +200,23 @@ const MAX_REQUEST: usize = 8192;
 /// How long a connection has to send its request (and TLS handshake).
 const REQUEST_TIMEOUT: Duration = Duration::from_secs(5);
 
-/// What a phone's WebSocket may do.
+/// What a phone's WebSocket or push may do.
 #[derive(Clone, Copy)]
 struct Session {
     max_message: usize,
+    max_push: usize,
+    max_pushers: usize,
     idle_timeout: Option<Duration>,
     ping_interval: Duration,
 }
 
-/// One accepted connection: a page load or a phone's WebSocket.
+/// Phones that push (Sensor Logger), by their `deviceId`.
+type Pushers = Arc<Mutex<HashMap<String, Arc<Link>>>>;
+
+/// One accepted connection: a page load, a phone's WebSocket or a push.
 struct Connection {
     slot: Slot,
+    pushers: Pushers,
     peer: SocketAddr,
     events: crossbeam_channel::Sender<Event>,
     session: Session,
@@ -233,15 +252,26 @@ impl Connection {
     /// Answers one request: the page, or the upgrade to the phone's WebSocket.
     fn http<S: Read + Write>(self, mut stream: S, deadline: Instant) {
         let shared = self.slot.shared();
-        let (path, key, rest) = match read_request(&mut stream, deadline) {
+        let refuse = |stream: &mut S, Refusal(status)| {
+            shared.bad_requests.fetch_add(1, Ordering::Relaxed);
+            let _ = respond(stream, status, "text/plain; charset=utf-8", status.as_bytes());
+        };
+        let Request { path, key, body, rest } = match read_request(&mut stream, deadline, self.session.max_push) {
             Ok(request) => request,
             Err(None) => return,
-            Err(Some(Refusal(status))) => {
-                shared.bad_requests.fetch_add(1, Ordering::Relaxed);
-                let _ = respond(&mut stream, status, "text/plain; charset=utf-8", status.as_bytes());
-                return;
-            }
+            Err(Some(refusal)) => return refuse(&mut stream, refusal),
         };
+        if let Some(length) = body {
+            let answer = read_body(&mut stream, rest, length, deadline).and_then(|body| self.push(&body));
+            match answer {
+                Ok(()) => {
+                    let _ = respond(&mut stream, "200 OK", "text/plain; charset=utf-8", b"ok");
+                }
+                Err(Some(refusal)) => refuse(&mut stream, refusal),
+                Err(None) => {}
+            }
+            return;
+        }
         let _ = match (path.as_str(), key) {
             ("/ws", Some(key)) => {
                 let accept = tungstenite::handshake::derive_accept_key(key.as_bytes());
@@ -265,9 +295,31 @@ impl Connection {
             ("/favicon.ico", _) => respond(&mut stream, "204 No Content", "text/plain", b""),
             _ => {
                 shared.bad_requests.fetch_add(1, Ordering::Relaxed);
-                respond(&mut stream, "404 Not Found", "text/plain; charset=utf-8", b"phone.web serves / and /ws")
+                let served = b"phone.web serves / and /ws (and POST /sensorlogger)";
+                respond(&mut stream, "404 Not Found", "text/plain; charset=utf-8", served)
             }
         };
+    }
+
+    /// Takes a Sensor Logger push: each item a sample of the phone its
+    /// `deviceId` names, a phone of its own from its first push on.
+    fn push(&self, body: &[u8]) -> Result<(), Option<Refusal>> {
+        let push = SensorLoggerPush::parse(body).map_err(|_| Some(Refusal("400 Bad Request")))?;
+        let link = {
+            let mut pushers = self.pushers.lock().unwrap_or_else(|p| p.into_inner());
+            if !pushers.contains_key(&push.device_id) && pushers.len() >= self.session.max_pushers {
+                return Err(Some(Refusal("503 Service Unavailable")));
+            }
+            let shared = self.slot.shared_arc();
+            let peer = format!("Sensor Logger {} at {}", push.device_id, self.peer);
+            let make = || Arc::new(Link::detached(shared, peer, self.events.clone(), PhoneWeb::NAME));
+            pushers.entry(push.device_id.clone()).or_insert_with(make).clone()
+        };
+        for decoded in push.samples() {
+            // The source has gone: the run is ending, nothing to answer.
+            link.deliver_decoded(decoded, b"a Sensor Logger item").map_err(|_| None)?;
+        }
+        Ok(())
     }
 }
 
@@ -276,13 +328,23 @@ fn retry(e: &std::io::Error) -> bool {
     matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted)
 }
 
-/// Reads a request head within the deadline and size limit: its path, its
-/// WebSocket key if it asks for an upgrade, and the bytes read past it.
+/// A request head, as far as `phone.web` needs it.
+struct Request {
+    path: String,
+    /// The WebSocket key of an upgrade.
+    key: Option<String>,
+    /// A push's body length (POST).
+    body: Option<usize>,
+    /// Bytes read past the head.
+    rest: Vec<u8>,
+}
+
+/// Where Sensor Logger pushes (its HTTP Push URL: `http://<host>:<port>/sensorlogger`).
+const PUSH_PATH: &str = "/sensorlogger";
+
+/// Reads a request head within the deadline and size limit.
 /// `Err(None)`: the client went away or stalled (nothing to answer).
-fn read_request(
-    stream: &mut impl Read,
-    deadline: Instant,
-) -> Result<(String, Option<String>, Vec<u8>), Option<Refusal>> {
+fn read_request(stream: &mut impl Read, deadline: Instant, max_body: usize) -> Result<Request, Option<Refusal>> {
     let mut buffer = Vec::with_capacity(1024);
     let mut chunk = [0u8; 1024];
     loop {
@@ -290,9 +352,6 @@ fn read_request(
         let mut request = httparse::Request::new(&mut headers);
         match request.parse(&buffer) {
             Ok(httparse::Status::Complete(length)) => {
-                if request.method != Some("GET") {
-                    return Err(Some(Refusal("405 Method Not Allowed")));
-                }
                 let path = request.path.unwrap_or("/").split('?').next().unwrap_or("/").to_string();
                 let header = |name: &str| {
                     request
@@ -301,20 +360,44 @@ fn read_request(
                         .find(|h| h.name.eq_ignore_ascii_case(name))
                         .and_then(|h| std::str::from_utf8(h.value).ok())
                 };
+                let body = match (request.method, path.as_str()) {
+                    (Some("GET"), _) => None,
+                    (Some("POST"), PUSH_PATH) => match header("content-length").map(|l| l.trim().parse::<usize>()) {
+                        Some(Ok(length)) if length <= max_body => Some(length),
+                        Some(Ok(_)) => return Err(Some(Refusal("413 Content Too Large"))),
+                        _ => return Err(Some(Refusal("411 Length Required"))),
+                    },
+                    _ => return Err(Some(Refusal("405 Method Not Allowed"))),
+                };
                 let upgrade = header("upgrade").is_some_and(|u| u.eq_ignore_ascii_case("websocket"));
                 let key = header("sec-websocket-key").map(str::to_owned);
                 if path == "/ws" && !(upgrade && key.is_some() && header("sec-websocket-version") == Some("13")) {
                     return Err(Some(Refusal("400 Bad Request")));
                 }
-                return Ok((path, key.filter(|_| upgrade), buffer[length..].to_vec()));
+                return Ok(Request { path, key: key.filter(|_| upgrade), body, rest: buffer[length..].to_vec() });
             }
             Ok(httparse::Status::Partial) if buffer.len() < MAX_REQUEST => {}
             Ok(httparse::Status::Partial) => return Err(Some(Refusal("431 Request Header Fields Too Large"))),
             Err(_) => return Err(Some(Refusal("400 Bad Request"))),
         }
-        match stream.read(&mut chunk) {
+        read_more(stream, &mut buffer, &mut chunk, deadline)?;
+    }
+}
+
+/// Reads what comes next into `buffer`, within the deadline.
+fn read_more(
+    stream: &mut impl Read,
+    buffer: &mut Vec<u8>,
+    chunk: &mut [u8],
+    deadline: Instant,
+) -> Result<(), Option<Refusal>> {
+    loop {
+        match stream.read(chunk) {
             Ok(0) => return Err(None),
-            Ok(n) => buffer.extend_from_slice(&chunk[..n]),
+            Ok(n) => {
+                buffer.extend_from_slice(&chunk[..n]);
+                return Ok(());
+            }
             Err(e) if retry(&e) && Instant::now() < deadline => {}
             // Not TLS after all, or a handshake that failed.
             Err(e) if e.kind() == ErrorKind::InvalidData => return Err(Some(Refusal("400 Bad Request"))),
@@ -322,6 +405,21 @@ fn read_request(
             Err(_) => return Err(None),
         }
     }
+}
+
+/// Reads a body of `length` bytes, `rest` of it read already, within the deadline.
+fn read_body(
+    stream: &mut impl Read,
+    mut rest: Vec<u8>,
+    length: usize,
+    deadline: Instant,
+) -> Result<Vec<u8>, Option<Refusal>> {
+    let mut chunk = [0u8; 8192];
+    while rest.len() < length {
+        read_more(stream, &mut rest, &mut chunk, deadline)?;
+    }
+    rest.truncate(length);
+    Ok(rest)
 }
 
 /// The page's answer to a ping: its clock when it got it.
@@ -365,6 +463,10 @@ impl RoundTrips {
 
     /// An answer: the new best (offset, uncertainty) if it changed.
     fn pong(&mut self, pong: &Pong, host_ns: i64) -> Option<(i64, i64)> {
+        // A clock before the page's origin is no answer (and would overflow below).
+        if pong.t < 0 {
+            return None;
+        }
         let at = self.pending.iter().position(|(id, _)| *id == pong.id)?;
         let (_, sent) = self.pending.remove(at)?;
         let round_trip = host_ns - sent;
@@ -482,7 +584,7 @@ mod tests {
         let mut clock = RoundTrips::default();
         // The page's clock is 1 s behind the host's; trips of 40, 10 and 30 ms.
         let mut best = None;
-        for (sent, trip) in [(0, 40_000_000), (100_000_000, 10_000_000), (200_000_000, 30_000_000)] {
+        for (sent, trip) in [(2_000_000_000, 40_000_000), (2_100_000_000, 10_000_000), (2_200_000_000, 30_000_000)] {
             let id = clock.ping(sent);
             // The page answers at its own clock, a third of the way through the trip.
             let pong = Pong { _type: "pong".into(), id, t: sent + trip / 3 - 1_000_000_000 };
@@ -494,26 +596,34 @@ mod tests {
         // An answer to no ping, or to one answered already, changes nothing.
         assert_eq!(clock.pong(&Pong { _type: "pong".into(), id: 1, t: 0 }, 0), None);
         assert_eq!(clock.pong(&Pong { _type: "pong".into(), id: 99, t: 0 }, 0), None);
+        // A clock before the page's origin is no answer.
+        let id = clock.ping(3_000_000_000);
+        assert_eq!(clock.pong(&Pong { _type: "pong".into(), id, t: i64::MIN }, 3_000_000_001), None);
     }
 
     #[test]
     fn requests_are_read_within_their_limits() {
         let ok = b"GET /ws?x=1 HTTP/1.1\r\nHost: a\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\nrest";
-        let (path, key, rest) = read_request(&mut &ok[..], Instant::now()).ok().unwrap();
+        let Request { path, key, rest, body } = read_request(&mut &ok[..], Instant::now(), 1024).ok().unwrap();
         assert_eq!(
-            (path.as_str(), key.as_deref(), rest.as_slice()),
-            ("/ws", Some("dGhlIHNhbXBsZSBub25jZQ=="), &b"rest"[..])
+            (path.as_str(), key.as_deref(), rest.as_slice(), body),
+            ("/ws", Some("dGhlIHNhbXBsZSBub25jZQ=="), &b"rest"[..], None)
         );
-        let refused = |request: &[u8]| match read_request(&mut &request[..], Instant::now()) {
+        let push = b"POST /sensorlogger HTTP/1.1\r\nContent-Length: 12\r\n\r\n{\"payload\"";
+        let request = read_request(&mut &push[..], Instant::now(), 1024).ok().unwrap();
+        assert_eq!((request.body, request.rest.len()), (Some(12), 10));
+        let refused = |request: &[u8]| match read_request(&mut &request[..], Instant::now(), 1024) {
             Err(Some(Refusal(status))) => status,
             _ => "accepted",
         };
         assert_eq!(refused(b"POST / HTTP/1.1\r\n\r\n"), "405 Method Not Allowed");
+        assert_eq!(refused(b"POST /sensorlogger HTTP/1.1\r\n\r\n"), "411 Length Required");
+        assert_eq!(refused(b"POST /sensorlogger HTTP/1.1\r\nContent-Length: 5000\r\n\r\n"), "413 Content Too Large");
         assert_eq!(refused(b"GET /ws HTTP/1.1\r\nHost: a\r\n\r\n"), "400 Bad Request");
         assert_eq!(refused(b"\x00\x01garbage\r\n\r\n"), "400 Bad Request");
         let long = [b"GET / HTTP/1.1\r\nX: ".as_slice(), &[b'a'; 9000]].concat();
         assert_eq!(refused(&long), "431 Request Header Fields Too Large");
         // A client that stops half-way is let go, not answered.
-        assert!(matches!(read_request(&mut &b"GET / HT"[..], Instant::now()), Err(None)));
+        assert!(matches!(read_request(&mut &b"GET / HT"[..], Instant::now(), 1024), Err(None)));
     }
 }
