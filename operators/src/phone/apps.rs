@@ -448,7 +448,6 @@ mod tests {
 
     #[test]
     fn random_bytes_in_every_format_never_panic() {
-        use rand::{RngExt, SeedableRng};
         let seeds = [
             "1518819953744,0.1,9.3,0.8,0.0,0.0,0.38,-29.7196,-53.7148,95.0",
             r#"{"os":"hyperimu","Timestamp":1518819953744,"BMI160 Gyroscope":[0.01,0.02,0.03],"GPS":[-29.7,-53.7,95.0]}"#,
@@ -458,17 +457,7 @@ mod tests {
         ];
         let columns =
             [HyperImuColumn::Timestamp, HyperImuColumn::Sensor(SensorKind::RotationVector), HyperImuColumn::Gps];
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        for i in 0..20_000 {
-            let mut bytes = seeds[i % seeds.len()].as_bytes().to_vec();
-            for _ in 0..rng.random_range(1..6) {
-                let at = rng.random_range(0..bytes.len().max(1));
-                match rng.random_range(0..3) {
-                    0 if !bytes.is_empty() => bytes[at] = rng.random(),
-                    1 => bytes.truncate(at),
-                    _ => bytes.insert(at.min(bytes.len()), rng.random()),
-                }
-            }
+        for bytes in crate::phone::protocol::tests::mutated(&seeds, 20_000, 7) {
             let text = String::from_utf8_lossy(&bytes);
             let _ = hyperimu_csv(&text, &columns);
             if let Ok(value) = serde_json::from_str::<Value>(&text) {

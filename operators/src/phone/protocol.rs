@@ -424,7 +424,7 @@ fn knots_to_mps(knots: f64) -> f64 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     #[test]
@@ -502,10 +502,31 @@ mod tests {
         }
     }
 
+    /// `count` inputs made from `seeds`: valid lines with random bytes
+    /// flipped, cut or spliced in, and every tenth pure noise.
+    pub(crate) fn mutated(seeds: &[&str], count: usize, seed: u64) -> impl Iterator<Item = Vec<u8>> {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let seeds: Vec<Vec<u8>> = seeds.iter().map(|s| s.as_bytes().to_vec()).collect();
+        (0..count).map(move |i| {
+            if i % 10 == 0 {
+                return (0..rng.random_range(0..200)).map(|_| rng.random()).collect();
+            }
+            let mut bytes = seeds[i % seeds.len()].clone();
+            for _ in 0..rng.random_range(1..6) {
+                let at = rng.random_range(0..bytes.len().max(1));
+                match rng.random_range(0..3) {
+                    0 if !bytes.is_empty() => bytes[at] = rng.random(),
+                    1 => bytes.truncate(at),
+                    _ => bytes.insert(at.min(bytes.len()), rng.random()),
+                }
+            }
+            bytes
+        })
+    }
+
     #[test]
     fn random_bytes_never_panic() {
-        use rand::{RngExt, SeedableRng};
-        // Valid lines with random bytes flipped, cut or spliced in, and pure noise.
         let seeds = [
             r#"{"type":"rotation_vector","t":1000,"values":[0,0,0.7071068,0.7071068],"accuracy":0.1}"#,
             r#"{"type":"gps","t":7,"lat":-29.7,"lon":-53.7,"alt":95,"accuracy":4.5}"#,
@@ -516,20 +537,7 @@ mod tests {
             "$GPGSA,A,3,04,05,,09,12,,,24,,,,,2.5,1.3,2.1*39",
             "$GPZDA,201530.00,04,07,2002,00,00*60",
         ];
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(42);
-        for i in 0..20_000 {
-            let mut bytes: Vec<u8> = seeds[i % seeds.len()].as_bytes().to_vec();
-            for _ in 0..rng.random_range(1..6) {
-                let at = rng.random_range(0..bytes.len().max(1));
-                match rng.random_range(0..3) {
-                    0 if !bytes.is_empty() => bytes[at] = rng.random(),
-                    1 => bytes.truncate(at),
-                    _ => bytes.insert(at.min(bytes.len()), rng.random()),
-                }
-            }
-            if i % 10 == 0 {
-                bytes = (0..rng.random_range(0..200)).map(|_| rng.random()).collect();
-            }
+        for bytes in mutated(&seeds, 20_000, 42) {
             let _ = parse_line(&String::from_utf8_lossy(&bytes));
         }
     }
