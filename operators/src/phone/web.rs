@@ -154,8 +154,8 @@ fn reachable_address(address: SocketAddr) -> Option<IpAddr> {
     probe.local_addr().ok().map(|local| local.ip()).filter(|ip| !ip.is_unspecified() && !ip.is_loopback())
 }
 
-/// Says where to point the phone: the URL in the log, and as a QR code when
-/// the terminal shows it.
+/// Says where to point the phone: the URL on standard error, and as a QR
+/// code when that is a terminal.
 fn announce(address: SocketAddr, tls: bool) {
     let port = address.port();
     let local = format!("http://localhost:{port}/");
@@ -166,15 +166,19 @@ fn announce(address: SocketAddr, tls: bool) {
         }
         None => local.clone(),
     };
-    tracing::info!(%address, %url, "phone.web: open {url} in the phone's browser (over USB: `adb reverse tcp:{port} tcp:{port}`, then {local})");
+    // Printed, not logged: the one thing a user must read to connect a phone.
+    eprintln!(
+        "\nphone.web: open {url} in the phone's browser (over USB: `adb reverse tcp:{port} tcp:{port}`, then {local})"
+    );
     use std::io::IsTerminal;
     if std::io::stderr().is_terminal()
         && let Ok(code) = qrcode::QrCode::new(url.as_bytes())
     {
         use qrcode::render::unicode::Dense1x2;
         let picture = code.render::<Dense1x2>().dark_color(Dense1x2::Light).light_color(Dense1x2::Dark).build();
-        eprintln!("phone.web: scan to open {url}\n{picture}");
+        eprintln!("{picture}");
     }
+    tracing::info!(%address, %url, "phone.web: listening");
 }
 
 /// Tells a refused browser why.
@@ -599,6 +603,23 @@ mod tests {
         // A clock before the page's origin is no answer.
         let id = clock.ping(3_000_000_000);
         assert_eq!(clock.pong(&Pong { _type: "pong".into(), id, t: i64::MIN }, 3_000_000_001), None);
+    }
+
+    #[test]
+    fn a_page_open_for_hours_keeps_its_clock_in_bounded_memory() {
+        let mut clock = RoundTrips::default();
+        // Ten hours of pings at 1 Hz, a tenth never answered.
+        for second in 0..36_000i64 {
+            let sent = 1_000_000_000 * (second + 1);
+            let id = clock.ping(sent);
+            if second % 10 != 0 {
+                let pong = Pong { _type: "pong".into(), id, t: sent + 5_000_000 - 1_000_000 };
+                clock.pong(&pong, sent + 10_000_000 + second % 7 * 1_000_000);
+            }
+            assert!(clock.pending.len() <= 8 && clock.recent.len() <= ROUND_TRIPS_KEPT);
+        }
+        let (offset, uncertainty) = clock.best.unwrap();
+        assert_eq!((offset, uncertainty), (1_000_000, 5_000_001));
     }
 
     #[test]
