@@ -68,7 +68,8 @@ fn chromium(profile: &Path) -> Option<(Child, String)> {
         return None;
     };
     let mut child = Command::new(binary)
-        .args(["--headless=new", "--no-sandbox", "--disable-gpu", "--no-first-run", "--remote-debugging-port=0"])
+        .args(["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run"])
+        .arg("--remote-debugging-port=0")
         .arg(format!("--user-data-dir={}", profile.display()))
         .arg("--window-size=480,900")
         .arg("about:blank")
