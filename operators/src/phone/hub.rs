@@ -139,13 +139,18 @@ struct Device {
 }
 
 impl Device {
-    /// Whether an offset is worth a status: the first, then changes above
-    /// 1 ms or an uncertainty halved, at most once a second.
+    /// Whether an offset is worth a status: the first, and the first
+    /// measured one; then changes above 1 ms or an uncertainty halved, at
+    /// most once a second.
     fn report_due(&self, offset: i64, uncertainty: Option<i64>) -> bool {
-        self.reported.is_none_or(|(r, u, at)| {
-            let sharper = matches!((u, uncertainty), (Some(u), Some(new)) if new < u / 2);
-            ((r - offset).abs() > 1_000_000 || sharper) && at.elapsed().as_secs() >= 1
-        })
+        let Some((reported, reported_uncertainty, at)) = self.reported else { return true };
+        match (reported_uncertainty, uncertainty) {
+            (None, Some(_)) => true,
+            (old, new) => {
+                let sharper = matches!((old, new), (Some(old), Some(new)) if new < old / 2);
+                ((reported - offset).abs() > 1_000_000 || sharper) && at.elapsed().as_secs() >= 1
+            }
+        }
     }
 }
 
