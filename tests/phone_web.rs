@@ -185,6 +185,9 @@ fn a_browser_streams_its_sensors_and_position_and_the_recording_holds_exactly_th
         windows.push((before, unix_now_ns()));
         std::thread::sleep(Duration::from_millis(50));
     }
+    // A second position, sent as the page hears of it.
+    let moved = json!({ "latitude": -29.7200, "longitude": -53.7150, "accuracy": 3.0, "altitude": 96.0 });
+    devtools.call(page, "Emulation.setGeolocationOverride", moved);
     std::thread::sleep(Duration::from_millis(500));
     let screenshot = devtools.call(page, "Page.captureScreenshot", json!({ "format": "png" }));
     let png = base64::Engine::decode(&base64::engine::general_purpose::STANDARD, screenshot["data"].as_str().unwrap())
@@ -241,8 +244,11 @@ fn a_browser_streams_its_sensors_and_position_and_the_recording_holds_exactly_th
         "stamp minus time fed (µs): {since_fed_us:?}; outside the feeding window (ns): {errors_ns:?}; clock ±{uncertainty_ns} ns"
     );
     assert!(worst <= uncertainty_ns, "stamps outside the clock's ±{uncertainty_ns} ns: {errors_ns:?}");
+    // The first position (sent once the socket opened, if taken before) and the second.
     let fixes = on("/phone/gps");
-    assert!(!fixes.is_empty(), "a fix");
+    assert_eq!(fixes.len(), 2, "{page_state}");
+    let moved = &fixes[1]["fields"];
+    assert!(close(moved["latitude"].as_f64().unwrap(), -29.72) && close(moved["altitude"].as_f64().unwrap(), 96.0));
     let f = &fixes[0]["fields"];
     assert!(
         close(f["latitude"].as_f64().unwrap(), -29.7196) && close(f["longitude"].as_f64().unwrap(), -53.7148),
