@@ -10,11 +10,11 @@
 //!
 //! Pure parsing, as [`super::protocol`]: no I/O.
 
-use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use serde::Deserialize;
 use serde_json::Value;
 
-use super::protocol::{ParseError, Sample, SensorKind};
+use super::protocol::{ParseError, Sample, SensorKind, unit_rotation};
 
 fn malformed(message: impl Into<String>) -> ParseError {
     ParseError::Malformed(message.into())
@@ -28,20 +28,13 @@ fn sensor(kind: SensorKind, device_ns: i64, values: [f64; 3]) -> Result<Sample, 
     Ok(Sample::Sensor { kind, device_ns, values: Vector3::from(values), rotation: None, accuracy: None })
 }
 
-/// A rotation vector from a quaternion's x, y, z and, where given, w (else
-/// derived, as Android does).
+/// A rotation vector from a quaternion's x, y, z and, where given, w.
 fn rotation(device_ns: i64, xyz: [f64; 3], w: Option<f64>, accuracy: Option<f64>) -> Result<Sample, ParseError> {
-    let [x, y, z] = xyz;
-    let w = w.unwrap_or_else(|| (1.0 - x * x - y * y - z * z).max(0.0).sqrt());
-    let q = Quaternion::new(w, x, y, z);
-    if !q.coords.iter().all(|c| c.is_finite()) || (q.norm() - 1.0).abs() > 0.05 {
-        return Err(malformed("a rotation must be (nearly) a unit quaternion"));
-    }
     Ok(Sample::Sensor {
         kind: SensorKind::RotationVector,
         device_ns,
-        values: Vector3::new(x, y, z),
-        rotation: Some(UnitQuaternion::from_quaternion(q)),
+        values: Vector3::from(xyz),
+        rotation: Some(unit_rotation(xyz, w)?),
         accuracy: accuracy.filter(|a| a.is_finite() && *a >= 0.0),
     })
 }

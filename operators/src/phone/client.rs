@@ -14,7 +14,7 @@ use tungstenite::{Message, WebSocket};
 
 use super::apps::SENSOR_SERVER_TYPES;
 use super::hub::{Out, PhoneHub, ServerParams, StartTransport};
-use super::link::{Event, LineFormat, Link, Shared};
+use super::link::{Event, LineFormat, Link, Shared, timed_out};
 use super::tcp::{Limits, serve};
 
 /// Connects to a phone app that is a server: SensorServer's WebSocket
@@ -259,8 +259,7 @@ impl Connector {
                     );
                 }
                 Ok(_) => last = Instant::now(),
-                Err(tungstenite::Error::Io(e))
-                    if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
+                Err(tungstenite::Error::Io(e)) if timed_out(&e) => {}
                 Err(e) => break e.to_string(),
             }
         };

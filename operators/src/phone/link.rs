@@ -346,6 +346,12 @@ impl Link {
     }
 }
 
+/// Whether a failed read only timed out (or was interrupted): the
+/// transports read with short timeouts, to notice a stop, and read again.
+pub fn timed_out(e: &std::io::Error) -> bool {
+    matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted)
+}
+
 /// Accepts connections on `listener` until the server stops: each admitted
 /// one is handed, with its slot, to `serve` on a thread of its own; refused
 /// ones are told why by `refuse` and counted.

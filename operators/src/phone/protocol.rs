@@ -209,12 +209,7 @@ pub fn parse_line(line: &str) -> Result<Sample, ParseError> {
             let rotation = match (kind, values.as_slice()) {
                 // Android gives x, y, z and optionally w (= cos θ/2).
                 (SensorKind::RotationVector, [x, y, z, rest @ ..]) if rest.len() <= 1 => {
-                    let w = rest.first().copied().unwrap_or_else(|| (1.0 - x * x - y * y - z * z).max(0.0).sqrt());
-                    let q = Quaternion::new(w, *x, *y, *z);
-                    if (q.norm() - 1.0).abs() > 0.05 {
-                        return Err(malformed("a rotation vector must be (nearly) a unit quaternion"));
-                    }
-                    Some(UnitQuaternion::from_quaternion(q))
+                    Some(unit_rotation([*x, *y, *z], rest.first().copied())?)
                 }
                 (SensorKind::RotationVector, _) => return Err(malformed("a rotation vector has 3 or 4 values")),
                 (_, [_, _, _]) => None,
@@ -230,6 +225,17 @@ pub fn parse_line(line: &str) -> Result<Sample, ParseError> {
             })
         }
     }
+}
+
+/// A rotation vector's quaternion from x, y, z and, where given, w (else
+/// derived, as Android does), if it is (nearly) a unit one.
+pub(super) fn unit_rotation([x, y, z]: [f64; 3], w: Option<f64>) -> Result<UnitQuaternion<f64>, ParseError> {
+    let w = w.unwrap_or_else(|| (1.0 - x * x - y * y - z * z).max(0.0).sqrt());
+    let q = Quaternion::new(w, x, y, z);
+    if !q.coords.iter().all(|c| c.is_finite()) || (q.norm() - 1.0).abs() > 0.05 {
+        return Err(malformed("a rotation vector must be (nearly) a unit quaternion"));
+    }
+    Ok(UnitQuaternion::from_quaternion(q))
 }
 
 /// `ddmm.mmmm` + hemisphere to signed degrees.

@@ -4,7 +4,7 @@
 //! each line goes to the phone's [`Link`], so bad lines are counted and
 //! logged and never end a connection.
 
-use std::io::{ErrorKind, Read, Write};
+use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
@@ -14,7 +14,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::hub::{LineParams, Out, PhoneHub, StartTransport};
-use super::link::{Admission, Gone, Link, Slot, spawn_acceptor};
+use super::link::{Admission, Gone, Link, Slot, spawn_acceptor, timed_out};
 
 /// A TCP server for phone sensors: JSON lines (rotation vector, linear
 /// acceleration, accelerometer, gyroscope, magnetometer, GPS) or NMEA 0183
@@ -114,7 +114,7 @@ pub(super) fn serve(mut stream: TcpStream, link: Link, limits: Limits) {
                 break "closed by the phone".into();
             }
             Ok(n) => n,
-            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted) => {
+            Err(e) if timed_out(&e) => {
                 continue;
             }
             Err(e) => break e.to_string(),

@@ -3,7 +3,6 @@
 //! sending address is a phone; one that falls silent is let go.
 
 use std::collections::HashMap;
-use std::io::ErrorKind;
 use std::net::{IpAddr, SocketAddr, UdpSocket};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -15,7 +14,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::hub::{LineParams, Out, PhoneHub, StartTransport};
-use super::link::{Event, LineFormat, Link, Shared};
+use super::link::{Event, LineFormat, Link, Shared, timed_out};
 
 /// A UDP port for phone sensors: each datagram holds one or more lines of
 /// flow's JSON, NMEA 0183 sentences, or HyperIMU's CSV (`hyperimu_columns`)
@@ -106,7 +105,7 @@ impl Receiver {
             }
             let (n, peer) = match socket.recv_from(&mut buffer) {
                 Ok(received) => received,
-                Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted) => {
+                Err(e) if timed_out(&e) => {
                     continue;
                 }
                 Err(e) => {

@@ -26,7 +26,7 @@ use tungstenite::{Message, WebSocket};
 
 use super::apps::SensorLoggerPush;
 use super::hub::{Out, PhoneHub, ServerParams, StartTransport};
-use super::link::{Admission, Event, Link, Shared, Slot, spawn_acceptor};
+use super::link::{Admission, Event, Link, Shared, Slot, spawn_acceptor, timed_out};
 use super::tls;
 
 /// A web page for phone sensors: open the URL flow prints (or scan its QR
@@ -240,7 +240,7 @@ impl Connection {
             match stream.peek(&mut first) {
                 Ok(0) => return,
                 Ok(_) => break first[0] == 0x16,
-                Err(e) if retry(&e) && Instant::now() < deadline => continue,
+                Err(e) if timed_out(&e) && Instant::now() < deadline => continue,
                 Err(_) => return,
             }
         };
@@ -327,11 +327,6 @@ impl Connection {
     }
 }
 
-/// Whether a read that failed may be tried again.
-fn retry(e: &std::io::Error) -> bool {
-    matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted)
-}
-
 /// A request head, as far as `phone.web` needs it.
 struct Request {
     path: String,
@@ -402,7 +397,7 @@ fn read_more(
                 buffer.extend_from_slice(&chunk[..n]);
                 return Ok(());
             }
-            Err(e) if retry(&e) && Instant::now() < deadline => {}
+            Err(e) if timed_out(&e) && Instant::now() < deadline => {}
             // Not TLS after all, or a handshake that failed.
             Err(e) if e.kind() == ErrorKind::InvalidData => return Err(Some(Refusal("400 Bad Request"))),
             // A handshake the browser broke off (its certificate not yet accepted) ends here too.
@@ -530,7 +525,7 @@ impl Session {
                     break "closed by the phone".into();
                 }
                 Ok(_) => continue,
-                Err(tungstenite::Error::Io(e)) if retry(&e) => continue,
+                Err(tungstenite::Error::Io(e)) if timed_out(&e) => continue,
                 Err(tungstenite::Error::Capacity(e)) => {
                     shared.oversize.fetch_add(1, Ordering::Relaxed);
                     break format!("{e} (max_message_bytes)");
@@ -574,7 +569,7 @@ impl Session {
 fn send<S: Read + Write>(socket: &mut WebSocket<S>, text: String) -> Result<(), String> {
     match socket.send(Message::text(text)) {
         Ok(()) => Ok(()),
-        Err(tungstenite::Error::Io(e)) if retry(&e) => Ok(()),
+        Err(tungstenite::Error::Io(e)) if timed_out(&e) => Ok(()),
         Err(e) => Err(format!("cannot write to the page: {e}")),
     }
 }
