@@ -101,7 +101,11 @@ enum Command {
 /// Warnings and errors, except the Foxglove server's one error per queued
 /// message when a viewer goes away mid-send (the view reports its own
 /// summary).
-const DEFAULT_LOG: &str = "warn,foxglove::websocket::connected_client::poller=off";
+/// Zenoh's routing and connection loop warn about settings flow makes on
+/// purpose (gossip and scouting off) and at every retry of a connection a
+/// subscriber keeps retrying; `zenoh.subscribe` says once that it waits instead.
+const DEFAULT_LOG: &str = "warn,foxglove::websocket::connected_client::poller=off,\
+                           zenoh::net::routing::hat=error,zenoh::net::runtime::orchestrator=error";
 
 /// The defaults with `FLOW_LOG`'s directives after them (so `FLOW_LOG=info`
 /// raises the level and keeps the exceptions; a directive for the same

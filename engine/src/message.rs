@@ -75,14 +75,25 @@ pub fn engine_now_ns() -> u64 {
 /// run's stamps keep their spacing even if the wall clock is stepped, and
 /// recordings made on one machine line up.
 pub fn engine_to_unix_ns(engine_ns: i64) -> i64 {
+    engine_ns + unix_offset_ns()
+}
+
+/// The engine-clock reading of a Unix time (the inverse of
+/// [`engine_to_unix_ns`]): how a stamp another process or machine sent as
+/// Unix time lands on this one's host clock.
+pub fn unix_to_engine_ns(unix_ns: i64) -> i64 {
+    unix_ns - unix_offset_ns()
+}
+
+/// Unix time minus engine time, read once.
+fn unix_offset_ns() -> i64 {
     static OFFSET: OnceLock<i64> = OnceLock::new();
-    let offset = *OFFSET.get_or_init(|| {
+    *OFFSET.get_or_init(|| {
         let engine = engine_now_ns() as i64;
         let unix =
             std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64);
         unix - engine
-    });
-    engine_ns + offset
+    })
 }
 
 impl Timestamp {

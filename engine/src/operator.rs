@@ -18,6 +18,7 @@ use crate::node::{NodeImpl, StopToken};
 use crate::params::{ParamSpec, from_schema, schema_of};
 use crate::payload::PortType;
 use crate::ports::PortIndex;
+use crate::queue::Policy;
 use crate::spec::Step;
 
 /// Which lifecycle a node follows.
@@ -95,9 +96,11 @@ pub struct BuildContext {
     /// Whether live data (cameras, sockets) reaches this node: sinks then
     /// prefer dropping to making a device wait.
     pub live: bool,
-    /// Which of the node's inputs (by port index) have an edge: operators
-    /// with optional inputs know what to wait for.
-    pub wired_inputs: Vec<bool>,
+    /// Each input's edge policy (by port index), `None` where the input has
+    /// no edge: operators with optional inputs know what to wait for, and a
+    /// node that forwards messages beyond the graph (`zenoh.publish`) knows
+    /// whether the graph accepts losing them.
+    pub input_policies: Vec<Option<Policy>>,
     /// The run's stop token: sinks ask it at the end whether the run failed.
     pub stop: StopToken,
     /// The run's live counters, for sinks that show them while it runs.
@@ -114,7 +117,7 @@ impl BuildContext {
             node: node.into(),
             graph_dir: graph_dir.to_owned(),
             live: false,
-            wired_inputs: vec![true; 16],
+            input_policies: vec![Some(Policy::Block); 16],
             stop: StopToken::default(),
             metrics: LiveMetrics::default(),
             threads: 1,
@@ -123,7 +126,12 @@ impl BuildContext {
 
     /// Whether input `port` has an edge.
     pub fn is_wired(&self, port: impl PortIndex) -> bool {
-        self.wired_inputs.get(port.index()).copied().unwrap_or(false)
+        self.policy_of(port).is_some()
+    }
+
+    /// The policy of input `port`'s edge, `None` where it has none.
+    pub fn policy_of(&self, port: impl PortIndex) -> Option<Policy> {
+        self.input_policies.get(port.index()).copied().flatten()
     }
 
     /// Resolves a path written in the graph file.

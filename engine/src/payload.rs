@@ -387,7 +387,7 @@ pub struct Acceleration {
 }
 
 /// A GPS fix.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GpsFix {
     /// Latitude in degrees (WGS84).
     pub latitude_deg: f64,

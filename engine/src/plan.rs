@@ -105,8 +105,12 @@ pub fn compile(spec: GraphSpec, registry: &Registry) -> Result<Plan, Diagnostics
         for (i, ((node, op), ok)) in spec.nodes.iter().zip(&ops).zip(&params_ok).enumerate() {
             if let (Some(op), true) = (op, ok) {
                 let mut ctx = BuildContext::standalone(node.name.get_ref(), spec.file.dir());
-                ctx.wired_inputs =
-                    (0..op.inputs.len()).map(|p| incoming[i].iter().any(|&e| edges[e].to.1 == p)).collect();
+                // The graph's own policy where it names one (live defaults are not known yet).
+                let policy =
+                    |e: &RawEdge| node.inputs[e.declared].policy.as_ref().map_or(Policy::Block, |p| *p.get_ref());
+                ctx.input_policies = (0..op.inputs.len())
+                    .map(|p| incoming[i].iter().map(|&e| &edges[e]).find(|e| e.to.1 == p).map(policy))
+                    .collect();
                 // Values may be out of range here; a check that cannot take them adds nothing.
                 let checked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                     op.factory.check(&node.params_table(), &ctx)
@@ -438,18 +442,18 @@ impl Plan {
         threads: usize,
         mut f: impl FnMut(&PlannedNode, &BuildContext) -> Result<T, BuildError>,
     ) -> Result<Vec<T>, Diagnostics> {
-        let mut wired: Vec<Vec<bool>> = self.nodes.iter().map(|n| vec![false; n.op.inputs.len()]).collect();
+        let mut policies: Vec<Vec<Option<Policy>>> = self.nodes.iter().map(|n| vec![None; n.op.inputs.len()]).collect();
         for e in &self.edges {
-            wired[e.to.0][e.to.1] = true;
+            policies[e.to.0][e.to.1] = Some(e.policy);
         }
         let mut errors = Vec::new();
         let mut built = Vec::new();
-        for ((node, spec), wired_inputs) in self.nodes.iter().zip(&self.spec.nodes).zip(wired) {
+        for ((node, spec), input_policies) in self.nodes.iter().zip(&self.spec.nodes).zip(policies) {
             let ctx = BuildContext {
                 node: node.name.clone(),
                 graph_dir: self.spec.file.dir().to_owned(),
                 live: node.live,
-                wired_inputs,
+                input_policies,
                 stop: stop.clone(),
                 metrics: metrics.clone(),
                 threads,

@@ -31,6 +31,8 @@ pub mod transforms;
 pub mod view;
 #[cfg(feature = "opencv")]
 pub mod vo;
+#[cfg(feature = "zenoh")]
+pub mod zenoh;
 
 use flow_engine::Registry;
 
@@ -56,6 +58,11 @@ pub fn register_builtin(registry: &mut Registry) {
     registry.register::<sinks::ply::PlyWrite>();
     registry.register::<sinks::verdicts::VerdictWrite>();
     registry.register::<sinks::trajectory::TrajectoryWrite>();
+    #[cfg(feature = "zenoh")]
+    {
+        registry.register::<zenoh::publish::ZenohPublish>();
+        registry.register::<zenoh::subscribe::ZenohSubscribe>();
+    }
     #[cfg(feature = "opencv")]
     register_vision(registry);
     registry.register::<transforms::passthrough::Passthrough>();

@@ -489,22 +489,8 @@ impl TopicWriter {
             Payload::Stereo(pair) => self.pair(stamp, pair),
             Payload::Image(image) => self.image(topic, stamp, stamp, image),
             Payload::Pose(pose) => self.pose(topic, stamp, pose),
-            Payload::Orientation(o) => {
-                let q = o.rotation;
-                let record = RotationVector {
-                    timestamp_ns: Some(stamp),
-                    x: q.i,
-                    y: q.j,
-                    z: q.k,
-                    w: q.w,
-                    accuracy_rad: o.accuracy_rad,
-                };
-                self.put_json(topic, stamp, &record)
-            }
-            Payload::Acceleration(a) => {
-                let a = a.linear;
-                self.put_json(topic, stamp, &LinearAcceleration { timestamp_ns: Some(stamp), x: a.x, y: a.y, z: a.z })
-            }
+            Payload::Orientation(o) => self.put_json(topic, stamp, &RotationVector::of(o, stamp)),
+            Payload::Acceleration(a) => self.put_json(topic, stamp, &LinearAcceleration::of(a, stamp)),
             Payload::Gps(fix) => self.put(topic, stamp, stamp, &encode::location_fix(fix, stamp)),
             Payload::Typed(typed) => self.typed(stamp, typed),
             other => Err(format!("input {input} cannot record a {} message", other.port_type()).into()),

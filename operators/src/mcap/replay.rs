@@ -5,14 +5,14 @@ use std::collections::{BTreeMap, BinaryHeap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use flow_engine::payload::{Acceleration, GpsFix, Image, Orientation, PixelFormat, Pose, StereoGeometry, StereoPair};
+use flow_engine::payload::{GpsFix, Image, PixelFormat, Pose, StereoGeometry, StereoPair};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec, PortType,
     Ports, Problems, Source, SourceStatus, Timestamp,
 };
 use foxglove::Decode;
 use foxglove::messages::{CompressedImage, LocationFix, PoseInFrame, RawImage};
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
@@ -677,17 +677,14 @@ impl Replay {
                     return Err(wrong("a rotation vector").into());
                 }
                 let v: RotationVector = serde_json::from_slice(data)?;
-                let rotation = UnitQuaternion::from_quaternion(Quaternion::new(v.w, v.x, v.y, v.z));
-                let orientation = Orientation { rotation, accuracy_rad: v.accuracy_rad };
-                (stamp_of(v.timestamp_ns.unwrap_or(log_stamp)), Payload::Orientation(orientation))
+                (stamp_of(v.timestamp_ns.unwrap_or(log_stamp)), Payload::Orientation(v.orientation()))
             }
             Carries::LinearAcceleration => {
                 if schema != LinearAcceleration::SCHEMA {
                     return Err(wrong("a linear acceleration").into());
                 }
                 let v: LinearAcceleration = serde_json::from_slice(data)?;
-                let linear = Vector3::new(v.x, v.y, v.z);
-                (stamp_of(v.timestamp_ns.unwrap_or(log_stamp)), Payload::Acceleration(Acceleration { linear }))
+                (stamp_of(v.timestamp_ns.unwrap_or(log_stamp)), Payload::Acceleration(v.acceleration()))
             }
             Carries::Fix => {
                 let Some((fix, header)) = decode_gps(schema, data).ok_or_else(|| wrong("a GPS fix"))?? else {
@@ -766,7 +763,7 @@ fn decode_projection(schema: &str, data: &[u8]) -> Option<Result<[f64; 12], Node
 }
 
 /// The camera's pose of a `PoseInFrame`: of the rig's (`base`) where `of_rig`.
-fn pose_from(pose: &PoseInFrame, of_rig: bool) -> Pose {
+pub(crate) fn pose_from(pose: &PoseInFrame, of_rig: bool) -> Pose {
     let p = pose.pose.as_ref();
     let t = p.and_then(|p| p.position.as_ref()).map_or([0.0; 3], |v| [v.x, v.y, v.z]);
     let q = p.and_then(|p| p.orientation.as_ref()).map_or([1.0, 0.0, 0.0, 0.0], |q| [q.w, q.x, q.y, q.z]);
@@ -780,7 +777,7 @@ fn pose_from(pose: &PoseInFrame, of_rig: bool) -> Pose {
 }
 
 /// An image of a supported schema, with its capture time; `None` for other schemas.
-fn decode_image(schema: &str, data: &[u8]) -> Option<Result<(Image, i64), NodeError>> {
+pub(crate) fn decode_image(schema: &str, data: &[u8]) -> Option<Result<(Image, i64), NodeError>> {
     let result = match schema {
         "foxglove.RawImage" => RawImage::decode(data).map_err(NodeError::from).and_then(|raw| {
             let stamp = raw.timestamp.as_ref().map_or(0, nanos);
@@ -835,11 +832,11 @@ fn decode_compressed(data: &[u8]) -> Result<Image, NodeError> {
 }
 
 /// A GPS fix and its header time, if the message gives one.
-type StampedFix = (GpsFix, Option<i64>);
+pub(crate) type StampedFix = (GpsFix, Option<i64>);
 
 /// A GPS fix of a supported schema (`None` inside for a message that says
 /// it has no fix); `None` for other schemas.
-fn decode_gps(schema: &str, data: &[u8]) -> Option<Result<Option<StampedFix>, NodeError>> {
+pub(crate) fn decode_gps(schema: &str, data: &[u8]) -> Option<Result<Option<StampedFix>, NodeError>> {
     let accuracy = |covariance: &[f64]| covariance.first().filter(|v| **v > 0.0).map(|v| v.sqrt());
     let result = match schema {
         "foxglove.LocationFix" => LocationFix::decode(data).map_err(NodeError::from).map(|f| {

@@ -6,7 +6,9 @@
 //! them, name their own topics: see `flow_engine::types`.)
 
 use flow_engine::PortType;
+use flow_engine::payload::{Acceleration, Orientation};
 use flow_engine::types::json_schema_of;
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use schemars::JsonSchema;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
@@ -208,6 +210,20 @@ impl JsonRecord for RotationVector {
     const SCHEMA: &'static str = "flow.RotationVector";
 }
 
+impl RotationVector {
+    /// The record of a sample captured at `stamp_ns`.
+    pub fn of(orientation: &Orientation, stamp_ns: i64) -> Self {
+        let q = orientation.rotation;
+        Self { timestamp_ns: Some(stamp_ns), x: q.i, y: q.j, z: q.k, w: q.w, accuracy_rad: orientation.accuracy_rad }
+    }
+
+    /// The sample, its quaternion normalised (other writers may round it).
+    pub fn orientation(&self) -> Orientation {
+        let rotation = UnitQuaternion::from_quaternion(Quaternion::new(self.w, self.x, self.y, self.z));
+        Orientation { rotation, accuracy_rad: self.accuracy_rad }
+    }
+}
+
 /// Acceleration without gravity in the device's axes, m/s².
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[schemars(title = "flow.LinearAcceleration")]
@@ -225,6 +241,19 @@ pub struct LinearAcceleration {
 
 impl JsonRecord for LinearAcceleration {
     const SCHEMA: &'static str = "flow.LinearAcceleration";
+}
+
+impl LinearAcceleration {
+    /// The record of a sample captured at `stamp_ns`.
+    pub fn of(acceleration: &Acceleration, stamp_ns: i64) -> Self {
+        let a = acceleration.linear;
+        Self { timestamp_ns: Some(stamp_ns), x: a.x, y: a.y, z: a.z }
+    }
+
+    /// The sample.
+    pub fn acceleration(&self) -> Acceleration {
+        Acceleration { linear: Vector3::new(self.x, self.y, self.z) }
+    }
 }
 
 #[cfg(test)]
