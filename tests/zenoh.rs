@@ -336,10 +336,17 @@ fn bad_zenoh_settings_are_explained_before_anything_opens() {
 
 #[test]
 fn the_shipped_split_graphs_check() {
+    // Beside the data scripts/demo makes (a fresh checkout has none): a second of it will do.
+    let dir = tempfile::tempdir().unwrap();
+    let sim = ["sim", "parking-loop", "--seconds", "1", "--width", "64", "--height", "48", "-q"];
+    let output =
+        flow_in(dir.path(), &[&sim[..], &["--calibration", "data/sample-rig.yaml", "-o", "data/sample.mcap"]].concat());
+    assert!(output.status.success(), "{}", stderr(&output));
+    std::fs::create_dir_all(dir.path().join("graphs/split")).unwrap();
     for graph in ["offline-rig", "offline-base", "base"] {
-        let output = flow_in(&root(), &["check", &format!("graphs/split/{graph}.toml")]);
-        // The offline rig replays data/sample.mcap, which a fresh checkout lacks (scripts/demo makes it).
-        let text = stderr(&output);
-        assert!(output.status.success() || text.contains("sample.mcap"), "{graph}: {text}");
+        let path = format!("graphs/split/{graph}.toml");
+        std::fs::copy(root().join(&path), dir.path().join(&path)).unwrap();
+        let output = flow_in(dir.path(), &["check", &path]);
+        assert!(output.status.success(), "{graph}: {}", stderr(&output));
     }
 }
