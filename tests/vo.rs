@@ -1,6 +1,6 @@
 //! Visual odometry against ground truth: KITTI 06's first 51 frames (real,
 //! in ../shared/data; skipped with a message when absent) and a simulated
-//! walk without skew. Prints the measures (`cargo test --test vo -- --nocapture`).
+//! walk without skew, and one with it. Prints the measures (`cargo test --test vo -- --nocapture`).
 
 mod common;
 
@@ -121,6 +121,48 @@ fn a_simulated_walk_without_skew_drifts_little() {
         Some(evo) => assert!((ours - evo).abs() <= 1e-3 * evo.max(1e-9), "flow {ours:.6} m, evo {evo:.6} m"),
         None => eprintln!("skipped the evo RPE check: `evo_rpe` is not installed (pip install evo)"),
     }
+}
+
+#[test]
+fn modelling_the_skew_of_software_synced_pairs_at_least_triples_the_distance_accuracy() {
+    // Free-running cameras: every pair's right image up to a frame late. The same frames,
+    // none dropped, through VO with each pair's skew modelled and as if synchronised.
+    let dir = tempfile::tempdir().unwrap();
+    common::simulate(dir.path(), "parking-loop", "20", (640, 360), &["--sync", "software"]);
+    let vo = |name: &str, model_skew: bool| {
+        format!(
+            "[nodes.{name}]\nop = \"vo.stereo\"\nmodel_skew = {model_skew}\ninputs.stereo = \"rectify.stereo\"\n\
+             [nodes.{name}_tum]\nop = \"trajectory.write\"\npath = \"{name}.tum\"\ninputs.pose = \"{name}.pose\"\n"
+        )
+    };
+    let graph = format!(
+        "[nodes.replay]\nop = \"mcap.replay\"\npath = \"walk.mcap\"\n\
+         [nodes.rectify]\nop = \"rectify\"\ncalibration = \"rig.yaml\"\ninputs.stereo = \"replay.stereo\"\n\
+         [nodes.truth]\nop = \"trajectory.write\"\npath = \"truth.tum\"\ninputs.pose = \"replay.truth\"\n{}{}",
+        vo("aware", true),
+        vo("blind", false)
+    );
+    std::fs::write(dir.path().join("vo.toml"), graph).unwrap();
+    let run = flow_in(dir.path(), &["run", "--quiet", "vo.toml"]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let args = ["eval", "--truth", "truth.tum", "--estimate", "aware=aware.tum", "--estimate", "blind=blind.tum"];
+    let eval = flow_in(dir.path(), &[&args[..], &["-o", "eval"]].concat());
+    assert!(eval.status.success(), "{}", stderr(&eval));
+    println!("{}", stdout(&eval));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("eval/report.json")).unwrap()).unwrap();
+    let distance_error = |name: &str| {
+        let t = report["trajectories"].as_array().unwrap().iter().find(|t| t[0] == name).unwrap();
+        let accuracy = &t[1]["accuracy"];
+        (accuracy["estimated_distance_m"].as_f64().unwrap() / accuracy["distance_m"].as_f64().unwrap() - 1.0).abs()
+    };
+    let (aware, blind) = (distance_error("aware"), distance_error("blind"));
+    assert!(
+        aware * 3.0 <= blind,
+        "distance error {:.2}% modelled, {:.2}% as if synchronised",
+        aware * 100.0,
+        blind * 100.0
+    );
 }
 
 #[test]

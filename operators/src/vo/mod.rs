@@ -18,14 +18,14 @@ use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, MessageKind, NodeError, NodeImpl, NodeKind, Outputs, Payload,
     PortSpec, PortType, Ports, Problems, Transform,
 };
-use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use nalgebra::Isometry3;
 use opencv::core::Point2f;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use self::motion::{Camera, Correspondence, Estimator, Observation};
+use self::motion::{Camera, Correspondence, Estimator, Frames, Observation, Skew, scaled};
 use self::offset::OffsetEstimate;
-use self::tracker::{Pyramid, TrackerConfig};
+use self::tracker::{Pyramid, RightGuess, TrackerConfig};
 use crate::calib::StereoCalibration;
 use crate::cv::gray_mat;
 
@@ -35,7 +35,9 @@ use crate::cv::gray_mat;
 /// (each checked both ways), and the motion from a 3-point RANSAC with
 /// Gauss-Newton on the reprojection error in both images. Outputs the
 /// camera's pose in the first frame's axes (x right, y down, z forward, as
-/// KITTI's ground truth), each frame's motion, and a status. The geometry
+/// KITTI's ground truth), each frame's motion, and a status. Each pair's
+/// right image is placed at its own time (its skew), so the pairs of
+/// unsynchronised cameras measure the motion too. The geometry
 /// comes with the pairs from `rectify` or `kitti.replay`, or from `calibration`.
 /// When tracking fails the pose holds, the status says why, and tracking
 /// starts afresh on the next frame.
@@ -93,6 +95,11 @@ pub struct StereoVo {
     /// under the right one), on pairs taken at the same instant (hardware sync). A tenth of a
     /// pixel is a scale error of about 1% on KITTI.
     pub calibrate_offset: bool,
+    /// Model each pair's right image as taken at its own time (the pair's measured skew): its
+    /// camera is the left one moved along the frame's motion by the skew, at constant velocity,
+    /// in the motion's estimate and in triangulation. Software-synced pairs then need no
+    /// dropping. Off: every pair is taken as one instant.
+    pub model_skew: bool,
 }
 
 impl Default for StereoVo {
@@ -114,6 +121,7 @@ impl Default for StereoVo {
             coast_frames: 5,
             disparity_offset_px: 0.0,
             calibrate_offset: true,
+            model_skew: true,
         }
     }
 }
@@ -153,6 +161,8 @@ pub struct VoStatus {
     pub features: usize,
     /// The disparity offset in use, px.
     pub disparity_offset_px: f64,
+    /// The pair's skew as modelled (right capture time minus left), ms; 0 with `model_skew` off.
+    pub skew_ms: f64,
 }
 
 impl MessageKind for VoStatus {
@@ -209,6 +219,7 @@ impl BuiltinOperator for StereoVo {
             velocity: None,
             last_stamp_ns: None,
             last_synchronised: false,
+            last_skew_ns: 0,
             lost_streak: 0,
         })))
     }
@@ -246,16 +257,19 @@ struct Odometry {
     last_stamp_ns: Option<i64>,
     /// Whether the previous pair was taken at one instant.
     last_synchronised: bool,
+    /// The previous pair's skew as modelled, ns.
+    last_skew_ns: i64,
     /// Lost frames in a row.
     lost_streak: u32,
 }
 
-/// `motion` scaled to `ratio` of itself (translation and rotation angle; for short steps).
-fn scaled(motion: &Isometry3<f64>, ratio: f64) -> Isometry3<f64> {
-    Isometry3::from_parts(
-        Translation3::from(motion.translation.vector * ratio),
-        UnitQuaternion::from_scaled_axis(motion.rotation.scaled_axis() * ratio),
-    )
+/// The median of `values` (0 for none).
+fn median(mut values: Vec<f32>) -> f32 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let middle = values.len() / 2;
+    *values.select_nth_unstable_by(middle, f32::total_cmp).1
 }
 
 /// What happened to one frame.
@@ -280,6 +294,7 @@ impl Odometry {
     ) -> Result<(Outcome, Vec<Observation>), NodeError> {
         let mut outcome = Outcome { motion: None, lost: None, tracked: 0, matched: 0, inliers: 0 };
         let mut followed: Vec<(Observation, Point2f, f32)> = Vec::new();
+        let expected = Frames::new(camera, prior);
         if let Some(previous) = &self.previous {
             let starts: Vec<Point2f> = previous.tracks.iter().map(|o| Point2f::new(o.ul as f32, o.v as f32)).collect();
             // Constant velocity: where each point should be now.
@@ -288,9 +303,7 @@ impl Odometry {
                 .iter()
                 .zip(&starts)
                 .map(|(o, s)| {
-                    camera
-                        .project(&(prior * camera.triangulate(o)))
-                        .map_or(*s, |p| Point2f::new(p.ul as f32, p.v as f32))
+                    expected.now(&expected.triangulate(o)).map_or(*s, |p| Point2f::new(p.ul as f32, p.v as f32))
                 })
                 .collect();
             let tracked = self.tracker.track(&previous.left, left, &starts, &guesses, true)?;
@@ -309,9 +322,25 @@ impl Odometry {
         } else {
             Vec::new()
         };
-        // One left-right pass for the followed tracks and the fresh corners.
+        // One left-right pass for the followed tracks and the fresh corners, from the last
+        // disparity (or none). A skewed pair's right image shows each point where its image
+        // motion has carried it by then: its last frame's vertical flow, scaled by the skew.
+        // The motion changes within a frame (a walker's gait), so a match may be off that row
+        // by twice the shift more than `row_px` (fresh corners, whose flow is not known yet:
+        // twice the typical track's).
+        let shifts: Vec<f32> =
+            followed.iter().map(|(o, p, _)| (camera.skew.now * (f64::from(p.y) - o.v)) as f32).collect();
+        let typical = median(shifts.iter().map(|s| s.abs()).collect());
         let points: Vec<Point2f> = existing.iter().chain(&fresh).copied().collect();
-        let guesses: Vec<f32> = followed.iter().map(|(_, _, d)| *d).chain(fresh.iter().map(|_| 0.0)).collect();
+        let guesses: Vec<RightGuess> = followed
+            .iter()
+            .zip(&shifts)
+            .map(|((_, p, d), shift)| RightGuess {
+                at: Point2f::new(p.x - d, p.y + shift),
+                slack_px: 2.0 * shift.abs(),
+            })
+            .chain(fresh.iter().map(|p| RightGuess { at: *p, slack_px: 2.0 * typical }))
+            .collect();
         let matched = self.tracker.match_right(left, right, &points, &guesses, self.config.max_disparity)?;
         let (followed_now, fresh_now) = matched.split_at(followed.len());
         let pairs: Vec<(Observation, Observation)> =
@@ -320,7 +349,7 @@ impl Odometry {
         let mut next: Vec<Observation> = fresh_now.iter().flatten().copied().collect();
         if self.previous.is_some() {
             let correspondences: Vec<Correspondence> =
-                pairs.iter().map(|(before, now)| Correspondence::new(camera, *before, *now)).collect();
+                pairs.iter().map(|(before, now)| Correspondence::new(&expected, *before, *now)).collect();
             let estimator =
                 Estimator { measure_offset: self.estimator.measure_offset && synchronised, ..self.estimator };
             match estimator.estimate(camera, &correspondences, prior) {
@@ -354,20 +383,24 @@ impl Transform for Odometry {
         let geometry = pair.geometry.or(self.fallback).ok_or(
             "the pairs carry no stereo geometry: wire vo.stereo after `rectify` (or `kitti.replay`), or set `calibration`",
         )?;
+        let stamp = msg.header.stamp.nanos;
+        let dt = self.last_stamp_ns.map_or(0, |last| stamp - last);
+        self.last_stamp_ns = Some(stamp);
+        let skew_ns = if self.config.model_skew { pair.skew_ns.unwrap_or(0) } else { 0 };
+        let last_skew_ns = std::mem::replace(&mut self.last_skew_ns, skew_ns);
+        let of_interval = |ns: i64| if dt > 0 { ns as f64 / dt as f64 } else { 0.0 };
         let camera = Camera {
             f: geometry.focal_px,
             cu: geometry.cu,
             cv: geometry.cv,
             baseline: geometry.baseline_m,
             disparity_offset: self.offset.value(),
+            skew: Skew { before: of_interval(last_skew_ns), now: of_interval(skew_ns) },
         };
         let (left_mat, right_mat) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
         let left = self.tracker.pyramid(&left_mat)?;
         let right = self.tracker.pyramid(&right_mat)?;
         let first = self.previous.is_none();
-        let stamp = msg.header.stamp.nanos;
-        let dt = self.last_stamp_ns.map_or(0, |last| stamp - last);
-        self.last_stamp_ns = Some(stamp);
         // Constant velocity over this frame's time: the prior, and the motion of a lost frame.
         let predicted = self
             .velocity
@@ -406,6 +439,7 @@ impl Transform for Odometry {
             inliers: outcome.inliers,
             features: self.previous.as_ref().map_or(0, |p| p.tracks.len()),
             disparity_offset_px: self.offset.value(),
+            skew_ms: skew_ns as f64 / 1e6,
         };
         out.send(Out::Pose, Payload::Pose(Arc::new(Pose { transform: self.pose, frame: "vo".into() })))?;
         out.send(Out::Motion, Payload::Pose(Arc::new(Pose { transform: motion, frame: "previous".into() })))?;

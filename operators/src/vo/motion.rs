@@ -2,6 +2,13 @@
 //! both frames: Gauss-Newton on the stereo reprojection error inside a
 //! 3-point RANSAC (the estimator of Geiger, Ziegler and Stiller's StereoScan,
 //! written from the paper).
+//!
+//! The right image of a pair need not be taken with the left one: two
+//! free-running webcams pair images up to a frame apart. With constant
+//! velocity over a frame interval, the right camera is then the left one
+//! moved along the frame's motion by the pair's skew ([`Skew`]); every
+//! projection and triangulation here puts it there ([`Frames`]), so skewed
+//! pairs measure the motion as well as synchronised ones.
 
 use nalgebra::{
     Isometry3, Matrix3, Matrix3x6, Matrix6, Point3, SMatrix, SVector, Translation3, UnitQuaternion, Vector3, Vector6,
@@ -24,6 +31,18 @@ pub struct Camera {
     /// where the nominal geometry puts them (its principal point is off along the rows). A tenth
     /// of a pixel biases far points' depth by percents, and with it the scale of the motion.
     pub disparity_offset: f64,
+    /// When the right images of the two frames were taken.
+    pub skew: Skew,
+}
+
+/// When each pair's right image was taken: its skew (right capture time minus
+/// left) as a fraction of the frame interval. 0 for pairs taken at one instant.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Skew {
+    /// The previous pair's.
+    pub before: f64,
+    /// The current pair's.
+    pub now: f64,
 }
 
 /// Where a point is seen in a rectified pair: left column, row, right column.
@@ -45,13 +64,125 @@ impl Camera {
         Point3::new((o.ul - self.cu) * z / self.f, (o.v - self.cv) * z / self.f, z)
     }
 
-    /// Projects a point (left camera axes) into both images; `None` behind the camera.
+    /// Projects a point (left camera axes) into both images of a pair taken at one instant;
+    /// `None` behind the camera.
     pub fn project(&self, p: &Point3<f64>) -> Option<Observation> {
-        (p.z > 1e-6).then(|| Observation {
-            ul: self.f * p.x / p.z + self.cu,
-            v: self.f * p.y / p.z + self.cv,
-            ur: self.f * (p.x - self.baseline) / p.z + self.cu + self.disparity_offset,
+        self.project_pair(p, p)
+    }
+
+    /// Projects a point into both images when the right camera sees it at `right` (the
+    /// point in the axes of a left camera at the right image's time); `None` behind either.
+    fn project_pair(&self, left: &Point3<f64>, right: &Point3<f64>) -> Option<Observation> {
+        (left.z > 1e-6 && right.z > 1e-6).then(|| Observation {
+            ul: self.f * left.x / left.z + self.cu,
+            v: self.f * left.y / left.z + self.cv,
+            ur: self.f * (right.x - self.baseline) / right.z + self.cu + self.disparity_offset,
         })
+    }
+
+    /// The point an observation triangulates to when its right camera was moved by `shift`
+    /// (points in the left camera's axes to its axes at the right image's time).
+    fn triangulate_shifted(&self, o: &Observation, shift: &Isometry3<f64>) -> Point3<f64> {
+        // On the left ray z·r, the right camera's column fixes z (linear in z).
+        let ray = Vector3::new((o.ul - self.cu) / self.f, (o.v - self.cv) / self.f, 1.0);
+        let (turned, moved) = (shift.rotation * ray, shift.translation.vector);
+        let u = (o.ur - self.cu - self.disparity_offset) / self.f;
+        let z = (self.baseline + u * moved.z - moved.x) / (turned.x - u * turned.z).max(1e-3 / self.f);
+        if z.is_finite() && z > 0.0 { Point3::from(ray * z) } else { self.triangulate(o) }
+    }
+}
+
+/// `motion` scaled to `ratio` of itself (translation and rotation angle; for short steps).
+pub fn scaled(motion: &Isometry3<f64>, ratio: f64) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::from(motion.translation.vector * ratio),
+        UnitQuaternion::from_scaled_axis(motion.rotation.scaled_axis() * ratio),
+    )
+}
+
+/// The four cameras of two frames under one motion: the left ones at their
+/// frames' times, each right one moved along the motion by its pair's skew.
+#[derive(Debug, Clone, Copy)]
+pub struct Frames {
+    camera: Camera,
+    /// Takes points from the previous left camera's axes to the current one's.
+    motion: Isometry3<f64>,
+    /// Takes points from a left camera's axes to its axes at its right image's time;
+    /// `None` for a pair taken at one instant.
+    right_before: Option<Isometry3<f64>>,
+    right_now: Option<Isometry3<f64>>,
+}
+
+/// A projection and how it moves: with the point (previous frame's axes) and
+/// with a left perturbation (ω, τ) of the motion.
+struct Sighting {
+    observation: Observation,
+    /// The left camera's depth.
+    depth: f64,
+    by_point: Matrix3<f64>,
+    by_motion: Matrix3x6<f64>,
+}
+
+impl Frames {
+    /// The cameras under `motion`, placed by `camera`'s skew.
+    pub fn new(camera: &Camera, motion: Isometry3<f64>) -> Self {
+        let shift = |fraction: f64| (fraction != 0.0).then(|| scaled(&motion, fraction));
+        Self { camera: *camera, motion, right_before: shift(camera.skew.before), right_now: shift(camera.skew.now) }
+    }
+
+    /// Where the previous pair's observation `o` puts its point (the previous left camera's axes).
+    pub fn triangulate(&self, o: &Observation) -> Point3<f64> {
+        match &self.right_before {
+            Some(shift) => self.camera.triangulate_shifted(o, shift),
+            None => self.camera.triangulate(o),
+        }
+    }
+
+    /// Where the current pair sees point `x` of the previous frame's axes; `None` behind a camera.
+    pub fn now(&self, x: &Point3<f64>) -> Option<Observation> {
+        let p = self.motion * x;
+        self.camera.project_pair(&p, &self.right_now.map_or(p, |shift| shift * p))
+    }
+
+    /// [`Frames::now`] and its derivatives.
+    fn sight_now(&self, x: &Point3<f64>) -> Option<Sighting> {
+        let p = self.motion * x;
+        let rotation = self.motion.rotation.to_rotation_matrix().into_inner();
+        self.sight(p, rotation, perturbation(&p), self.right_now.as_ref(), self.camera.skew.now)
+    }
+
+    /// Where the previous pair saw point `x`, and the derivatives: its right camera moves with the motion.
+    fn sight_before(&self, x: &Point3<f64>) -> Option<Sighting> {
+        self.sight(*x, Matrix3::identity(), Matrix3x6::zeros(), self.right_before.as_ref(), self.camera.skew.before)
+    }
+
+    /// A pair's projection of a point its left camera sees at `p`, given how `p` moves with the
+    /// point and the motion; its right camera sees `shift · p`, `shift` being `fraction` of the motion.
+    fn sight(
+        &self,
+        p: Point3<f64>,
+        p_by_point: Matrix3<f64>,
+        p_by_motion: Matrix3x6<f64>,
+        shift: Option<&Isometry3<f64>>,
+        fraction: f64,
+    ) -> Option<Sighting> {
+        let left = projection_jacobian(&self.camera, &p);
+        let (mut by_point, mut by_motion) = (left * p_by_point, left * p_by_motion);
+        let q = match shift {
+            None => p,
+            Some(shift) => {
+                let q = shift * p;
+                let turn = shift.rotation.to_rotation_matrix().into_inner();
+                // Perturbing the motion by δ perturbs its fraction by fraction·δ.
+                let q_by_motion = turn * p_by_motion + fraction * perturbation(&q);
+                let right = projection_jacobian(&self.camera, &q).row(2).into_owned();
+                by_point.set_row(2, &(right * turn * p_by_point));
+                by_motion.set_row(2, &(right * q_by_motion));
+                q
+            }
+        };
+        let observation = self.camera.project_pair(&p, &q)?;
+        Some(Sighting { observation, depth: p.z, by_point, by_motion })
     }
 }
 
@@ -67,9 +198,9 @@ pub struct Correspondence {
 }
 
 impl Correspondence {
-    /// A point seen `before` and `now`, placed where the previous frame saw it.
-    pub fn new(camera: &Camera, before: Observation, now: Observation) -> Self {
-        Self { point: camera.triangulate(&before), before, now }
+    /// A point seen `before` and `now`, placed where the previous pair saw it under `frames`' motion.
+    pub fn new(frames: &Frames, before: Observation, now: Observation) -> Self {
+        Self { point: frames.triangulate(&before), before, now }
     }
 }
 
@@ -97,9 +228,9 @@ pub struct Motion {
     pub disparity_offset: Option<(f64, f64)>,
 }
 
-/// Squared reprojection error of one correspondence under `t`.
-fn error2(camera: &Camera, t: &Isometry3<f64>, c: &Correspondence) -> f64 {
-    match camera.project(&(t * c.point)) {
+/// Squared reprojection error of one correspondence under `frames`' motion.
+fn error2(frames: &Frames, c: &Correspondence) -> f64 {
+    match frames.now(&c.point) {
         Some(p) => (p.ul - c.now.ul).powi(2) + (p.v - c.now.v).powi(2) + (p.ur - c.now.ur).powi(2),
         None => f64::INFINITY,
     }
@@ -112,14 +243,13 @@ fn projection_jacobian(camera: &Camera, p: &Point3<f64>) -> Matrix3<f64> {
     Matrix3::new(fz, 0.0, -fz * x / z, 0.0, fz, -fz * y / z, fz, 0.0, -fz * (x - camera.baseline) / z)
 }
 
-/// The derivative of the projection of `p` with respect to a left
-/// perturbation (ω, τ) of the motion that put it there: `P' = exp(ω, τ) P`
-/// moves it by `[-[P]×  I]`.
-fn motion_jacobian(camera: &Camera, p: &Point3<f64>) -> Matrix3x6<f64> {
+/// How a left perturbation (ω, τ) of the motion that put a point at `p`
+/// moves it: `P' = exp(ω, τ) P` moves it by `[-[P]×  I]`.
+fn perturbation(p: &Point3<f64>) -> Matrix3x6<f64> {
     let mut dp = Matrix3x6::<f64>::zeros();
     dp.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-p.coords.cross_matrix()));
     dp.fixed_view_mut::<3, 3>(0, 3).copy_from(&Matrix3::identity());
-    projection_jacobian(camera, p) * dp
+    dp
 }
 
 /// `t` after a Gauss-Newton step `delta` = (ω, τ) applied on the left; `None` when the step is not finite.
@@ -134,10 +264,9 @@ fn stepped(t: Isometry3<f64>, delta: &Vector6<f64>) -> Option<Isometry3<f64>> {
     Some(step * t)
 }
 
-/// Residual (observed minus projected), `None` behind the camera.
-fn residual(camera: &Camera, p: &Point3<f64>, o: &Observation) -> Option<Vector3<f64>> {
-    let q = camera.project(p)?;
-    Some(Vector3::new(o.ul - q.ul, o.v - q.v, o.ur - q.ur))
+/// Residual: observed minus projected.
+fn residual(o: &Observation, q: &Observation) -> Vector3<f64> {
+    Vector3::new(o.ul - q.ul, o.v - q.v, o.ur - q.ur)
 }
 
 /// Huber weight of a residual.
@@ -192,20 +321,21 @@ pub fn refine_jointly(
         let mut b = JointStep::zeros();
         let (mut squared, mut used) = (0.0, 0usize);
         let mut blocks: Vec<Option<PointBlock>> = Vec::with_capacity(points.len());
+        let frames = Frames::new(&camera, t);
         for (k, &i) in chosen.iter().enumerate() {
             let (x, c) = (points[k], &all[i]);
-            let p = t * x;
-            let (Some(r0), Some(r1)) = (residual(&camera, &x, &c.before), residual(&camera, &p, &c.now)) else {
+            let (Some(before), Some(now)) = (frames.sight_before(&x), frames.sight_now(&x)) else {
                 blocks.push(None);
                 continue;
             };
+            let (r0, r1) = (residual(&c.before, &before.observation), residual(&c.now, &now.observation));
             let (w0, w1) = (huber(&r0, huber_px), huber(&r1, huber_px));
             (squared, used) = (squared + w0 * r0.norm_squared() + w1 * r1.norm_squared(), used + 1);
-            let j0 = projection_jacobian(&camera, &x);
-            let j1 = projection_jacobian(&camera, &p) * t.rotation.to_rotation_matrix().matrix();
+            let (j0, j1) = (before.by_point, now.by_point);
             let mut jt0 = JointJacobian::zeros();
             let mut jt1 = JointJacobian::zeros();
-            jt1.fixed_view_mut::<3, 6>(0, 0).copy_from(&motion_jacobian(&camera, &p));
+            jt0.fixed_view_mut::<3, 6>(0, 0).copy_from(&before.by_motion);
+            jt1.fixed_view_mut::<3, 6>(0, 0).copy_from(&now.by_motion);
             jt0.set_column(6, &offset_column);
             jt1.set_column(6, &offset_column);
             let hpp = w0 * j0.transpose() * j0 + w1 * j1.transpose() * j1;
@@ -258,14 +388,11 @@ pub fn refine(
     for _ in 0..steps {
         let mut h = Matrix6::<f64>::zeros();
         let mut g = Vector6::<f64>::zeros();
+        let frames = Frames::new(camera, t);
         for &i in chosen {
             let c = &all[i];
-            let p = t * c.point;
-            if p.z < 1e-3 {
-                continue;
-            }
-            let j = motion_jacobian(camera, &p);
-            let r = residual(camera, &p, &c.now)?;
+            let Some(now) = frames.sight_now(&c.point).filter(|now| now.depth >= 1e-3) else { continue };
+            let (j, r) = (now.by_motion, residual(&c.now, &now.observation));
             let w = huber(&r, huber_px);
             h += w * j.transpose() * j;
             g += w * j.transpose() * r;
@@ -288,7 +415,8 @@ impl Estimator {
         }
         let threshold2 = self.inlier_px * self.inlier_px;
         let inliers_of = |t: &Isometry3<f64>| -> Vec<usize> {
-            (0..all.len()).filter(|&i| error2(camera, t, &all[i]) < threshold2).collect()
+            let frames = Frames::new(camera, *t);
+            (0..all.len()).filter(|&i| error2(&frames, &all[i]) < threshold2).collect()
         };
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
         let mut best: Vec<usize> = inliers_of(&prior);
@@ -336,7 +464,14 @@ impl Estimator {
 mod tests {
     use super::*;
 
-    const CAMERA: Camera = Camera { f: 700.0, cu: 600.0, cv: 180.0, baseline: 0.54, disparity_offset: 0.0 };
+    const CAMERA: Camera = Camera {
+        f: 700.0,
+        cu: 600.0,
+        cv: 180.0,
+        baseline: 0.54,
+        disparity_offset: 0.0,
+        skew: Skew { before: 0.0, now: 0.0 },
+    };
 
     /// 1 m forward and a 2° turn: the previous frame's points come 1 m closer.
     fn car_like_motion() -> Isometry3<f64> {
@@ -365,7 +500,7 @@ mod tests {
                     now.ul += rng.random_range(5.0..40.0);
                     now.ur += rng.random_range(5.0..40.0);
                 }
-                Correspondence::new(&CAMERA, truth.project(&point).unwrap(), now)
+                Correspondence::new(&Frames::new(&CAMERA, Isometry3::identity()), truth.project(&point).unwrap(), now)
             })
             .collect()
     }
@@ -394,6 +529,53 @@ mod tests {
         assert!(found.inliers.len() > 150, "{} inliers", found.inliers.len());
     }
 
+    /// 200 points seen by pairs whose right images were taken `skew` of the frame interval
+    /// after their left ones, while the rig moved by `motion` in each interval.
+    fn skewed_scene(motion: &Isometry3<f64>, skew: Skew) -> Vec<(Observation, Observation)> {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let truth = Frames::new(&Camera { skew, ..CAMERA }, *motion);
+        std::iter::repeat_with(|| {
+            let point =
+                Point3::new(rng.random_range(-10.0..10.0), rng.random_range(-2.0..2.0), rng.random_range(4.0..60.0));
+            let before = truth.sight_before(&point).unwrap().observation;
+            let mut now = truth.now(&point).unwrap();
+            now.ul += rng.random_range(-0.25..0.25);
+            now.ur += rng.random_range(-0.25..0.25);
+            (before, now)
+        })
+        .take(200)
+        .collect()
+    }
+
+    #[test]
+    fn the_skew_of_unsynchronised_pairs_costs_no_accuracy_once_modelled() {
+        // Right images 40% and 70% of a frame late while a car drives 0.3 m a frame (9 m/s at 30 fps).
+        let (motion, skew) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: 0.7 });
+        let observed = skewed_scene(&motion, skew);
+        let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: false };
+        // The prediction VO starts from: the last frame's motion, 10% off.
+        let prior = scaled(&motion, 0.9);
+        let error_with = |camera: Camera| {
+            let expected = Frames::new(&camera, prior);
+            let all: Vec<Correspondence> =
+                observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
+            let found = estimator.estimate(&camera, &all, prior).unwrap();
+            (found.transform * motion.inverse()).translation.vector.norm()
+        };
+        let (blind, aware) = (error_with(CAMERA), error_with(Camera { skew, ..CAMERA }));
+        assert!(aware < 0.005, "translation error {aware} m with the skew modelled");
+        assert!(aware * 10.0 < blind, "{aware} m modelled, {blind} m as if synchronised");
+    }
+
+    #[test]
+    fn a_shifted_right_camera_triangulates_where_it_projects() {
+        let shift = scaled(&car_like_motion(), 0.6);
+        let p = Point3::new(1.5, -0.4, 12.0);
+        let seen = CAMERA.project_pair(&p, &(shift * p)).unwrap();
+        let back = CAMERA.triangulate_shifted(&seen, &shift);
+        assert!((back - p).norm() < 1e-9, "{back}");
+    }
+
     #[test]
     fn too_few_points_is_no_motion() {
         let all = scene(&Isometry3::identity(), 0);
@@ -417,7 +599,9 @@ mod tests {
         );
         // With the offset known, the distance comes out right.
         let known = Camera { disparity_offset: offset, ..CAMERA };
-        let corrected: Vec<Correspondence> = all.iter().map(|c| Correspondence::new(&known, c.before, c.now)).collect();
+        let unmoved = Frames::new(&known, Isometry3::identity());
+        let corrected: Vec<Correspondence> =
+            all.iter().map(|c| Correspondence::new(&unmoved, c.before, c.now)).collect();
         let distance_error = |camera: &Camera, correspondences: &[Correspondence]| {
             let found = estimator.estimate(camera, correspondences, Isometry3::identity()).unwrap();
             (found.transform.translation.vector.norm() - motion.translation.vector.norm()).abs()

@@ -31,6 +31,15 @@ pub struct TrackerConfig {
     pub row_px: f32,
 }
 
+/// Where a left point should be in the right image.
+#[derive(Debug, Clone, Copy)]
+pub struct RightGuess {
+    /// The expected position.
+    pub at: Point2f,
+    /// How much further than `row_px` from the expected row a match may be, px.
+    pub slack_px: f32,
+}
+
 /// An image pyramid for Lucas-Kanade, kept for the next frame.
 pub struct Pyramid(Vector<Mat>);
 
@@ -107,27 +116,30 @@ impl TrackerConfig {
             .collect())
     }
 
-    /// Where each left point is in the right image: a rectified match has
-    /// the same row (which checks it, so there is no backward pass) and a
-    /// positive disparity below `max_disparity`.
+    /// Where each left point is in the right image, starting from its guess:
+    /// a rectified match is on the guessed row (the left one's, for a pair
+    /// taken at one instant) within `row_px` and the guess's slack, which
+    /// checks it, so there is no backward pass; and its disparity is positive
+    /// and below `max_disparity`.
     pub fn match_right(
         &self,
         left: &Pyramid,
         right: &Pyramid,
         points: &[Point2f],
-        disparity_guesses: &[f32],
+        guesses: &[RightGuess],
         max_disparity: f32,
     ) -> opencv::Result<Vec<Option<Observation>>> {
-        let guesses: Vec<Point2f> =
-            points.iter().zip(disparity_guesses).map(|(p, d)| Point2f::new(p.x - d, p.y)).collect();
-        let tracked = self.track(left, right, points, &guesses, false)?;
+        let starts: Vec<Point2f> = guesses.iter().map(|g| g.at).collect();
+        let tracked = self.track(left, right, points, &starts, false)?;
         Ok(points
             .iter()
+            .zip(guesses)
             .zip(tracked)
-            .map(|(p, r)| {
+            .map(|((p, g), r)| {
                 let r = r?;
                 let d = p.x - r.x;
-                ((r.y - p.y).abs() <= self.row_px && d > 0.0 && d < max_disparity).then_some(Observation {
+                let on_row = (r.y - g.at.y).abs() <= self.row_px + g.slack_px;
+                (on_row && d > 0.0 && d < max_disparity).then_some(Observation {
                     ul: p.x as f64,
                     v: p.y as f64,
                     ur: r.x as f64,
