@@ -41,6 +41,8 @@ fn main() {
         seed: None,
         skew: Some(flow_operators::sim::scenario::SkewMode::Hardware),
         max_skew_ms: None,
+        skew_jitter_ms: None,
+        skew_bias_ms: None,
     };
     let (scenario, truth) = flow_operators::sim::rig_truth(&sim).unwrap();
     let calibration = dir.path().join("rig.yaml");

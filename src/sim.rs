@@ -38,6 +38,12 @@ pub struct SimArgs {
     /// Largest software-sync skew, ms.
     #[arg(long)]
     max_skew_ms: Option<f64>,
+    /// Error of each reported skew, uniform within ± this, ms (the images keep the true skew).
+    #[arg(long)]
+    skew_jitter_ms: Option<f64>,
+    /// Constant error of every reported skew, ms.
+    #[arg(long)]
+    skew_bias_ms: Option<f64>,
     /// Store images as png (lossless, smaller) or raw.
     #[arg(long, default_value = "png", value_parser = ["png", "raw"])]
     images: String,
@@ -59,6 +65,8 @@ pub fn sim(registry: &Registry, args: &SimArgs) -> anyhow::Result<ExitCode> {
         seed: args.seed,
         skew: args.sync.as_deref().map(|s| if s == "hardware" { SkewMode::Hardware } else { SkewMode::Software }),
         max_skew_ms: args.max_skew_ms,
+        skew_jitter_ms: args.skew_jitter_ms,
+        skew_bias_ms: args.skew_bias_ms,
     };
     let (scenario, truth) = flow_operators::sim::rig_truth(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
     if let Some(path) = &args.calibration {

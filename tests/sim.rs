@@ -62,6 +62,28 @@ fn software_sync_skews_up_to_a_frame_and_hardware_sync_not_at_all() {
 }
 
 #[test]
+fn the_reported_skew_errs_by_the_jitter_and_bias_asked_for_and_the_images_do_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let pairs = |extra: &str| {
+        let records = run(dir.path(), &sim_graph("parking-loop", &format!("duration_s = 1.0\n{extra}")));
+        of(&records, "in0")
+            .iter()
+            .map(|r| (r["value"]["skew_ns"].as_i64().unwrap(), r["value"]["right"]["digest"].clone()))
+            .collect::<Vec<_>>()
+    };
+    let (exact, late, jittered) = (pairs(""), pairs("skew_bias_ms = 5.0"), pairs("skew_jitter_ms = 1.0"));
+    for ((truth, image), ((biased, late_image), (noisy, noisy_image))) in exact.iter().zip(late.iter().zip(&jittered)) {
+        assert!((biased - truth - 5_000_000).abs() <= 1, "{biased} reported for {truth}");
+        assert!((noisy - truth).abs() <= 1_000_000, "{noisy} reported for {truth}");
+        assert!(image == late_image && image == noisy_image, "the right images keep the true skew");
+    }
+    assert!(exact.iter().zip(&jittered).filter(|(a, b)| a.0 != b.0).count() > 25, "jitter moves the skews");
+    std::fs::write(dir.path().join("bad.toml"), sim_graph("parking-loop", "skew_jitter_ms = -1.0")).unwrap();
+    let output = flow_in(dir.path(), &["check", "bad.toml"]);
+    assert!(!output.status.success() && stderr(&output).contains("skew_jitter_ms"), "{}", stderr(&output));
+}
+
+#[test]
 fn ground_truth_walks_the_loop_and_the_phone_points_to_magnetic_north() {
     let dir = tempfile::tempdir().unwrap();
     let records = run(dir.path(), &sim_graph("parking-loop", "duration_s = 20.0"));

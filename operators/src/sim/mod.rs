@@ -53,6 +53,13 @@ pub struct SimRig {
     pub skew: Option<SkewMode>,
     /// Largest software-sync skew, ms (default: the scenario's, or one frame).
     pub max_skew_ms: Option<f64>,
+    /// Error of each reported skew, uniform within ± this, ms (default: the scenario's, none);
+    /// the images keep the true skew.
+    #[schemars(range(min = 0.0, max = 1000.0))]
+    pub skew_jitter_ms: Option<f64>,
+    /// Constant error of every reported skew, ms (default: the scenario's, none).
+    #[schemars(range(min = -1000.0, max = 1000.0))]
+    pub skew_bias_ms: Option<f64>,
 }
 
 flow_engine::ports! {
@@ -102,11 +109,25 @@ impl SimRig {
         rig.height = self.height.unwrap_or(rig.height);
         rig.skew = self.skew.unwrap_or(rig.skew);
         rig.max_skew_ms = self.max_skew_ms.unwrap_or(rig.max_skew_ms);
+        rig.skew_jitter_ms = self.skew_jitter_ms.unwrap_or(rig.skew_jitter_ms);
+        rig.skew_bias_ms = self.skew_bias_ms.unwrap_or(rig.skew_bias_ms);
         if let Some(seed) = self.seed {
             scenario.scenario.seed = seed;
         }
         if let Some(duration) = self.duration_s {
             scenario.scenario.duration_s = duration;
+        }
+        if !(0.0..=1000.0).contains(&rig.skew_jitter_ms) {
+            return Err(BuildError::param(
+                "skew_jitter_ms",
+                format!("must be 0 to 1000 ms, got {}", rig.skew_jitter_ms),
+            ));
+        }
+        if !(-1000.0..=1000.0).contains(&rig.skew_bias_ms) {
+            return Err(BuildError::param(
+                "skew_bias_ms",
+                format!("must be -1000 to 1000 ms, got {}", rig.skew_bias_ms),
+            ));
         }
         if rig.width < 16 || rig.height < 16 || rig.width > 8192 || rig.height > 8192 {
             return Err(BuildError::param(
@@ -275,6 +296,8 @@ struct Simulation {
     board: Option<BoardMotion>,
     phone: PhoneModel,
     rng: ChaCha8Rng,
+    /// The reported skews' errors: their own stream, so that the true skews do not depend on them.
+    stamp_rng: ChaCha8Rng,
     duration_s: f64,
     /// Magnetic declination at the scenario's place, degrees east.
     declination_deg: f64,
@@ -306,6 +329,7 @@ impl Simulation {
             cameras: cameras(&scenario),
             scene: scene(&scenario, trajectory.as_ref()),
             rng: ChaCha8Rng::seed_from_u64(meta.seed ^ 0x5e3),
+            stamp_rng: ChaCha8Rng::seed_from_u64(meta.seed ^ 0x57a),
             trajectory,
             board,
             phone,
@@ -341,6 +365,14 @@ impl Simulation {
         }
     }
 
+    /// How far the reported skew is off the true one.
+    fn skew_error_ns(&mut self) -> i64 {
+        let rig = &self.scenario.rig;
+        let (jitter, bias) = (rig.skew_jitter_ms, rig.skew_bias_ms);
+        let jitter = (self.stamp_rng.random::<f64>() * 2.0 - 1.0) * jitter;
+        ((jitter + bias) * 1e6) as i64
+    }
+
     fn render_pair(&mut self, t: f64) -> Result<(StereoPair, Isometry3<f64>), NodeError> {
         let skew = self.skew_ns();
         let t_right = t + skew as f64 / 1e9;
@@ -366,7 +398,7 @@ impl Simulation {
         let pair = StereoPair {
             left: Image::packed(w, h, PixelFormat::Gray8, left)?,
             right: Image::packed(w, h, PixelFormat::Gray8, right)?,
-            skew_ns: Some(skew),
+            skew_ns: Some(skew + self.skew_error_ns()),
             geometry: None,
         };
         Ok((pair, left_pose))

@@ -103,6 +103,11 @@ pub struct Rig {
     pub skew: SkewMode,
     /// Largest software-sync skew, ms (0: one frame).
     pub max_skew_ms: f64,
+    /// Error of each reported skew, uniform within ± this, ms (cheap webcams' driver stamps);
+    /// the images keep the true skew.
+    pub skew_jitter_ms: f64,
+    /// Constant error of every reported skew, ms.
+    pub skew_bias_ms: f64,
 }
 
 impl Default for Rig {
@@ -122,6 +127,8 @@ impl Default for Rig {
             exposure: 1.0,
             skew: SkewMode::Software,
             max_skew_ms: 0.0,
+            skew_jitter_ms: 0.0,
+            skew_bias_ms: 0.0,
         }
     }
 }
