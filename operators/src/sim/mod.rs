@@ -117,17 +117,14 @@ impl SimRig {
         if let Some(duration) = self.duration_s {
             scenario.scenario.duration_s = duration;
         }
-        if !(0.0..=1000.0).contains(&rig.skew_jitter_ms) {
-            return Err(BuildError::param(
-                "skew_jitter_ms",
-                format!("must be 0 to 1000 ms, got {}", rig.skew_jitter_ms),
-            ));
-        }
-        if !(-1000.0..=1000.0).contains(&rig.skew_bias_ms) {
-            return Err(BuildError::param(
-                "skew_bias_ms",
-                format!("must be -1000 to 1000 ms, got {}", rig.skew_bias_ms),
-            ));
+        // Here, not only in the graph's checks: a scenario file or `flow sim` may set them too.
+        for (name, value, range) in
+            [("skew_jitter_ms", rig.skew_jitter_ms, 0.0..=1000.0), ("skew_bias_ms", rig.skew_bias_ms, -1000.0..=1000.0)]
+        {
+            if !range.contains(&value) {
+                let rule = format!("`{name}` must be {} to {} ms, got {value}", range.start(), range.end());
+                return Err(BuildError::param(name, rule));
+            }
         }
         if rig.width < 16 || rig.height < 16 || rig.width > 8192 || rig.height > 8192 {
             return Err(BuildError::param(
