@@ -568,6 +568,19 @@ mod tests {
     }
 
     #[test]
+    fn a_wild_skew_gives_a_finite_motion_or_none() {
+        // A driver's stamp seconds off: the skew is thousands of frame intervals.
+        let observed = skewed_scene(&scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: 0.7 });
+        let camera = Camera { skew: Skew { before: 3e3, now: -3e3 }, ..CAMERA };
+        let expected = Frames::new(&camera, Isometry3::identity());
+        let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
+        let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: true };
+        if let Some(found) = estimator.estimate(&camera, &all, Isometry3::identity()) {
+            assert!(found.transform.to_homogeneous().iter().all(|v| v.is_finite()), "{}", found.transform);
+        }
+    }
+
+    #[test]
     fn a_shifted_right_camera_triangulates_where_it_projects() {
         let shift = scaled(&car_like_motion(), 0.6);
         let p = Point3::new(1.5, -0.4, 12.0);
