@@ -222,7 +222,8 @@ fn the_main_graph_runs_the_whole_pipeline_on_a_simulated_sample() {
     assert_eq!(lines("vo.tum"), 240, "unfiltered VO has a pose per frame");
     assert_eq!(lines("verdicts.csv"), 241, "a verdict per frame, and the header");
     let kept = lines("vo_filtered.tum");
-    assert!(kept > 20 && kept < 240 && lines("weighted.tum") == kept, "fusion has a pose per kept frame: {kept}");
+    assert!(kept > 20 && kept < 240 && lines("vo_rotation.tum") == kept, "eq. 4.2 has a pose per kept frame: {kept}");
+    assert_eq!(lines("weighted.tum"), 240, "the weighted fusion has a pose per frame (on every frame's VO)");
     assert_eq!(lines("gps.tum"), 8, "one GPS pose per fix");
     let ply = std::fs::read(out.join("map.ply")).unwrap();
     assert!(ply.starts_with(b"ply\nformat binary_little_endian 1.0\n"), "a binary PLY map");

@@ -1,6 +1,6 @@
 //! Visual odometry against ground truth: KITTI 06's first 51 frames (real,
 //! in ../shared/data; skipped with a message when absent) and a simulated
-//! walk without skew, and one with it. Prints the measures (`cargo test --test vo -- --nocapture`).
+//! walk without skew, and ones with it (its skew measured, estimated, and its stamps off). Prints the measures (`cargo test --test vo -- --nocapture`).
 
 mod common;
 
@@ -123,30 +123,56 @@ fn a_simulated_walk_without_skew_drifts_little() {
     }
 }
 
-#[test]
-fn modelling_the_skew_of_software_synced_pairs_at_least_triples_the_distance_accuracy() {
-    // Free-running cameras: every pair's right image up to a frame late. The same frames,
-    // none dropped, through VO with each pair's skew modelled and as if synchronised.
-    let dir = tempfile::tempdir().unwrap();
-    common::simulate(dir.path(), "parking-loop", "20", (640, 360), &["--sync", "software"]);
-    let vo = |name: &str, model_skew: bool| {
-        format!(
-            "[nodes.{name}]\nop = \"vo.stereo\"\nmodel_skew = {model_skew}\ninputs.stereo = \"rectify.stereo\"\n\
-             [nodes.{name}_tum]\nop = \"trajectory.write\"\npath = \"{name}.tum\"\ninputs.pose = \"{name}.pose\"\n"
-        )
-    };
-    let graph = format!(
+/// A graph replaying `walk.mcap` through rectify into one `vo.stereo` per `(name, skew)`, each
+/// writing `NAME.tum` and its statuses to `status.json` (input `inN` for the Nth), and the truth.
+fn skew_graph(variants: &[(&str, &str)]) -> String {
+    let mut graph = String::from(
         "[nodes.replay]\nop = \"mcap.replay\"\npath = \"walk.mcap\"\n\
          [nodes.rectify]\nop = \"rectify\"\ncalibration = \"rig.yaml\"\ninputs.stereo = \"replay.stereo\"\n\
-         [nodes.truth]\nop = \"trajectory.write\"\npath = \"truth.tum\"\ninputs.pose = \"replay.truth\"\n{}{}",
-        vo("aware", true),
-        vo("blind", false)
+         [nodes.truth]\nop = \"trajectory.write\"\npath = \"truth.tum\"\ninputs.pose = \"replay.truth\"\n\
+         [nodes.log]\nop = \"debug.json\"\npath = \"status.json\"\n",
     );
-    std::fs::write(dir.path().join("vo.toml"), graph).unwrap();
+    for (i, (name, _)) in variants.iter().enumerate() {
+        graph += &format!("inputs.in{i} = \"{name}.status\"\n");
+    }
+    for (name, skew) in variants {
+        graph += &format!(
+            "[nodes.{name}]\nop = \"vo.stereo\"\nskew = \"{skew}\"\ninputs.stereo = \"rectify.stereo\"\n\
+             [nodes.{name}_tum]\nop = \"trajectory.write\"\npath = \"{name}.tum\"\ninputs.pose = \"{name}.pose\"\n"
+        );
+    }
+    graph
+}
+
+/// Each variant's statuses (in frame order) from `status.json`, by its input's index.
+fn statuses(dir: &Path, variants: usize) -> Vec<Vec<serde_json::Value>> {
+    let rows: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("status.json")).unwrap()).unwrap();
+    (0..variants)
+        .map(|i| {
+            let input = format!("in{i}");
+            rows.iter().filter(|r| r["input"] == input.as_str()).map(|r| r["value"]["json"].clone()).collect()
+        })
+        .collect()
+}
+
+#[test]
+fn skew_aware_vo_on_software_synced_pairs_at_least_triples_the_distance_accuracy_with_the_skew_measured_or_estimated() {
+    // Free-running cameras: every pair's right image up to a frame late. The same frames,
+    // none dropped, through VO with each pair's skew from its stamps, read off the images,
+    // and as if synchronised.
+    let dir = tempfile::tempdir().unwrap();
+    common::simulate(dir.path(), "parking-loop", "20", (640, 360), &["--sync", "software"]);
+    let variants = [("aware", "measured"), ("estimated", "estimated"), ("blind", "ignored")];
+    std::fs::write(dir.path().join("vo.toml"), skew_graph(&variants)).unwrap();
     let run = flow_in(dir.path(), &["run", "--quiet", "vo.toml"]);
     assert!(run.status.success(), "{}", stderr(&run));
-    let args = ["eval", "--truth", "truth.tum", "--estimate", "aware=aware.tum", "--estimate", "blind=blind.tum"];
-    let eval = flow_in(dir.path(), &[&args[..], &["-o", "eval"]].concat());
+    let mut args = vec!["eval", "--truth", "truth.tum", "-o", "eval"];
+    let estimates: Vec<String> = variants.iter().map(|(name, _)| format!("{name}={name}.tum")).collect();
+    for estimate in &estimates {
+        args.extend(["--estimate", estimate]);
+    }
+    let eval = flow_in(dir.path(), &args);
     assert!(eval.status.success(), "{}", stderr(&eval));
     println!("{}", stdout(&eval));
     let report: serde_json::Value =
@@ -156,13 +182,46 @@ fn modelling_the_skew_of_software_synced_pairs_at_least_triples_the_distance_acc
         let accuracy = &t[1]["accuracy"];
         (accuracy["estimated_distance_m"].as_f64().unwrap() / accuracy["distance_m"].as_f64().unwrap() - 1.0).abs()
     };
-    let (aware, blind) = (distance_error("aware"), distance_error("blind"));
-    assert!(
-        aware * 3.0 <= blind,
-        "distance error {:.2}% modelled, {:.2}% as if synchronised",
-        aware * 100.0,
-        blind * 100.0
-    );
+    let blind = distance_error("blind");
+    for name in ["aware", "estimated"] {
+        let error = distance_error(name);
+        assert!(
+            error * 3.0 <= blind,
+            "distance error {:.2}% {name}, {:.2}% as if synchronised",
+            error * 100.0,
+            blind * 100.0
+        );
+    }
+    // The images' estimate of each pair's skew, against the true one (the simulator's stamps
+    // are exact here): the estimated VO uses every frame.
+    let [aware, estimated, _] = <[_; 3]>::try_from(statuses(dir.path(), 3)).unwrap();
+    let errors: Vec<f64> = estimated
+        .iter()
+        .skip(1)
+        .zip(&aware)
+        .map(|(now, previous)| {
+            now["previous_skew_estimated_ms"].as_f64().unwrap() - previous["skew_ms"].as_f64().unwrap()
+        })
+        .collect();
+    let rms = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+    println!("estimated skew: {rms:.2} ms RMS off the truth over {} pairs", errors.len());
+    assert!(rms < 2.0, "the estimated skew is {rms:.2} ms RMS off the truth");
+    let lost = estimated.iter().filter(|s| s["status"] != "ok").count();
+    assert!(lost * 50 <= estimated.len(), "{lost} of {} frames lost with the skew estimated", estimated.len());
+}
+
+#[test]
+fn a_constant_offset_of_the_stamps_shows_as_their_disagreement_with_the_images() {
+    // Stamps 5 ms off (the true skews unchanged): the measured-skew VO reports what the images say.
+    let dir = tempfile::tempdir().unwrap();
+    common::simulate(dir.path(), "parking-loop", "6", (640, 360), &["--sync", "software", "--skew-bias-ms", "5"]);
+    std::fs::write(dir.path().join("vo.toml"), skew_graph(&[("aware", "measured")])).unwrap();
+    let run = flow_in(dir.path(), &["run", "--quiet", "vo.toml"]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    assert!(stderr(&run).contains("disagrees with the images'"), "no warning: {}", stderr(&run));
+    let status = &statuses(dir.path(), 1)[0];
+    let disagreement = status.last().unwrap()["skew_disagreement_ms"].as_f64().unwrap();
+    assert!((disagreement - 5.0).abs() < 1.0, "disagreement {disagreement:.2} ms for stamps 5 ms off");
 }
 
 #[test]

@@ -20,8 +20,9 @@ pub enum Mode {
     VoRotation,
     /// 4: mode 3, the position reset to each new GPS fix (horizontally).
     Full,
-    /// Ours: the phone's rotation, but its heading only while it turns as VO does over the
-    /// last frames (a disturbed magnetometer turns it alone), within what the two usually
+    /// Ours: VO's rotation pulled toward the phone's by how uncertain each is (VO's grows
+    /// with the distance travelled), the phone's heading only while it turns as VO does over
+    /// the last frames (a disturbed magnetometer turns it alone), within what the two usually
     /// disagree by; GPS fixes weighted by their accuracy against VO's growing uncertainty
     /// instead of hard resets.
     #[default]
@@ -31,8 +32,11 @@ pub enum Mode {
 /// Tuning of the `weighted` mode.
 #[derive(Debug, Clone, Copy)]
 pub struct Weights {
-    /// Share of the way toward the phone's orientation per frame.
-    pub rotation_gain: f64,
+    /// How VO's orientation error grows: its variance per metre travelled, rad²/m (a random
+    /// walk along the path).
+    pub vo_rotation_variance_per_m: f64,
+    /// The phone's orientation error's variance, rad².
+    pub phone_rotation_variance: f64,
     /// The phone's heading is trusted while its turn over the window differs from VO's by
     /// less than this, radians, or less than several times their usual difference.
     pub rotation_gate_rad: f64,
@@ -63,6 +67,8 @@ pub struct Estimator {
     pose: Option<Isometry3<f64>>,
     /// Horizontal position variance of the weighted mode, m².
     variance: f64,
+    /// Orientation variance of the weighted mode, rad².
+    rotation_variance: f64,
     start: Option<Vector3<f64>>,
     /// VO's motions alone, chained from the start: what the phone's turns are checked against.
     vo_orientation: Option<UnitQuaternion<f64>>,
@@ -80,6 +86,8 @@ impl Estimator {
             weights,
             pose: None,
             variance: 0.0,
+            // It starts in the phone's orientation.
+            rotation_variance: weights.phone_rotation_variance,
             start,
             vo_orientation: None,
             heading_check: HeadingCheck::new(weights.rotation_gate_rad, weights.rotation_window),
@@ -134,6 +142,8 @@ impl Estimator {
         // VO's translation in the previous orientation (eq. 4.2), VO's rotation propagated.
         let mut pose = previous * step;
         let vo = *self.vo_orientation.insert(self.vo_orientation.unwrap_or(previous.rotation) * step.rotation);
+        let travelled = step.translation.vector.norm();
+        self.rotation_variance += self.weights.vo_rotation_variance_per_m * travelled;
         if let Some(phone) = input.phone {
             // The phone's tilt always (gravity); its heading unless the magnetometer is disturbed.
             let target = if self.heading_check.trusts(&phone, &vo, &pose.rotation) {
@@ -142,9 +152,12 @@ impl Estimator {
                 self.rejected_rotations += 1;
                 with_heading(&phone, &pose.rotation)
             };
-            pose.rotation = pose.rotation.slerp(&target, self.weights.rotation_gain);
+            // A scalar Kalman update of the orientation: the share of the way toward the phone.
+            let gain = self.rotation_variance / (self.rotation_variance + self.weights.phone_rotation_variance);
+            pose.rotation = pose.rotation.slerp(&target, gain);
+            self.rotation_variance *= 1.0 - gain;
         }
-        self.variance += (self.weights.vo_drift * step.translation.vector.norm()).powi(2);
+        self.variance += (self.weights.vo_drift * travelled).powi(2);
         if let Some((fix, accuracy)) = input.fix {
             // A scalar Kalman update of the horizontal position.
             let measurement = self.accuracy(accuracy).powi(2);
@@ -164,7 +177,8 @@ mod tests {
     use super::*;
 
     const WEIGHTS: Weights = Weights {
-        rotation_gain: 0.3,
+        vo_rotation_variance_per_m: 0.01,
+        phone_rotation_variance: 0.001,
         rotation_gate_rad: 0.05,
         rotation_window: 10,
         vo_drift: 0.05,
@@ -206,6 +220,23 @@ mod tests {
         assert!(weighted.x > 0.0 && weighted.x < 0.1 && (weighted.y - 10.0).abs() < 1e-6, "weighted: {weighted}");
         let vo = run(Mode::Vo, &inputs)[10].translation.vector;
         assert!((vo - Vector3::new(0.0, 10.0, 0.0)).norm() < 1e-9, "{vo}");
+    }
+
+    #[test]
+    fn the_phone_pulls_the_orientation_by_how_far_vo_travelled() {
+        // The phone's heading 1° off where it started (within the heading check's gate): the
+        // further VO went, the less its own orientation is worth against the phone's.
+        let north = crate::geo::camera_in_device(0.0);
+        let off = UnitQuaternion::from_euler_angles(0.0, 0.0, 1f64.to_radians()) * north;
+        let pulled = |step_m: f64| {
+            let mut inputs = vec![FrameInput { motion: forward(step_m), phone: Some(north), fix: None }];
+            inputs.extend((0..10).map(|_| FrameInput { motion: forward(step_m), phone: Some(off), fix: None }));
+            run(Mode::Weighted, &inputs)[10].rotation.angle_to(&north).to_degrees()
+        };
+        let (still, walking, driving) = (pulled(0.0), pulled(0.05), pulled(1.0));
+        assert!(still < walking && walking < driving && driving <= 1.0 + 1e-9, "{still} {walking} {driving}");
+        // Standing still, the phone's readings are only averaged: ten of them against the first.
+        assert!((still - 10.0 / 11.0).abs() < 1e-3, "{still:.4}°");
     }
 
     #[test]

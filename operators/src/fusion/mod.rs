@@ -54,9 +54,15 @@ pub struct Fusion {
     pub declination_deg: Option<f64>,
     /// Date for the magnetic model, YYYY-MM-DD; empty: today.
     pub date: String,
-    /// `weighted`: share of the way toward the phone's orientation per frame.
-    #[schemars(range(min = 0.0, max = 1.0))]
-    pub rotation_gain: f64,
+    /// `weighted`: how far VO's orientation wanders over 100 m of travel, degrees (1 sigma, a
+    /// random walk along the path): with `phone_orientation_sigma_deg`, how far each frame
+    /// pulls it toward the phone's.
+    #[schemars(range(min = 0.0, max = 180.0))]
+    pub vo_rotation_drift_deg: f64,
+    /// `weighted`: how far the phone's orientation is off, degrees (1 sigma; a magnetometer's
+    /// heading near metal and traffic is off by several degrees for minutes at a time).
+    #[schemars(range(min = 0.001, max = 180.0))]
+    pub phone_orientation_sigma_deg: f64,
     /// `weighted`: the phone's heading is ignored (its tilt still used) while it turned about the
     /// vertical differently from VO by more than this over `rotation_window` frames, or by more
     /// than 4.5 times their usual difference where VO drifts more, degrees.
@@ -85,7 +91,8 @@ impl Default for Fusion {
             start_enu_m: None,
             declination_deg: None,
             date: String::new(),
-            rotation_gain: 0.3,
+            vo_rotation_drift_deg: 0.5,
+            phone_orientation_sigma_deg: 10.0,
             rotation_gate_deg: 3.0,
             rotation_window: 30,
             vo_drift: 0.02,
@@ -159,7 +166,8 @@ impl BuiltinOperator for Fusion {
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
         self.check(ctx)?;
         let weights = Weights {
-            rotation_gain: self.rotation_gain,
+            vo_rotation_variance_per_m: self.vo_rotation_drift_deg.to_radians().powi(2) / 100.0,
+            phone_rotation_variance: self.phone_orientation_sigma_deg.to_radians().powi(2),
             rotation_gate_rad: self.rotation_gate_deg.to_radians(),
             rotation_window: self.rotation_window,
             vo_drift: self.vo_drift,

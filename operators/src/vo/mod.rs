@@ -6,8 +6,10 @@
 //! points are now seen (RANSAC + Gauss-Newton, [`motion`]), and top the
 //! tracks up with fresh corners where the grid has room ([`tracker`]).
 
+mod fading;
 pub mod motion;
 pub mod offset;
+pub mod skew;
 pub mod tracker;
 
 use std::path::PathBuf;
@@ -25,7 +27,8 @@ use serde::{Deserialize, Serialize};
 
 use self::motion::{Camera, Correspondence, Estimator, Frames, Observation, Skew, scaled};
 use self::offset::OffsetEstimate;
-use self::tracker::{Pyramid, RightGuess, TrackerConfig};
+use self::skew::{PairSkew, RowShift, SkewEstimate};
+use self::tracker::{Pyramid, TrackerConfig};
 use crate::calib::StereoCalibration;
 use crate::cv::gray_mat;
 
@@ -36,8 +39,9 @@ use crate::cv::gray_mat;
 /// Gauss-Newton on the reprojection error in both images. Outputs the
 /// camera's pose in the first frame's axes (x right, y down, z forward, as
 /// KITTI's ground truth), each frame's motion, and a status. Each pair's
-/// right image is placed at its own time (its skew), so the pairs of
-/// unsynchronised cameras measure the motion too. The geometry
+/// right image is placed at its own time (its skew, from its stamps or read
+/// off its rows), so the pairs of unsynchronised cameras measure the motion
+/// too. The geometry
 /// comes with the pairs from `rectify` or `kitti.replay`, or from `calibration`.
 /// When tracking fails the pose holds, the status says why, and tracking
 /// starts afresh on the next frame.
@@ -95,11 +99,27 @@ pub struct StereoVo {
     /// under the right one), on pairs taken at the same instant (hardware sync). A tenth of a
     /// pixel is a scale error of about 1% on KITTI.
     pub calibrate_offset: bool,
-    /// Model each pair's right image as taken at its own time (the pair's measured skew): its
-    /// camera is the left one moved along the frame's motion by the skew, at constant velocity,
-    /// in the motion's estimate and in triangulation. Software-synced pairs then need no
-    /// dropping. Off: every pair is taken as one instant.
-    pub model_skew: bool,
+    /// Where each pair's skew (right capture time less left) comes from. The right camera is
+    /// modelled as the left one moved along the frame's motion by the skew, at constant
+    /// velocity, in the motion's estimate and in triangulation, so software-synced pairs need
+    /// no dropping. `measured`: the pair's stamps (the images' estimate for a pair without);
+    /// `estimated`: read off the images for every pair (a late right image shows each point
+    /// where its vertical flow carries it), for stamps that are missing or off; `ignored`:
+    /// every pair is one instant. The images' estimate is reported, and checked against the
+    /// stamps, in every mode.
+    pub skew: SkewSource,
+}
+
+/// Where `vo.stereo` takes each pair's skew from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum SkewSource {
+    /// The pair's stamps; the images' estimate for a pair without.
+    Measured,
+    /// The images' estimate, for every pair.
+    Estimated,
+    /// None: every pair is one instant.
+    Ignored,
 }
 
 impl Default for StereoVo {
@@ -121,7 +141,7 @@ impl Default for StereoVo {
             coast_frames: 5,
             disparity_offset_px: 0.0,
             calibrate_offset: true,
-            model_skew: true,
+            skew: SkewSource::Measured,
         }
     }
 }
@@ -161,8 +181,14 @@ pub struct VoStatus {
     pub features: usize,
     /// The disparity offset in use, px.
     pub disparity_offset_px: f64,
-    /// The pair's skew as modelled (right capture time minus left), ms; 0 with `model_skew` off.
+    /// The pair's skew as modelled (right capture time minus left), ms; 0 with `skew = "ignored"`.
     pub skew_ms: f64,
+    /// The previous pair's skew as the images show it, ms, read once this frame shows where
+    /// its points went (the cameras' running offset when its rows do not move enough to tell).
+    pub previous_skew_estimated_ms: Option<f64>,
+    /// The stamps' skew less the images', averaged over the pairs so far, ms: a clock offset
+    /// between the cameras' stamps shows here. None until a pair has had both.
+    pub skew_disagreement_ms: Option<f64>,
 }
 
 impl MessageKind for VoStatus {
@@ -200,7 +226,6 @@ impl BuiltinOperator for StereoVo {
             window_px: self.window_px,
             levels: self.levels,
             check_px: self.check_px,
-            row_px: self.row_px,
         };
         let estimator = Estimator {
             iterations: self.ransac_iterations,
@@ -210,6 +235,7 @@ impl BuiltinOperator for StereoVo {
         };
         Ok(NodeImpl::Transform(Box::new(Odometry {
             offset: OffsetEstimate::new(self.disparity_offset_px),
+            skew: SkewEstimate::default(),
             config: self,
             tracker,
             estimator,
@@ -240,7 +266,20 @@ impl StereoVo {
 /// A frame's tracks, ready to be followed into the next one.
 struct Previous {
     left: Pyramid,
-    tracks: Vec<Observation>,
+    tracks: Vec<Seen>,
+    /// The skew its pair's stamps gave, ns.
+    stamped_skew_ns: Option<i64>,
+}
+
+/// A feature as a pair saw it.
+#[derive(Debug, Clone, Copy)]
+struct Seen {
+    at: Observation,
+    /// How much lower its right row was than its left one, px: once the next frame shows
+    /// where the point went, this measures the pair's skew.
+    right_drop_px: f32,
+    /// Its row's change into that frame, px (none for a fresh corner).
+    flow_px: Option<f64>,
 }
 
 struct Odometry {
@@ -249,6 +288,7 @@ struct Odometry {
     estimator: Estimator,
     fallback: Option<StereoGeometry>,
     offset: OffsetEstimate,
+    skew: SkewEstimate,
     previous: Option<Previous>,
     /// The left camera's pose in the first frame's axes.
     pose: Isometry3<f64>,
@@ -264,12 +304,30 @@ struct Odometry {
 }
 
 /// The median of `values` (0 for none).
-fn median(mut values: Vec<f32>) -> f32 {
-    if values.is_empty() {
-        return 0.0;
+fn median(values: Vec<f32>) -> f32 {
+    skew::median(values.into_iter().map(f64::from).collect()).map_or(0.0, |m| m as f32)
+}
+
+/// When a pair was taken: its time since the previous pair's, and the skew its stamps give, ns.
+#[derive(Clone, Copy)]
+struct PairTime {
+    interval_ns: i64,
+    stamped_skew_ns: Option<i64>,
+}
+
+impl PairTime {
+    /// `ns` as a fraction of the frame interval (0 on the first frame).
+    fn of_interval(&self, ns: i64) -> f64 {
+        if self.interval_ns > 0 { ns as f64 / self.interval_ns as f64 } else { 0.0 }
     }
-    let middle = values.len() / 2;
-    *values.select_nth_unstable_by(middle, f32::total_cmp).1
+
+    /// The skew `rows` measure over this frame interval, and its variance (ns, ns²).
+    fn measure(&self, rows: &[RowShift]) -> Option<(f64, f64)> {
+        let interval = self.interval_ns as f64;
+        skew::measure(rows)
+            .filter(|_| self.interval_ns > 0)
+            .map(|m| (m.fraction * interval, m.variance * interval * interval))
+    }
 }
 
 /// What happened to one frame.
@@ -279,80 +337,237 @@ struct Outcome {
     tracked: usize,
     matched: usize,
     inliers: usize,
+    /// The pair's skew as modelled, ns.
+    skew_ns: i64,
+    /// The images' estimate of the previous pair's skew.
+    previous_skew: Option<PairSkew>,
+}
+
+/// Whether a right match is on the row its left point's skewed pair predicts: the left row
+/// moved by `shift` (its vertical flow times the skew), within `row_px` and twice the shift
+/// (the motion changes within a frame: a walker's gait).
+fn on_row(left_row: f32, right_row: f32, shift: f32, row_px: f32) -> bool {
+    (right_row - (left_row + shift)).abs() <= row_px + 2.0 * shift.abs()
+}
+
+/// How far a skewed pair's right image has carried a point beyond where the left image
+/// shows it, px (its last flow times the skew), and how much more its row may be off.
+#[derive(Debug, Clone, Copy)]
+struct Carry {
+    down: f32,
+    right: f32,
+    slack_down: f32,
+}
+
+impl Carry {
+    /// Whether `r` in the right image can be left point `p`: on the row the carry predicts
+    /// ([`on_row`]), and with a disparity below `max_disparity` that is positive once the
+    /// carry to the right is given back (a far point seen while the rig turns can look
+    /// behind the cameras).
+    fn admits(&self, p: &Point2f, r: &Point2f, row_px: f32, max_disparity: f32) -> bool {
+        let disparity = p.x - r.x;
+        on_row(p.y, r.y, self.down, row_px + self.slack_down)
+            && disparity + self.right > 0.0
+            && disparity < max_disparity
+    }
+}
+
+/// A followed track's row change from its previous frame to this one, px.
+fn vertical_flow(track: &Seen, now: &Point2f) -> f64 {
+    f64::from(now.y) - track.at.v
+}
+
+/// A pair's matches in the right image.
+struct RightMatches {
+    /// Followed tracks: as the previous pair saw them, and as this one does.
+    followed: Vec<(Observation, Seen)>,
+    /// Fresh corners.
+    fresh: Vec<Seen>,
 }
 
 impl Odometry {
-    /// Follows the previous frame's tracks into this one and estimates the motion.
+    /// Where the stamps' skew is used: `skew = "measured"`, for a pair that has one.
+    fn stamped(&self, skew_ns: Option<i64>) -> Option<i64> {
+        skew_ns.filter(|_| self.config.skew == SkewSource::Measured)
+    }
+
+    /// Follows the previous frame's tracks into this left image, from where the prior motion
+    /// puts them.
+    fn follow(
+        &self,
+        camera: &Camera,
+        prior: Isometry3<f64>,
+        left: &Pyramid,
+    ) -> Result<Vec<(Seen, Point2f)>, NodeError> {
+        let Some(previous) = &self.previous else { return Ok(Vec::new()) };
+        let starts: Vec<Point2f> =
+            previous.tracks.iter().map(|t| Point2f::new(t.at.ul as f32, t.at.v as f32)).collect();
+        // Constant velocity: where each point should be now.
+        let expected = Frames::new(camera, prior);
+        let guesses: Vec<Point2f> = previous
+            .tracks
+            .iter()
+            .zip(&starts)
+            .map(|(t, s)| {
+                expected.now(&expected.triangulate(&t.at)).map_or(*s, |p| Point2f::new(p.ul as f32, p.v as f32))
+            })
+            .collect();
+        let tracked = self.tracker.track(&previous.left, left, &starts, &guesses, true)?;
+        Ok(previous.tracks.iter().zip(tracked).filter_map(|(t, now)| now.map(|p| (*t, p))).collect())
+    }
+
+    /// The previous pair's skew, now that this frame shows where its points went: each right
+    /// row lies between the point's left rows then and now (interpolation, not the
+    /// extrapolation its own frame could only make). Unless its stamps are used, it places the
+    /// previous right camera, and the tracks whose rows it does not explain are dropped as
+    /// mismatched.
+    fn settle_previous_skew(
+        &mut self,
+        time: PairTime,
+        camera: &mut Camera,
+        followed: &mut Vec<(Seen, Point2f)>,
+    ) -> Option<PairSkew> {
+        let previous = self.previous.as_ref()?;
+        let path = |t: &Seen, p: &Point2f, shift_px| {
+            let flow = vertical_flow(t, p);
+            RowShift::between(t.flow_px.unwrap_or(flow), flow, shift_px)
+        };
+        let rows: Vec<RowShift> = followed.iter().map(|(t, p)| path(t, p, f64::from(t.right_drop_px))).collect();
+        let stamped = previous.stamped_skew_ns;
+        let settled = self.skew.update(time.measure(&rows), stamped.map(|ns| ns as f64));
+        if self.config.skew != SkewSource::Ignored && self.stamped(stamped).is_none() {
+            camera.skew.before = time.of_interval(settled.estimated_ns.round() as i64);
+            let fraction = camera.skew.before;
+            let row_px = self.config.row_px;
+            followed.retain(|(t, p)| on_row(0.0, t.right_drop_px, path(t, p, 0.0).moved(fraction) as f32, row_px));
+        }
+        Some(settled)
+    }
+
+    /// Finds the followed tracks and the fresh corners in the right image in one pass, from
+    /// the last disparity (or none), and keeps those on the row the pair's skew predicts: a
+    /// skewed pair's right image shows each point where its image motion has carried it by
+    /// then, its last vertical flow scaled by the skew. Returns the matches and the skew as
+    /// modelled, ns: the stamps', or, until the next frame settles it, the cameras' mean.
+    fn match_right(
+        &self,
+        time: PairTime,
+        followed: &[(Seen, Point2f)],
+        fresh: &[Point2f],
+        left: &Pyramid,
+        right: &Pyramid,
+    ) -> Result<(RightMatches, i64), NodeError> {
+        let stamped = self.stamped(time.stamped_skew_ns);
+        let (expected_ns, expected_variance) = self.skew.prior();
+        let skew_ns = match self.config.skew {
+            SkewSource::Ignored => 0,
+            _ => stamped.unwrap_or(expected_ns.round() as i64),
+        };
+        let fraction = time.of_interval(skew_ns);
+        // How far an expected skew may be off (the stamps' is taken as right): its matches are
+        // checked that much wider, and again next frame, once the skew is settled.
+        let uncertainty = match stamped {
+            None if self.config.skew != SkewSource::Ignored => {
+                3.0 * time.of_interval(expected_variance.sqrt().round() as i64) as f32
+            }
+            _ => 0.0,
+        };
+        let flows: Vec<(f64, f64)> =
+            followed.iter().map(|(t, p)| (f64::from(p.x) - t.at.ul, vertical_flow(t, p))).collect();
+        let carries: Vec<Carry> = flows
+            .iter()
+            .map(|(sideways, down)| Carry {
+                down: (fraction * down) as f32,
+                right: (fraction * sideways) as f32,
+                slack_down: uncertainty * down.abs() as f32,
+            })
+            .collect();
+        // Fresh corners, whose flow is not known yet: the typical track's, its row within twice
+        // the typical shift.
+        let typical = |of: fn(&Carry) -> f32| median(carries.iter().map(of).collect());
+        let fresh_carry = Carry {
+            down: 0.0,
+            right: typical(|c| c.right),
+            slack_down: 2.0 * typical(|c| c.down.abs()) + typical(|c| c.slack_down),
+        };
+        let points: Vec<Point2f> = followed.iter().map(|(_, p)| *p).chain(fresh.iter().copied()).collect();
+        let guesses: Vec<Point2f> = followed
+            .iter()
+            .zip(&carries)
+            .map(|((t, p), carry)| Point2f::new(p.x - (t.at.ul - t.at.ur) as f32, p.y + carry.down))
+            .chain(fresh.iter().copied())
+            .collect();
+        // No backward pass: the rows and disparities check each match.
+        let matched = self.tracker.track(left, right, &points, &guesses, false)?;
+        let (followed_now, fresh_now) = matched.split_at(followed.len());
+        let (row_px, max_disparity) = (self.config.row_px, self.config.max_disparity);
+        let seen = |p: &Point2f, r: &Point2f, flow_px| Seen {
+            at: Observation { ul: p.x as f64, v: p.y as f64, ur: r.x as f64 },
+            right_drop_px: r.y - p.y,
+            flow_px,
+        };
+        let followed_matches = followed
+            .iter()
+            .zip(followed_now)
+            .zip(carries.iter().zip(&flows))
+            .filter_map(|(((before, p), r), (carry, (_, down)))| {
+                let r = r.filter(|r| carry.admits(p, r, row_px, max_disparity))?;
+                Some((before.at, seen(p, &r, Some(*down))))
+            })
+            .collect();
+        let fresh_matches = fresh
+            .iter()
+            .zip(fresh_now)
+            .filter_map(|(p, r)| {
+                r.filter(|r| fresh_carry.admits(p, r, row_px, max_disparity)).map(|r| seen(p, &r, None))
+            })
+            .collect();
+        Ok((RightMatches { followed: followed_matches, fresh: fresh_matches }, skew_ns))
+    }
+
+    /// Follows the previous frame's tracks into this one, settles the pairs' skews and
+    /// estimates the motion.
     fn step(
         &mut self,
-        synchronised: bool,
+        time: PairTime,
         prior: Isometry3<f64>,
         camera: &Camera,
         left: &Pyramid,
         right: &Pyramid,
         left_mat: &(impl opencv::core::ToInputArray + opencv::prelude::MatTraitConst),
-    ) -> Result<(Outcome, Vec<Observation>), NodeError> {
-        let mut outcome = Outcome { motion: None, lost: None, tracked: 0, matched: 0, inliers: 0 };
-        let mut followed: Vec<(Observation, Point2f, f32)> = Vec::new();
-        let expected = Frames::new(camera, prior);
-        if let Some(previous) = &self.previous {
-            let starts: Vec<Point2f> = previous.tracks.iter().map(|o| Point2f::new(o.ul as f32, o.v as f32)).collect();
-            // Constant velocity: where each point should be now.
-            let guesses: Vec<Point2f> = previous
-                .tracks
-                .iter()
-                .zip(&starts)
-                .map(|(o, s)| {
-                    expected.now(&expected.triangulate(o)).map_or(*s, |p| Point2f::new(p.ul as f32, p.v as f32))
-                })
-                .collect();
-            let tracked = self.tracker.track(&previous.left, left, &starts, &guesses, true)?;
-            followed = previous
-                .tracks
-                .iter()
-                .zip(tracked)
-                .filter_map(|(o, now)| now.map(|p| (*o, p, (o.ul - o.ur) as f32)))
-                .collect();
-            outcome.tracked = followed.len();
-        }
-        let existing: Vec<Point2f> = followed.iter().map(|(_, p, _)| *p).collect();
+    ) -> Result<(Outcome, Vec<Seen>), NodeError> {
+        let mut camera = *camera;
+        let mut followed = self.follow(&camera, prior, left)?;
+        let tracked = followed.len();
+        let previous_skew = self.settle_previous_skew(time, &mut camera, &mut followed);
+        let existing: Vec<Point2f> = followed.iter().map(|(_, p)| *p).collect();
         // Detection costs as much as tracking: only when the tracks have thinned.
         let fresh = if existing.len() * 10 < self.config.max_features * 9 {
             self.tracker.detect(left_mat, &existing)?
         } else {
             Vec::new()
         };
-        // One left-right pass for the followed tracks and the fresh corners, from the last
-        // disparity (or none). A skewed pair's right image shows each point where its image
-        // motion has carried it by then: its last frame's vertical flow, scaled by the skew.
-        // The motion changes within a frame (a walker's gait), so a match may be off that row
-        // by twice the shift more than `row_px` (fresh corners, whose flow is not known yet:
-        // twice the typical track's).
-        let shifts: Vec<f32> =
-            followed.iter().map(|(o, p, _)| (camera.skew.now * (f64::from(p.y) - o.v)) as f32).collect();
-        let typical = median(shifts.iter().map(|s| s.abs()).collect());
-        let points: Vec<Point2f> = existing.iter().chain(&fresh).copied().collect();
-        let guesses: Vec<RightGuess> = followed
-            .iter()
-            .zip(&shifts)
-            .map(|((_, p, d), shift)| RightGuess {
-                at: Point2f::new(p.x - d, p.y + shift),
-                slack_px: 2.0 * shift.abs(),
-            })
-            .chain(fresh.iter().map(|p| RightGuess { at: *p, slack_px: 2.0 * typical }))
-            .collect();
-        let matched = self.tracker.match_right(left, right, &points, &guesses, self.config.max_disparity)?;
-        let (followed_now, fresh_now) = matched.split_at(followed.len());
-        let pairs: Vec<(Observation, Observation)> =
-            followed.iter().zip(followed_now).filter_map(|((before, _, _), now)| now.map(|n| (*before, n))).collect();
-        outcome.matched = pairs.len();
-        let mut next: Vec<Observation> = fresh_now.iter().flatten().copied().collect();
+        let (matches, skew_ns) = self.match_right(time, &followed, &fresh, left, right)?;
+        let pairs = matches.followed;
+        let mut outcome =
+            Outcome { motion: None, lost: None, tracked, matched: pairs.len(), inliers: 0, skew_ns, previous_skew };
+        let mut next = matches.fresh;
+        let synchronised = match self.config.skew {
+            SkewSource::Ignored => time.stamped_skew_ns,
+            _ => Some(skew_ns),
+        }
+        .is_some_and(|skew| skew.abs() <= SYNCHRONISED_NS);
+        // Both frames' disparities enter the offset's measurement.
+        let both = std::mem::replace(&mut self.last_synchronised, synchronised) && synchronised;
         if self.previous.is_some() {
+            // A skewed right image lies beyond this frame's interval, where only extrapolation
+            // would place it: it counts next frame, as the previous pair.
+            camera.skew.now = (skew_ns.abs() <= SYNCHRONISED_NS).then(|| time.of_interval(skew_ns));
+            let expected = Frames::new(&camera, prior);
             let correspondences: Vec<Correspondence> =
-                pairs.iter().map(|(before, now)| Correspondence::new(&expected, *before, *now)).collect();
-            let estimator =
-                Estimator { measure_offset: self.estimator.measure_offset && synchronised, ..self.estimator };
-            match estimator.estimate(camera, &correspondences, prior) {
+                pairs.iter().map(|(before, now)| Correspondence::new(&expected, *before, now.at)).collect();
+            let estimator = Estimator { measure_offset: self.estimator.measure_offset && both, ..self.estimator };
+            match estimator.estimate(&camera, &correspondences, prior) {
                 None => outcome.lost = Some("too few matches to estimate the motion"),
                 Some(m) if m.inliers.len() < self.config.min_inliers => {
                     outcome.inliers = m.inliers.len();
@@ -386,16 +601,15 @@ impl Transform for Odometry {
         let stamp = msg.header.stamp.nanos;
         let dt = self.last_stamp_ns.map_or(0, |last| stamp - last);
         self.last_stamp_ns = Some(stamp);
-        let skew_ns = if self.config.model_skew { pair.skew_ns.unwrap_or(0) } else { 0 };
-        let last_skew_ns = std::mem::replace(&mut self.last_skew_ns, skew_ns);
-        let of_interval = |ns: i64| if dt > 0 { ns as f64 / dt as f64 } else { 0.0 };
+        let time = PairTime { interval_ns: dt, stamped_skew_ns: pair.skew_ns };
+        // The pair's own skew is settled in `step`, once its rows are seen.
         let camera = Camera {
             f: geometry.focal_px,
             cu: geometry.cu,
             cv: geometry.cv,
             baseline: geometry.baseline_m,
             disparity_offset: self.offset.value(),
-            skew: Skew { before: of_interval(last_skew_ns), now: of_interval(skew_ns) },
+            skew: Skew { before: time.of_interval(self.last_skew_ns), now: None },
         };
         let (left_mat, right_mat) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
         let left = self.tracker.pyramid(&left_mat)?;
@@ -407,10 +621,8 @@ impl Transform for Odometry {
             .filter(|(_, took)| *took > 0)
             .map(|(v, took)| scaled(&v, dt as f64 / took as f64))
             .unwrap_or_else(Isometry3::identity);
-        // Both frames' disparities enter the offset's measurement.
-        let synchronised = pair.skew_ns.is_some_and(|skew| skew.abs() <= SYNCHRONISED_NS);
-        let both = std::mem::replace(&mut self.last_synchronised, synchronised) && synchronised;
-        let (outcome, tracks) = self.step(both, predicted, &camera, &left, &right, &left_mat)?;
+        let (outcome, tracks) = self.step(time, predicted, &camera, &left, &right, &left_mat)?;
+        self.last_skew_ns = outcome.skew_ns;
         let coasting = outcome.motion.is_none()
             && !first
             && self.velocity.is_some()
@@ -428,7 +640,7 @@ impl Transform for Odometry {
             }
         };
         self.pose *= motion.inverse();
-        self.previous = Some(Previous { left, tracks });
+        self.previous = Some(Previous { left, tracks, stamped_skew_ns: pair.skew_ns });
         let status = VoStatus {
             frame: msg.header.seq,
             status: if outcome.lost.is_some() { "lost" } else { "ok" }.into(),
@@ -439,7 +651,9 @@ impl Transform for Odometry {
             inliers: outcome.inliers,
             features: self.previous.as_ref().map_or(0, |p| p.tracks.len()),
             disparity_offset_px: self.offset.value(),
-            skew_ms: skew_ns as f64 / 1e6,
+            skew_ms: outcome.skew_ns as f64 / 1e6,
+            previous_skew_estimated_ms: outcome.previous_skew.map(|s| s.estimated_ns / 1e6),
+            skew_disagreement_ms: outcome.previous_skew.and_then(|s| s.disagreement_ns).map(|ns| ns / 1e6),
         };
         out.send(Out::Pose, Payload::Pose(Arc::new(Pose { transform: self.pose, frame: "vo".into() })))?;
         out.send(Out::Motion, Payload::Pose(Arc::new(Pose { transform: motion, frame: "previous".into() })))?;

@@ -11,7 +11,8 @@
 //! pairs measure the motion as well as synchronised ones.
 
 use nalgebra::{
-    Isometry3, Matrix3, Matrix3x6, Matrix6, Point3, SMatrix, SVector, Translation3, UnitQuaternion, Vector3, Vector6,
+    Isometry3, Matrix3, Matrix3x6, Matrix6, Point3, RowVector3, RowVector6, SMatrix, SVector, Translation3,
+    UnitQuaternion, Vector3, Vector6,
 };
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -37,12 +38,19 @@ pub struct Camera {
 
 /// When each pair's right image was taken: its skew (right capture time minus
 /// left) as a fraction of the frame interval. 0 for pairs taken at one instant.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Skew {
     /// The previous pair's.
     pub before: f64,
-    /// The current pair's.
-    pub now: f64,
+    /// The current pair's; `None` while it is not known (it is read off the next frame's
+    /// rows): the current right image is then left out of the motion's estimate.
+    pub now: Option<f64>,
+}
+
+impl Default for Skew {
+    fn default() -> Self {
+        Self { before: 0.0, now: Some(0.0) }
+    }
 }
 
 /// Where a point is seen in a rectified pair: left column, row, right column.
@@ -127,7 +135,8 @@ impl Frames {
     /// The cameras under `motion`, placed by `camera`'s skew.
     pub fn new(camera: &Camera, motion: Isometry3<f64>) -> Self {
         let shift = |fraction: f64| (fraction != 0.0).then(|| scaled(&motion, fraction));
-        Self { camera: *camera, motion, right_before: shift(camera.skew.before), right_now: shift(camera.skew.now) }
+        let right_now = camera.skew.now.and_then(shift);
+        Self { camera: *camera, motion, right_before: shift(camera.skew.before), right_now }
     }
 
     /// Where the previous pair's observation `o` puts its point (the previous left camera's axes).
@@ -144,11 +153,28 @@ impl Frames {
         self.camera.project_pair(&p, &self.right_now.map_or(p, |shift| shift * p))
     }
 
-    /// [`Frames::now`] and its derivatives.
+    /// [`Frames::now`] and its derivatives; with the current skew not known, the right
+    /// column neither moves nor counts.
     fn sight_now(&self, x: &Point3<f64>) -> Option<Sighting> {
         let p = self.motion * x;
         let rotation = self.motion.rotation.to_rotation_matrix().into_inner();
-        self.sight(p, rotation, perturbation(&p), self.right_now.as_ref(), self.camera.skew.now)
+        let mut sighting =
+            self.sight(p, rotation, perturbation(&p), self.right_now.as_ref(), self.camera.skew.now.unwrap_or(0.0))?;
+        if self.camera.skew.now.is_none() {
+            sighting.by_point.set_row(2, &RowVector3::zeros());
+            sighting.by_motion.set_row(2, &RowVector6::zeros());
+        }
+        Some(sighting)
+    }
+
+    /// What the current pair's observation `o` differs from its sighting `q` by: the right
+    /// column counts only when the current skew is known.
+    fn residual_now(&self, o: &Observation, q: &Observation) -> Vector3<f64> {
+        let mut r = residual(o, q);
+        if self.camera.skew.now.is_none() {
+            r[2] = 0.0;
+        }
+        r
     }
 
     /// Where the previous pair saw point `x`, and the derivatives: its right camera moves with the motion.
@@ -231,7 +257,7 @@ pub struct Motion {
 /// Squared reprojection error of one correspondence under `frames`' motion.
 fn error2(frames: &Frames, c: &Correspondence) -> f64 {
     match frames.now(&c.point) {
-        Some(p) => (p.ul - c.now.ul).powi(2) + (p.v - c.now.v).powi(2) + (p.ur - c.now.ur).powi(2),
+        Some(p) => frames.residual_now(&c.now, &p).norm_squared(),
         None => f64::INFINITY,
     }
 }
@@ -328,7 +354,7 @@ pub fn refine_jointly(
                 blocks.push(None);
                 continue;
             };
-            let (r0, r1) = (residual(&c.before, &before.observation), residual(&c.now, &now.observation));
+            let (r0, r1) = (residual(&c.before, &before.observation), frames.residual_now(&c.now, &now.observation));
             let (w0, w1) = (huber(&r0, huber_px), huber(&r1, huber_px));
             (squared, used) = (squared + w0 * r0.norm_squared() + w1 * r1.norm_squared(), used + 1);
             let (j0, j1) = (before.by_point, now.by_point);
@@ -392,7 +418,7 @@ pub fn refine(
         for &i in chosen {
             let c = &all[i];
             let Some(now) = frames.sight_now(&c.point).filter(|now| now.depth >= 1e-3) else { continue };
-            let (j, r) = (now.by_motion, residual(&c.now, &now.observation));
+            let (j, r) = (now.by_motion, frames.residual_now(&c.now, &now.observation));
             let w = huber(&r, huber_px);
             h += w * j.transpose() * j;
             g += w * j.transpose() * r;
@@ -470,7 +496,7 @@ mod tests {
         cv: 180.0,
         baseline: 0.54,
         disparity_offset: 0.0,
-        skew: Skew { before: 0.0, now: 0.0 },
+        skew: Skew { before: 0.0, now: Some(0.0) },
     };
 
     /// 1 m forward and a 2° turn: the previous frame's points come 1 m closer.
@@ -550,7 +576,7 @@ mod tests {
     #[test]
     fn the_skew_of_unsynchronised_pairs_costs_no_accuracy_once_modelled() {
         // Right images 40% and 70% of a frame late while a car drives 0.3 m a frame (9 m/s at 30 fps).
-        let (motion, skew) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: 0.7 });
+        let (motion, skew) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: Some(0.7) });
         let observed = skewed_scene(&motion, skew);
         let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: false };
         // The prediction VO starts from: the last frame's motion, 10% off.
@@ -565,13 +591,16 @@ mod tests {
         let (blind, aware) = (error_with(CAMERA), error_with(Camera { skew, ..CAMERA }));
         assert!(aware < 0.005, "translation error {aware} m with the skew modelled");
         assert!(aware * 10.0 < blind, "{aware} m modelled, {blind} m as if synchronised");
+        // The current skew not known yet: its right image left out, the left one still pins the motion.
+        let unseen = error_with(Camera { skew: Skew { now: None, ..skew }, ..CAMERA });
+        assert!(unseen < 0.01, "translation error {unseen} m without the current right image");
     }
 
     #[test]
     fn a_wild_skew_gives_a_finite_motion_or_none() {
         // A driver's stamp seconds off: the skew is thousands of frame intervals.
-        let observed = skewed_scene(&scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: 0.7 });
-        let camera = Camera { skew: Skew { before: 3e3, now: -3e3 }, ..CAMERA };
+        let observed = skewed_scene(&scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: Some(0.7) });
+        let camera = Camera { skew: Skew { before: 3e3, now: Some(-3e3) }, ..CAMERA };
         let expected = Frames::new(&camera, Isometry3::identity());
         let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
         let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: true };

@@ -2,6 +2,8 @@
 //! [`super::motion::refine_jointly`] with the offset free) folded into a
 //! running mean weighted by how well the frame pins it down.
 
+use super::fading::FadingMean;
+
 /// Frames over which old measurements fade: the offset is the rig's
 /// calibration, steady over minutes, so it is averaged long, yet a rig that
 /// warms up or is knocked is followed.
@@ -17,33 +19,24 @@ const START_SIGMA_PX: f64 = 0.1;
 
 /// The running estimate of a rig's disparity offset.
 #[derive(Debug, Clone, Copy)]
-pub struct OffsetEstimate {
-    value: f64,
-    /// Summed inverse variances of the measurements so far, faded.
-    weight: f64,
-}
+pub struct OffsetEstimate(FadingMean);
 
 impl OffsetEstimate {
     /// Starts at `start_px`.
     pub fn new(start_px: f64) -> Self {
-        Self { value: start_px, weight: START_SIGMA_PX.powi(-2) }
+        Self(FadingMean::new(start_px, START_SIGMA_PX.powi(2), MEMORY_FRAMES))
     }
 
     /// The estimate, px.
     pub fn value(&self) -> f64 {
-        self.value
+        self.0.value()
     }
 
     /// Folds in one frame's measurement and its variance (px, px²); implausible ones are ignored.
     pub fn update(&mut self, measured: f64, variance: f64) {
-        let plausible = (measured - self.value).abs() < PLAUSIBLE_PX;
-        if !(measured.is_finite() && variance.is_finite() && variance > 0.0 && plausible) {
-            return;
+        if (measured - self.value()).abs() < PLAUSIBLE_PX {
+            self.0.add(measured, variance);
         }
-        let w = 1.0 / variance;
-        self.weight *= 1.0 - 1.0 / MEMORY_FRAMES;
-        self.value = (self.value * self.weight + measured * w) / (self.weight + w);
-        self.weight += w;
     }
 }
 

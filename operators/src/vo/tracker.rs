@@ -6,8 +6,6 @@ use opencv::core::{KeyPoint, Mat, Point2f, Size, TermCriteria, TermCriteria_Type
 use opencv::prelude::*;
 use opencv::{features2d, video};
 
-use super::motion::Observation;
-
 /// The lowest FAST threshold texture-poor images fall back to, gray levels:
 /// below it, corners are mostly image noise.
 const LEAST_FAST_THRESHOLD: i32 = 3;
@@ -27,17 +25,6 @@ pub struct TrackerConfig {
     pub levels: i32,
     /// Largest forward-backward disagreement of a track, px.
     pub check_px: f32,
-    /// Largest row difference between the left and right image of a rectified match, px.
-    pub row_px: f32,
-}
-
-/// Where a left point should be in the right image.
-#[derive(Debug, Clone, Copy)]
-pub struct RightGuess {
-    /// The expected position.
-    pub at: Point2f,
-    /// How much further than `row_px` from the expected row a match may be, px.
-    pub slack_px: f32,
 }
 
 /// An image pyramid for Lucas-Kanade, kept for the next frame.
@@ -112,38 +99,6 @@ impl TrackerConfig {
                 let (p, f, b) = (start.get(i).ok()?, forward.get(i).ok()?, back.get(i).ok()?);
                 let agrees = !check || ((p.x - b.x).powi(2) + (p.y - b.y).powi(2)).sqrt() < self.check_px;
                 (found[i] && returned[i] && agrees).then_some(f)
-            })
-            .collect())
-    }
-
-    /// Where each left point is in the right image, starting from its guess:
-    /// a rectified match is on the guessed row (the left one's, for a pair
-    /// taken at one instant) within `row_px` and the guess's slack, which
-    /// checks it, so there is no backward pass; and its disparity is positive
-    /// and below `max_disparity`.
-    pub fn match_right(
-        &self,
-        left: &Pyramid,
-        right: &Pyramid,
-        points: &[Point2f],
-        guesses: &[RightGuess],
-        max_disparity: f32,
-    ) -> opencv::Result<Vec<Option<Observation>>> {
-        let starts: Vec<Point2f> = guesses.iter().map(|g| g.at).collect();
-        let tracked = self.track(left, right, points, &starts, false)?;
-        Ok(points
-            .iter()
-            .zip(guesses)
-            .zip(tracked)
-            .map(|((p, g), r)| {
-                let r = r?;
-                let d = p.x - r.x;
-                let on_row = (r.y - g.at.y).abs() <= self.row_px + g.slack_px;
-                (on_row && d > 0.0 && d < max_disparity).then_some(Observation {
-                    ul: p.x as f64,
-                    v: p.y as f64,
-                    ur: r.x as f64,
-                })
             })
             .collect())
     }
@@ -235,7 +190,6 @@ mod tests {
             window_px: 11,
             levels: 3,
             check_px: 0.5,
-            row_px: 1.0,
         };
         let mut at_threshold = Vector::<KeyPoint>::new();
         features2d::fast(&image, &mut at_threshold, config.fast_threshold, true).unwrap();

@@ -1,0 +1,328 @@
+//! A pair's skew read off its images, for pairs whose stamps do not say it
+//! (video files, bags without per-camera stamps) or say it wrong (a driver's
+//! clock offset). A rectified right image taken late shows each point on the
+//! row the image motion has carried it to by then: a track's right row lies
+//! on its left row's path to the next frame, the skew's fraction of the frame
+//! interval along ([`measure`]). Rows are the observable because they hold
+//! nothing else: a disparity mixes the skew with the depth. Forward motion
+//! spreads the rows away from the horizon and a walker's gait or a car's
+//! pitch moves them all, so a moving rig's rows pin its skew down, and a
+//! still one's skew does not matter. Each pair's measurement is folded with
+//! the cameras' slowly drifting offset ([`SkewEstimate`]), by how well each
+//! is known.
+
+use super::fading::FadingMean;
+
+/// Where a track's row goes over a frame interval, and how much lower the
+/// right image shows it than the left one does, px. Its row `s` of the
+/// interval on is `s·flow + s²·bend` below its left row (a parabola through
+/// three frames' rows: the track's vertical speed changes within a frame, a
+/// walker's gait reversing it several times a second).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RowShift {
+    /// The row's rate, px per frame interval.
+    pub flow_px: f64,
+    /// Half the change of that rate over the interval, px.
+    pub bend_px: f64,
+    /// Its right row less its left row, px.
+    pub shift_px: f64,
+}
+
+impl RowShift {
+    /// A row seen at three frames a frame interval apart, the pair's own the middle one:
+    /// `came_px` its change into that frame, `goes_px` out of it. The right row lies on
+    /// the way out.
+    pub fn between(came_px: f64, goes_px: f64, shift_px: f64) -> Self {
+        Self { flow_px: (came_px + goes_px) / 2.0, bend_px: (goes_px - came_px) / 2.0, shift_px }
+    }
+
+    /// How much lower the row is `fraction` of a frame interval on, px.
+    pub fn moved(&self, fraction: f64) -> f64 {
+        fraction * (self.flow_px + fraction * self.bend_px)
+    }
+}
+
+/// One pair's skew as its rows show it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measurement {
+    /// Right capture time less left, as a fraction of the frame interval.
+    pub fraction: f64,
+    /// Its variance, from the rows' scatter about the fit.
+    pub variance: f64,
+}
+
+/// Tracks that move less than this, px per frame, do not count towards the
+/// least number that measures a skew: their shift is all noise.
+const LEAST_FLOW_PX: f64 = 0.5;
+
+/// Fewer tracks than this, moving at least [`LEAST_FLOW_PX`], measure nothing.
+const LEAST_TRACKS: usize = 8;
+
+/// The rows' scatter is taken as at least this, px: Lucas-Kanade's precision,
+/// so that a handful of rows that happen to agree do not claim a perfect fit.
+const LEAST_ROW_NOISE_PX: f64 = 0.05;
+
+/// Tukey's biweight constant, in robust standard deviations: 95% efficiency
+/// on normal noise, and a row off by more (a mismatch) weighs nothing.
+const TUKEY: f64 = 4.685;
+
+/// The skews searched, fractions of a frame interval either way: a pair
+/// further apart is not a pair.
+const SEARCHED: f64 = 1.5;
+
+/// The search's step, fraction of a frame interval.
+const STEP: f64 = 0.02;
+
+/// Gauss-Newton steps after the search, each at most [`STEP`].
+const REFINEMENTS: usize = 6;
+
+/// The skew that best explains the rows' shifts under [`RowShift::moved`],
+/// robustly (Tukey's biweight). A parabola is met twice by a row, so a local
+/// fit can settle on the wrong meeting: the whole range is searched first,
+/// then the best is refined by Gauss-Newton. `None` when too few tracks move
+/// vertically to tell.
+pub fn measure(rows: &[RowShift]) -> Option<Measurement> {
+    if rows.iter().filter(|r| r.flow_px.abs() >= LEAST_FLOW_PX).count() < LEAST_TRACKS {
+        return None;
+    }
+    let residuals = |fraction: f64| rows.iter().map(move |r| r.shift_px - r.moved(fraction));
+    let steps = (SEARCHED / STEP).round() as i32;
+    let searched: Vec<f64> = (-steps..=steps).map(|i| f64::from(i) * STEP).collect();
+    // The rows' noise: their scatter about the skew that fits them best.
+    let scatter = |fraction: f64| median(residuals(fraction).map(f64::abs).collect()).unwrap_or(f64::INFINITY);
+    let least = searched.iter().map(|&f| scatter(f)).fold(f64::INFINITY, f64::min);
+    let scale = (1.4826 * least).max(LEAST_ROW_NOISE_PX);
+    let limit = TUKEY * scale;
+    let cost = |fraction: f64| -> f64 {
+        residuals(fraction).map(|r| 1.0 - (1.0 - (r / limit).powi(2).min(1.0)).powi(3)).sum()
+    };
+    let costs: Vec<(f64, f64)> = searched.iter().map(|&f| (cost(f), f)).collect();
+    let mut fraction = costs.iter().min_by(|a, b| a.0.total_cmp(&b.0))?.1;
+    let mut information = 0.0;
+    for _ in 0..REFINEMENTS {
+        let (mut along, mut across) = (0.0, 0.0);
+        for (r, residual) in rows.iter().zip(residuals(fraction)) {
+            let w = (1.0 - (residual / limit).powi(2)).max(0.0).powi(2);
+            let slope = r.flow_px + 2.0 * fraction * r.bend_px;
+            along += w * slope * residual;
+            across += w * slope * slope;
+        }
+        if across <= 0.0 {
+            return None;
+        }
+        fraction += (along / across).clamp(-STEP, STEP);
+        information = across;
+    }
+    Some(Measurement { fraction, variance: scale * scale / information }).filter(|m| m.fraction.is_finite())
+}
+
+/// The median (`None` for no values).
+pub(super) fn median(mut values: Vec<f64>) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    let middle = values.len() / 2;
+    Some(*values.select_nth_unstable_by(middle, f64::total_cmp).1)
+}
+
+/// Pairs over which the cameras' offset is averaged: free-running cameras
+/// drift against each other over seconds.
+const MEMORY_PAIRS: f64 = 100.0;
+
+/// What is assumed before any pair is measured, ns (1 sigma): up to a frame
+/// either way at 30 fps.
+const START_SIGMA_NS: f64 = 20e6;
+
+/// Below this, ns (1 sigma), the pair-to-pair spread is not trusted to be
+/// smaller: cheap webcams' capture times wander by a millisecond.
+const LEAST_SPREAD_NS: f64 = 1e6;
+
+/// A measurement this many standard deviations off the offset is a bad
+/// frame (mismatched rows), not the cameras' skew.
+const PLAUSIBLE_SIGMAS: f64 = 4.0;
+
+/// Measured pairs before the stamps' disagreement with the images is told.
+const PAIRS_BEFORE_VERDICT: u32 = 100;
+
+/// A disagreement above this, ns, is told: a 5 ms error triples the ATE of a
+/// walk, while the images' estimate of single pairs is off by 1-1.5 ms RMS
+/// and its mean by up to about 2 ms over a stretch of slow motion.
+const TOLD_DISAGREEMENT_NS: f64 = 2.5e6;
+
+/// The running estimate of a stereo stream's skew: the cameras' offset (a
+/// fading mean of the pairs' measurements), each pair's skew about it (its
+/// measurement and the offset weighed by their variances: the pair-to-pair
+/// spread is measured too, so pairs that are each paired anew, a frame's
+/// skew independent of the last, follow their own measurement, while cameras
+/// with a steady offset are smoothed), and how the pairs' stamps disagree
+/// with the images.
+#[derive(Debug, Clone, Copy)]
+pub struct SkewEstimate {
+    /// The cameras' offset, ns.
+    offset: FadingMean,
+    /// Mean squared deviation of the pairs' skews from the offset, ns².
+    spread: FadingMean,
+    /// Stamps' skew less the images', ns.
+    disagreement: FadingMean,
+    /// Pairs that had both.
+    compared: u32,
+    /// Whether the disagreement has been told.
+    told: bool,
+}
+
+/// One pair's skew, ns: the images' estimate and the stamps' disagreement with them so far.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PairSkew {
+    /// The images' estimate of this pair's skew, ns.
+    pub estimated_ns: f64,
+    /// The stamps' skew less the images', averaged over the pairs so far, ns (once both were seen).
+    pub disagreement_ns: Option<f64>,
+}
+
+impl Default for SkewEstimate {
+    fn default() -> Self {
+        let start = START_SIGMA_NS * START_SIGMA_NS;
+        Self {
+            offset: FadingMean::new(0.0, start, MEMORY_PAIRS),
+            spread: FadingMean::new(start, 1.0, MEMORY_PAIRS),
+            disagreement: FadingMean::new(0.0, start, MEMORY_PAIRS),
+            compared: 0,
+            told: false,
+        }
+    }
+}
+
+impl SkewEstimate {
+    /// The skew expected of the next pair before its rows are seen, and its variance (ns, ns²).
+    pub fn prior(&self) -> (f64, f64) {
+        (self.offset.value(), self.spread_ns2() + self.offset.variance())
+    }
+
+    fn spread_ns2(&self) -> f64 {
+        self.spread.value().max(LEAST_SPREAD_NS * LEAST_SPREAD_NS)
+    }
+
+    /// A measurement (ns, ns²) if it is plausible: not a bad frame's.
+    fn plausible(&self, measured: Option<(f64, f64)>) -> Option<(f64, f64)> {
+        let (offset, prior_variance) = self.prior();
+        measured
+            .filter(|(ns, variance)| (ns - offset).powi(2) <= PLAUSIBLE_SIGMAS.powi(2) * (prior_variance + variance))
+    }
+
+    /// A pair's skew from its measurement (ns, ns²) and the prior, weighed by their
+    /// variances, without folding it in; the prior's mean without one.
+    pub fn posterior(&self, measured: Option<(f64, f64)>) -> f64 {
+        let (offset, prior_variance) = self.prior();
+        self.plausible(measured)
+            .map_or(offset, |(ns, variance)| (offset * variance + ns * prior_variance) / (prior_variance + variance))
+    }
+
+    /// Folds in one pair: its rows' measurement (ns, ns²) if they gave one, and
+    /// the skew its stamps give if they do; returns the pair's estimate.
+    pub fn update(&mut self, measured: Option<(f64, f64)>, stamped_ns: Option<f64>) -> PairSkew {
+        let estimated_ns = self.posterior(measured);
+        let plausible = self.plausible(measured);
+        if let Some((ns, variance)) = plausible {
+            let offset = self.offset.value();
+            self.offset.add(ns, self.spread_ns2() + variance);
+            self.spread.add(((ns - offset).powi(2) - variance).max(0.0), 1.0);
+        }
+        if let (Some((ns, variance)), Some(stamped)) = (plausible, stamped_ns) {
+            self.disagreement.add(stamped - ns, variance + LEAST_SPREAD_NS * LEAST_SPREAD_NS);
+            self.compared += 1;
+        }
+        let disagreement_ns = (self.compared > 0).then(|| self.disagreement.value());
+        if let Some(disagreement) = disagreement_ns.filter(|d| d.abs() > TOLD_DISAGREEMENT_NS)
+            && self.compared >= PAIRS_BEFORE_VERDICT
+            && !self.told
+        {
+            self.told = true;
+            tracing::warn!(
+                disagreement_ms = disagreement / 1e6,
+                "vo.stereo: the pairs' stamped skew disagrees with the images' by more than 2.5 ms \
+                 (a clock offset between the cameras' stamps?); with `skew = \"estimated\"` the images' is used"
+            );
+        }
+        PairSkew { estimated_ns, disagreement_ns }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Rows of `n` tracks of a pair whose right image is `fraction` of a frame late,
+    /// every tenth one a mismatch a few pixels off.
+    fn rows(fraction: f64, n: usize) -> Vec<RowShift> {
+        (0..n)
+            .map(|i| {
+                let flow_px = ((i * 37 % 41) as f64 - 20.0) / 8.0;
+                let noise = ((i * 53 % 17) as f64 - 8.0) / 80.0;
+                let mismatch = if i % 10 == 3 { 4.0 } else { 0.0 };
+                let bend_px = flow_px / 3.0;
+                let row = RowShift { flow_px, bend_px, shift_px: 0.0 };
+                RowShift { shift_px: row.moved(fraction) + noise + mismatch, ..row }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn rows_measure_the_skew_despite_mismatches() {
+        for fraction in [-0.3, 0.0, 0.45, 0.9] {
+            let m = measure(&rows(fraction, 300)).expect("a measurement");
+            assert!((m.fraction - fraction).abs() < 0.01, "{} for {fraction}", m.fraction);
+            assert!(m.variance > 0.0 && m.variance.sqrt() < 0.01, "sigma {}", m.variance.sqrt());
+        }
+    }
+
+    #[test]
+    fn rows_that_do_not_move_measure_nothing() {
+        let still: Vec<RowShift> =
+            (0..100).map(|i| RowShift { flow_px: 0.1, bend_px: 0.0, shift_px: i as f64 / 100.0 }).collect();
+        assert_eq!(measure(&still), None);
+        assert_eq!(measure(&rows(0.5, 5)), None, "too few tracks");
+        let nan = vec![RowShift { flow_px: f64::NAN, bend_px: 0.0, shift_px: 1.0 }; 20];
+        assert_eq!(measure(&nan), None);
+    }
+
+    #[test]
+    fn a_steady_offset_is_smoothed_and_independent_skews_are_followed() {
+        let mut steady = SkewEstimate::default();
+        let mut last = None;
+        for i in 0..200 {
+            // 12 ms with 2 ms of measurement noise.
+            let noise = if i % 2 == 0 { 2e6 } else { -2e6 };
+            last = Some(steady.update(Some((12e6 + noise, 4e12)), Some(12e6)));
+        }
+        let last = last.unwrap();
+        assert!((last.estimated_ns - 12e6).abs() < 1.0e6, "steady cameras: {} ms", last.estimated_ns / 1e6);
+        assert!(last.disagreement_ns.unwrap().abs() < 0.5e6);
+
+        let mut independent = SkewEstimate::default();
+        let mut worst: f64 = 0.0;
+        for i in 0..200 {
+            let truth = (i * 7 % 33) as f64 * 1e6;
+            let estimate = independent.update(Some((truth, 0.25e12)), None);
+            if i > 20 {
+                worst = worst.max((estimate.estimated_ns - truth).abs());
+            }
+        }
+        assert!(worst < 1.5e6, "a pair's own precise measurement wins: off by up to {} ms", worst / 1e6);
+    }
+
+    #[test]
+    fn stamps_off_by_a_constant_are_told_and_wild_measurements_ignored() {
+        let mut estimate = SkewEstimate::default();
+        let mut last = None;
+        for i in 0..100 {
+            let truth = (i * 7 % 33) as f64 * 1e6;
+            last = Some(estimate.update(Some((truth, 0.25e12)), Some(truth + 5e6)));
+        }
+        let disagreement = last.unwrap().disagreement_ns.unwrap();
+        assert!((disagreement - 5e6).abs() < 0.3e6, "{} ms", disagreement / 1e6);
+        let before = estimate.prior();
+        estimate.update(Some((5e9, 1e12)), None);
+        estimate.update(Some((f64::NAN, 1e12)), None);
+        assert_eq!(estimate.prior(), before, "a skew of seconds is a bad frame");
+    }
+}
