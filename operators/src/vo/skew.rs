@@ -202,28 +202,17 @@ impl SkewEstimate {
         self.spread.value().max(LEAST_SPREAD_NS * LEAST_SPREAD_NS)
     }
 
-    /// A measurement (ns, ns²) if it is plausible: not a bad frame's.
-    fn plausible(&self, measured: Option<(f64, f64)>) -> Option<(f64, f64)> {
-        let (offset, prior_variance) = self.prior();
-        measured
-            .filter(|(ns, variance)| (ns - offset).powi(2) <= PLAUSIBLE_SIGMAS.powi(2) * (prior_variance + variance))
-    }
-
-    /// A pair's skew from its measurement (ns, ns²) and the prior, weighed by their
-    /// variances, without folding it in; the prior's mean without one.
-    pub fn posterior(&self, measured: Option<(f64, f64)>) -> f64 {
-        let (offset, prior_variance) = self.prior();
-        self.plausible(measured)
-            .map_or(offset, |(ns, variance)| (offset * variance + ns * prior_variance) / (prior_variance + variance))
-    }
-
     /// Folds in one pair: its rows' measurement (ns, ns²) if they gave one, and
-    /// the skew its stamps give if they do; returns the pair's estimate.
+    /// the skew its stamps give if they do; returns the pair's estimate: the
+    /// measurement and the prior weighed by their variances (the prior's mean
+    /// without a measurement, or with one too far off to be the cameras' skew).
     pub fn update(&mut self, measured: Option<(f64, f64)>, stamped_ns: Option<f64>) -> PairSkew {
-        let estimated_ns = self.posterior(measured);
-        let plausible = self.plausible(measured);
+        let (offset, prior_variance) = self.prior();
+        let plausible = measured
+            .filter(|(ns, variance)| (ns - offset).powi(2) <= PLAUSIBLE_SIGMAS.powi(2) * (prior_variance + variance));
+        let estimated_ns = plausible
+            .map_or(offset, |(ns, variance)| (offset * variance + ns * prior_variance) / (prior_variance + variance));
         if let Some((ns, variance)) = plausible {
-            let offset = self.offset.value();
             self.offset.add(ns, self.spread_ns2() + variance);
             self.spread.add(((ns - offset).powi(2) - variance).max(0.0), 1.0);
         }
