@@ -13,7 +13,7 @@ mod common;
 
 use std::sync::Arc;
 
-use common::median_ms;
+use common::{interleaved_ms, median_ms};
 
 use flow_engine::payload::{Image, PixelFormat, StereoPair};
 use flow_engine::{BuildContext, Header, Message, NodeImpl, Outputs, Payload, PortType, Timestamp};
@@ -76,8 +76,32 @@ fn mat(image: &Image) -> opencv::core::Mat {
         .unwrap()
 }
 
+/// This core's peak of 16-bit vector lane operations per second: 512-bit
+/// adds, eight independent chains (AVX-512BW only; `None` elsewhere).
+fn vector_peak() -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512bw") {
+        let rounds: u64 = 50_000_000;
+        let started = std::time::Instant::now();
+        // SAFETY: the CPU has AVX-512BW; the loop only adds registers it declares clobbered.
+        unsafe {
+            std::arch::asm!(
+                "2:",
+                "vpaddw zmm0, zmm0, zmm8", "vpaddw zmm1, zmm1, zmm8", "vpaddw zmm2, zmm2, zmm8", "vpaddw zmm3, zmm3, zmm8",
+                "vpaddw zmm4, zmm4, zmm8", "vpaddw zmm5, zmm5, zmm8", "vpaddw zmm6, zmm6, zmm8", "vpaddw zmm7, zmm7, zmm8",
+                "dec {n}", "jnz 2b",
+                n = inout(reg) rounds => _,
+                out("zmm0") _, out("zmm1") _, out("zmm2") _, out("zmm3") _,
+                out("zmm4") _, out("zmm5") _, out("zmm6") _, out("zmm7") _, out("zmm8") _,
+            );
+        }
+        return Some((rounds * 8 * 32) as f64 / started.elapsed().as_secs_f64());
+    }
+    None
+}
+
 /// OpenCV alone: StereoBM::compute on Mats made once, output reused.
-fn time_opencv_bm(pair: &StereoPair, block_size: i32, runs: u32) -> f64 {
+fn opencv_bm(pair: &StereoPair, block_size: i32) -> impl FnMut() {
     use opencv::calib3d::{StereoBM, StereoMatcherTrait};
     use opencv::core::{CV_8UC1, Mat};
     use opencv::prelude::MatTraitConst;
@@ -85,11 +109,11 @@ fn time_opencv_bm(pair: &StereoPair, block_size: i32, runs: u32) -> f64 {
     assert_eq!(left.typ(), CV_8UC1);
     let mut bm = StereoBM::create(64, block_size).unwrap();
     let mut disparity = Mat::default();
-    median_ms(runs, || bm.compute(&left, &right, &mut disparity).unwrap())
+    move || bm.compute(&left, &right, &mut disparity).unwrap()
 }
 
 /// The native matcher alone, on the same pair, output reused.
-fn time_native_bm(pair: &StereoPair, block_size: i32, threads: usize, portable: bool, runs: u32) -> f64 {
+fn native_bm(pair: &StereoPair, block_size: i32, threads: usize, portable: bool) -> impl FnMut() + '_ {
     use flow_operators::block_match::{BlockMatchParams, BlockMatcher, GrayView};
     use flow_operators::stereo::bm::StereoBm;
     let params = BlockMatchParams { block_size, ..StereoBm::default().block_match_params() };
@@ -105,7 +129,7 @@ fn time_native_bm(pair: &StereoPair, block_size: i32, threads: usize, portable: 
     }
     let (left, right) = (view(&pair.left), view(&pair.right));
     let mut disparity = vec![0i16; left.width * left.height];
-    median_ms(runs, || bm.compute(left, right, &mut disparity).unwrap())
+    move || bm.compute(left, right, &mut disparity).unwrap()
 }
 
 /// OpenCV's conversion of both images of a pair in `format` to gray and to
@@ -211,22 +235,35 @@ fn main() {
     println!("stereo matching per 1280x720 pair, ms (median of 30)\n");
     println!("{:<22} {:>10} {:>10}", "", "1 thread", "2 threads");
     for block in [15, 21] {
-        flow_operators::stereo::set_opencv_threads(1).unwrap();
-        let opencv_one = time_opencv_bm(&pair, block, 30);
-        flow_operators::stereo::set_opencv_threads(2).unwrap();
-        let opencv_two = time_opencv_bm(&pair, block, 30);
-        let native = |threads, portable| time_native_bm(&pair, block, threads, portable, 30);
-        let (native_one, native_two) = (native(1, false), native(2, false));
-        let (portable_one, portable_two) = (native(1, true), native(2, true));
+        // OpenCV's, then the native search and the portable one, in turn on
+        // the same pair: the speed-up is the median of each round's.
+        let mut rows = Vec::new();
+        for threads in [1, 2] {
+            flow_operators::stereo::set_opencv_threads(threads).unwrap();
+            let (mut opencv, mut native) = (opencv_bm(&pair, block), native_bm(&pair, block, threads as usize, false));
+            let mut portable = native_bm(&pair, block, threads as usize, true);
+            rows.push(interleaved_ms(30, &mut [&mut opencv, &mut native, &mut portable]));
+        }
+        let column = |i: usize| (rows[0].0[i], rows[1].0[i]);
+        let ((opencv_one, opencv_two), (native_one, native_two)) = (column(0), column(1));
+        let (portable_one, portable_two) = column(2);
         println!("{:<22} {opencv_one:>10.1} {opencv_two:>10.1}", format!("OpenCV StereoBM {block}"));
         println!("{:<22} {native_one:>10.1} {native_two:>10.1}", format!("native StereoBM {block}"));
         println!("{:<22} {portable_one:>10.1} {portable_two:>10.1}", "  portable search");
-        println!(
-            "{:<22} {:>9.2}x {:>9.2}x",
-            "  speed-up over OpenCV",
-            opencv_one / native_one,
-            opencv_two / native_two
-        );
+        println!("{:<22} {:>9.2}x {:>9.2}x", "  speed-up over OpenCV", rows[0].1[1], rows[1].1[1]);
+        println!("{:<22} {:>9.2}x {:>9.2}x", "  portable's", rows[0].1[2], rows[1].1[2]);
+        if let (15, Some(peak)) = (block, vector_peak()) {
+            // A cost takes at least five lane operations: the entering and
+            // leaving rows' differences, the column's update, the window's.
+            let costs = (1280 * 720 * 64) as f64 / (native_one / 1e3);
+            println!(
+                "  {:.1} G costs/s on 1 thread: {:.1}% of this core's {:.0} G 16-bit lane-ops/s at one a cost, {:.0}% at five",
+                costs / 1e9,
+                100.0 * costs / peak,
+                peak / 1e9,
+                500.0 * costs / peak
+            );
+        }
     }
     let dir = std::env::temp_dir();
     let calibration = calibration(&dir);

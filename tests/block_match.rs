@@ -134,6 +134,9 @@ fn parameter_sets(width: usize, height: usize) -> Vec<(String, BlockMatchParams)
     add("block 5", BlockMatchParams { block_size: 5, ..base.clone() });
     add("block 9, 16 disparities", BlockMatchParams { block_size: 9, num_disparities: 16, ..base.clone() });
     add("block 15, 128 disparities", BlockMatchParams { block_size: 15, num_disparities: 128, ..base.clone() });
+    // The AVX-512 search's widest (four registers of disparities), and one with padding in its second.
+    add("block 11, 256 disparities", BlockMatchParams { block_size: 11, num_disparities: 256, ..base.clone() });
+    add("min disparity 3, 80 disparities", BlockMatchParams { min_disparity: 3, num_disparities: 80, ..base.clone() });
     add("block 31 (32-bit sums)", BlockMatchParams { block_size: 31, ..base.clone() });
     add("cap 63 (32-bit sums)", BlockMatchParams { pre_filter_cap: 63, block_size: 23, ..base.clone() });
     add("cap 9", BlockMatchParams { pre_filter_cap: 9, ..base.clone() });

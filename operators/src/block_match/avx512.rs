@@ -1,38 +1,49 @@
-//! The search for 16-bit costs in AVX-512BW: the same arithmetic as the
-//! portable search (so the same disparities), arranged for the cache.
+//! The search in AVX-512BW, in OpenCV's own layout: one lane per disparity.
 //!
-//! The portable search keeps one row of column sums per disparity across
-//! the whole image width (ndisp × width costs, far beyond the L1 cache) and
-//! passes over each several times per row. Here the image is cut into
-//! strips of [`STRIP`] columns, each swept down its whole band before the
-//! next, so that a strip's column sums stay in L1; and for each vector of 32
-//! columns every disparity's column sums are moved down a row, summed across
-//! the window and folded into the search state, which never leaves the
-//! registers.
+//! A pixel's 64 disparities fit one register of bytes, so a window column's
+//! absolute differences for all of them take three instructions, and the
+//! entering row's less the leaving row's fits the same bytes (both lie
+//! within the prefilter's 0..=126). Widened to 16 bits, that change moves the
+//! column's sums down a row; the window then slides along the row, adding
+//! the entering column's sums and subtracting the leaving one's. The best
+//! cost is found across the lanes (`phminposuw` finishes the reduction), its
+//! lane by comparing them all with it, and the uniqueness test from the
+//! lowest and highest lanes within the threshold. Nothing is kept per column
+//! but the window columns' sums.
+//!
+//! The portable search has one lane per column instead, and pays for it in
+//! the window's sums along the lanes; this layout pays a reduction per pixel
+//! and comes out about twice as fast (`cargo bench --bench stereo`). The
+//! arithmetic is the same (the same costs, ties and [`Verdict`]), so the
+//! disparities are too.
 
 use std::arch::x86_64::{
-    __m256i, __m512i, _mm256_loadu_si256, _mm512_abs_epi16, _mm512_add_epi16, _mm512_cmpeq_epi16_mask,
-    _mm512_cmple_epu16_mask, _mm512_cvtepu8_epi16, _mm512_loadu_si512, _mm512_mask_blend_epi16,
-    _mm512_maskz_permutexvar_epi16, _mm512_min_epu16, _mm512_permutexvar_epi16, _mm512_set1_epi16,
-    _mm512_setzero_si512, _mm512_storeu_si512, _mm512_sub_epi16,
+    __m512i, _mm_cvtsi128_si32, _mm_min_epu16, _mm_minpos_epu16, _mm256_castsi256_si128, _mm256_extracti128_si256,
+    _mm256_min_epu16, _mm512_add_epi16, _mm512_broadcastw_epi16, _mm512_castsi512_si256, _mm512_cmpeq_epi16_mask,
+    _mm512_cmple_epu16_mask, _mm512_cvtepi8_epi16, _mm512_cvtepu8_epi16, _mm512_extracti64x4_epi64, _mm512_loadu_si512,
+    _mm512_max_epu8, _mm512_min_epu8, _mm512_min_epu16, _mm512_or_si512, _mm512_set1_epi8, _mm512_set1_epi16,
+    _mm512_setzero_si512, _mm512_storeu_si512, _mm512_sub_epi8, _mm512_sub_epi16,
 };
 use std::ops::Range;
 
 use super::BlockMatchParams;
-use super::search::{Filtered, Found, ROW_PADDING};
+use super::search::{Filtered, Match, ROW_PADDING, Verdict};
 
-/// Columns per register.
-const LANES: usize = 32;
+/// Disparities per register of bytes.
+const CHUNK: usize = 64;
 
-/// Output columns per strip: with the window's margins, 65 disparities' column
-/// sums take about 24 KiB, within any AVX-512 core's 32-48 KiB L1.
-const STRIP: usize = 4 * LANES;
+/// The most disparities searched here (four registers' worth).
+const MOST: usize = 4 * CHUNK;
 
-/// Whether this search runs for `params` here: a CPU with AVX-512BW, and no
+/// Whether this search runs for `params` here: a CPU with AVX-512 (BW, DQ and VL), no
 /// negative minimum disparity (whose right-image clamping the portable search
-/// handles).
+/// handles), and at most [`MOST`] disparities.
 pub(super) fn runs(params: &BlockMatchParams) -> bool {
-    params.min_disparity >= 0 && std::is_x86_feature_detected!("avx512bw")
+    params.min_disparity >= 0
+        && params.num_disparities as usize <= MOST
+        && std::is_x86_feature_detected!("avx512bw")
+        && std::is_x86_feature_detected!("avx512dq")
+        && std::is_x86_feature_detected!("avx512vl")
 }
 
 /// One band's disparities: `out` holds the map's rows `rows`, whose
@@ -44,183 +55,330 @@ pub(super) fn band(
     rows: Range<usize>,
     out: &mut [i16],
 ) {
+    match (params.num_disparities as usize).div_ceil(CHUNK) {
+        1 => band_in::<1>(params, images, columns, rows, out),
+        2 => band_in::<2>(params, images, columns, rows, out),
+        3 => band_in::<3>(params, images, columns, rows, out),
+        _ => band_in::<4>(params, images, columns, rows, out),
+    }
+}
+
+/// [`band`] with `CHUNKS` registers of disparities per pixel.
+fn band_in<const CHUNKS: usize>(
+    params: &BlockMatchParams,
+    images: &Filtered,
+    columns: &Range<usize>,
+    rows: Range<usize>,
+    out: &mut [i16],
+) {
     let half = params.block_size as usize / 2;
     let ndisp = params.num_disparities as usize;
     let (width, stride) = (images.width, images.stride);
-    // Every read below is within the images: rows `rows` ± half, columns from
-    // `columns.start − half − max disparity` to `columns.end + half` plus whole
-    // vectors, which the rows' padding holds.
-    assert!(runs(params) && columns.start >= half + (params.min_disparity + params.num_disparities - 1) as usize);
+    let max_d = params.min_disparity as usize + ndisp - 1;
+    // Every read below is within the images: rows `rows` ± half; left columns
+    // within the window columns; right ones from a window column less the
+    // largest disparity to 64 × CHUNKS − 1 − max_d ≤ 48 bytes past it, within
+    // the rows' padding.
+    assert!(runs(params) && ndisp.div_ceil(CHUNK) == CHUNKS && columns.start >= half + max_d);
     assert!(columns.end + half <= width && rows.start >= half && rows.end + half <= images.left.len() / stride);
-    assert!(images.right.len() == images.left.len() && stride >= width + ROW_PADDING && ROW_PADDING >= 3 * LANES);
-    assert!(out.len() == rows.len() * width && ndisp <= 1 << 14);
-    for start in columns.clone().step_by(STRIP) {
-        let strip = start..(start + STRIP).min(columns.end);
-        let vectors = (strip.len() + 2 * half).div_ceil(LANES);
-        let mut buffers = Buffers {
-            sums: vec![0; (ndisp + 1) * vectors * LANES],
-            prefix: vec![0; (ndisp + 1) * (vectors + 1) * LANES],
-            carried: vec![[0; LANES]; ndisp + 1],
-            rows: std::array::from_fn(|_| vec![0; (vectors + 1) * LANES + ndisp]),
+    assert!(images.right.len() == images.left.len() && stride >= width + ROW_PADDING && ROW_PADDING >= CHUNK);
+    assert!(out.len() == rows.len() * width && ndisp <= MOST);
+    let verdict = Verdict::new(params);
+    // Lane g of chunk c is disparity max_d − 64c − g: lanes past the range are padding.
+    let valid: [u64; CHUNKS] = std::array::from_fn(|c| {
+        let lanes = ndisp.saturating_sub(c * CHUNK).min(CHUNK);
+        if lanes == CHUNK { u64::MAX } else { (1 << lanes) - 1 }
+    });
+    let window_columns = columns.start - half..columns.end + half;
+    let mut sums = vec![Lanes([0; 32]); window_columns.len() * CHUNKS * 2];
+    let mut texture_sums = vec![0u32; window_columns.len()];
+    let mut texture = vec![0i32; columns.len()];
+    let mut found = Matches::new(columns.len());
+    for (i, y) in rows.clone().enumerate() {
+        let restart = y == rows.start;
+        // SAFETY: the CPU has AVX-512 (asserted above).
+        unsafe { texture_row(params, images, &window_columns, y, restart, &mut texture_sums, &mut texture) };
+        let row = &mut out[i * width + columns.start..i * width + columns.end];
+        let pass = Pass {
+            params,
+            images,
+            verdict: &verdict,
+            valid,
+            unique: verdict.unique,
+            first: window_columns.start,
+            y,
+            max_d,
         };
-        for (i, y) in rows.clone().enumerate() {
-            let row = &mut out[i * width + strip.start..i * width + strip.end];
-            let (window, restart) = ((strip.start - half, vectors), y == rows.start);
-            // SAFETY: the CPU has AVX-512BW, and the reads are within the images
-            // and the buffers (asserted above).
-            unsafe { strip_row(params, images, window, (y, restart), &mut buffers, row) };
-        }
+        // SAFETY: the CPU has AVX-512, and the reads are within the images
+        // and `sums` (asserted above).
+        unsafe { pass.row(restart, &mut sums, &mut found) };
+        // SAFETY: the CPU has AVX-512 (asserted above).
+        unsafe { found.disparities(&verdict, &texture, row) };
     }
 }
 
-/// One strip's buffers.
-struct Buffers {
-    /// Column sums: one run of the strip's vectors per disparity, then the texture's.
-    sums: Vec<u16>,
-    /// Their running totals along the row: one vector more per run, starting
-    /// at 0, so that any window's sum is one subtraction.
-    prefix: Vec<u16>,
-    /// Each run's running total so far, in every lane.
-    carried: Vec<[u16; LANES]>,
-    /// The entering and leaving rows, left and right, as 16-bit pixels.
-    rows: [Vec<u16>; 4],
-}
-
-/// Row `y` of one strip: window columns from `c0`, `vectors` of them; the
-/// column sums are moved down to `y` (or summed afresh with `restart`).
+/// The texture of each searched column of row `y`: the window's sum of
+/// |left − cap|, from column sums over the window's rows that are moved
+/// down a row (or summed afresh with `restart`).
 #[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn strip_row(
+fn texture_row(
     params: &BlockMatchParams,
     images: &Filtered,
-    (c0, vectors): (usize, usize),
-    (y, restart): (usize, bool),
-    buffers: &mut Buffers,
-    out: &mut [i16],
+    window_columns: &Range<usize>,
+    y: usize,
+    restart: bool,
+    sums: &mut [u32],
+    texture: &mut [i32],
 ) {
-    let (half, block) = (params.block_size as usize / 2, params.block_size as usize);
-    let ndisp = params.num_disparities as usize;
-    let stride = images.stride;
-    let run = vectors * LANES;
-    let cap = _mm512_set1_epi16(params.pre_filter_cap as i16);
-    // Every load and store below is within its buffer (see `band`'s asserts
-    // and the lengths in `Buffers`): pointers are offset with `wrapping_add`,
-    // and only these four closures dereference them.
-    let pixels = |image: &[u8], y: usize, x: usize| {
-        let at = image.as_ptr().wrapping_add(y * stride + x).cast::<__m256i>();
-        // SAFETY: 32 pixels of a row within the image's padded rows.
-        _mm512_cvtepu8_epi16(unsafe { _mm256_loadu_si256(at) })
-    };
-    // |left − right at disparity index k| (k = ndisp: |left − cap|, the texture) for 32 window columns.
-    let difference = |y: usize, x: usize, k: usize| {
-        let left = pixels(images.left, y, c0 + x);
-        let right = if k < ndisp { pixels(images.right, y, c0 + x - params.min_disparity as usize - k) } else { cap };
-        _mm512_abs_epi16(_mm512_sub_epi16(left, right))
-    };
-    // The entering and leaving rows widened once, not once per disparity: the
-    // left window columns, and the right ones from the largest disparity's.
-    let max_d = (params.min_disparity + params.num_disparities - 1) as usize;
-    let [enter_left, enter_right, leave_left, leave_right] = &mut buffers.rows;
-    if !restart {
-        let (left, right) = (run, run + ndisp);
-        for (wide, image, row, from) in [
-            (&mut enter_left[..left], images.left, y + half, c0),
-            (&mut enter_right[..right], images.right, y + half, c0 - max_d),
-            (&mut leave_left[..left], images.left, y - half - 1, c0),
-            (&mut leave_right[..right], images.right, y - half - 1, c0 - max_d),
-        ] {
-            let pixels = &image[row * stride + from..][..wide.len()];
-            wide.iter_mut().zip(pixels).for_each(|(w, &p)| *w = u16::from(p));
+    let (half, stride) = (params.block_size as usize / 2, images.stride);
+    let cap = params.pre_filter_cap as u8;
+    let row = |yy: usize| &images.left[yy * stride + window_columns.start..yy * stride + window_columns.end];
+    if restart {
+        sums.fill(0);
+        for yy in y - half..=y + half {
+            sums.iter_mut().zip(row(yy)).for_each(|(s, &p)| *s += u32::from(p.abs_diff(cap)));
+        }
+    } else {
+        for ((s, &enter), &leave) in sums.iter_mut().zip(row(y + half)).zip(row(y - half - 1)) {
+            *s = *s + u32::from(enter.abs_diff(cap)) - u32::from(leave.abs_diff(cap));
         }
     }
-    let rows = [&enter_left[..], &enter_right[..], &leave_left[..], &leave_right[..]].map(|r| r.as_ptr());
-    let widened = |row: usize, at: usize| {
-        // SAFETY: 32 pixels within a widened row (`run` left, `run + ndisp` right).
-        unsafe { _mm512_loadu_si512(rows[row].wrapping_add(at).cast::<__m512i>()) }
-    };
-    // |left − right| of the entering (0) or leaving (2) row at disparity index k (the texture at ndisp).
-    let moved = |row: usize, x: usize, k: usize| {
-        let right = if k < ndisp { widened(row + 1, x + ndisp - 1 - k) } else { cap };
-        _mm512_abs_epi16(_mm512_sub_epi16(widened(row, x), right))
-    };
-    buffers.carried.fill([0; LANES]);
-    let (sums, prefix) = (buffers.sums.as_mut_ptr(), buffers.prefix.as_mut_ptr());
-    let carried = buffers.carried.as_mut_ptr().cast::<u16>();
-    // SAFETY: 32 costs within `sums`, `prefix` or `carried`, or a local array.
-    let load = |at: *const u16| unsafe { _mm512_loadu_si512(at.cast::<__m512i>()) };
-    // SAFETY: as `load`; nothing else refers to the buffers while this runs.
-    let store = |at: *mut u16, v: __m512i| unsafe { _mm512_storeu_si512(at.cast::<__m512i>(), v) };
-    // Running totals within a vector: five shifted additions.
-    let shifts: [(u32, __m512i); 5] = [1, 2, 4, 8, 16].map(|by: u16| {
-        let lanes: [u16; LANES] = std::array::from_fn(|i| (i as u16).saturating_sub(by));
-        (u32::MAX << by, load(lanes.as_ptr()))
-    });
-    let last_lane = _mm512_set1_epi16(LANES as i16 - 1);
-    // Moves vector `v` of row k's column sums down to row y, and extends its running total.
-    let slide = |k: usize, v: usize| {
-        let x = v * LANES;
-        let at = sums.wrapping_add(k * run + x);
-        let column_sums = if restart {
-            (y - half..=y + half).fold(_mm512_setzero_si512(), |s, yy| _mm512_add_epi16(s, difference(yy, x, k)))
-        } else {
-            _mm512_sub_epi16(_mm512_add_epi16(load(at), moved(0, x, k)), moved(2, x, k))
-        };
-        store(at, column_sums);
-        let within = shifts
-            .iter()
-            .fold(column_sums, |t, &(keep, lanes)| _mm512_add_epi16(t, _mm512_maskz_permutexvar_epi16(keep, lanes, t)));
-        let carry = carried.wrapping_add(k * LANES);
-        let total = _mm512_add_epi16(within, load(carry));
-        store(carry, _mm512_permutexvar_epi16(last_lane, total));
-        store(prefix.wrapping_add(k * (run + LANES) + x + 1), total);
-    };
-    // The window sums of the 32 columns from x: running total at x + block minus at x.
-    let window = |k: usize, x: usize| {
-        let row = prefix.wrapping_add(k * (run + LANES) + x);
-        _mm512_sub_epi16(load(row.wrapping_add(block)), load(row))
-    };
+    // Column by column across the window, one pass each: the passes vectorise,
+    // where a running sum along the row would wait on itself at every pixel.
+    texture.fill(0);
+    for j in 0..params.block_size as usize {
+        texture.iter_mut().zip(&sums[j..]).for_each(|(t, &s)| *t += s as i32);
+    }
+}
 
-    let none = _mm512_set1_epi16(-1);
-    let one = _mm512_set1_epi16(1);
-    // The vectors of column sums the windows of the 32 columns from x reach.
-    // They are moved down one group of columns ahead of their windows: a
-    // window read straight after the store it overlaps would wait for it.
-    let reach = |x: usize| (x + LANES + 2 * half).div_ceil(LANES).min(vectors);
-    for k in 0..=ndisp {
-        (0..reach(0)).for_each(|v| slide(k, v));
-    }
-    for x in (0..out.len()).step_by(LANES) {
-        let ahead = reach(x)..reach(x + LANES);
-        let (mut best, mut best_k, mut others) = (none, _mm512_setzero_si512(), none);
-        let (mut below, mut above, mut previous) = (none, none, none);
-        for k in 0..ndisp {
-            ahead.clone().for_each(|v| slide(k, v));
-            let costs = window(k, x);
-            let kv = _mm512_set1_epi16(k as i16);
-            // As the portable `track`: ties go to the larger disparity; a new best
-            // leaves every cost up to k − 2 as "other".
-            let better = _mm512_cmple_epu16_mask(costs, best);
-            let next_to_best = _mm512_cmpeq_epi16_mask(_mm512_sub_epi16(kv, best_k), one);
-            let others_if_better = _mm512_mask_blend_epi16(next_to_best, best, _mm512_min_epu16(others, below));
-            let others_if_not = _mm512_mask_blend_epi16(next_to_best, _mm512_min_epu16(others, costs), others);
-            others = _mm512_mask_blend_epi16(better, others_if_not, others_if_better);
-            above = _mm512_mask_blend_epi16(!better & next_to_best, above, costs);
-            below = _mm512_mask_blend_epi16(better, below, previous);
-            best_k = _mm512_mask_blend_epi16(better, best_k, kv);
-            best = _mm512_min_epu16(best, costs);
-            previous = costs;
-        }
-        ahead.for_each(|v| slide(ndisp, v));
-        let lanes = |v: __m512i| {
-            let mut a = [0u16; LANES];
-            store(a.as_mut_ptr(), v);
-            a
+/// One row's search, with what stays the same along it.
+struct Pass<'a, const CHUNKS: usize> {
+    params: &'a BlockMatchParams,
+    images: &'a Filtered<'a>,
+    verdict: &'a Verdict,
+    /// Each chunk's lanes within the disparity range.
+    valid: [u64; CHUNKS],
+    /// Whether the uniqueness test runs.
+    unique: bool,
+    /// The first window column.
+    first: usize,
+    y: usize,
+    max_d: usize,
+}
+
+impl<const CHUNKS: usize> Pass<'_, CHUNKS> {
+    /// Row `y`'s best matches into `found` (its searched columns); `sums` holds
+    /// each window column's sums for every disparity, moved down to `y` here
+    /// (or summed afresh with `restart`).
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn row(&self, restart: bool, sums: &mut [Lanes], found: &mut Matches) {
+        let (half, block) = (self.params.block_size as usize / 2, self.params.block_size as usize);
+        let (stride, column_len) = (self.images.stride, CHUNKS * CHUNK);
+        // The loads below are within the images and `sums` (see `band_in`'s
+        // asserts): pointers are offset with `wrapping_add`, and only these
+        // closures dereference them. Row yy's window columns start at
+        // `left(yy)`, and the right pixels at the largest disparity from them at `right(yy)`.
+        let left = |yy: usize| self.images.left.as_ptr().wrapping_add(yy * stride + self.first);
+        let right = |yy: usize| self.images.right.as_ptr().wrapping_add(yy * stride + self.first - self.max_d);
+        // |left − right| of window column i, whose row starts are `left` and
+        // `right`, for chunk c's 64 disparities.
+        let differences = |(left, right): (*const u8, *const u8), i: usize, c: usize| {
+            // SAFETY: a pixel of the left image, and 64 of the right's padded row.
+            let (l, r) = unsafe {
+                (
+                    _mm512_set1_epi8(*left.wrapping_add(i) as i8),
+                    _mm512_loadu_si512(right.wrapping_add(i + c * CHUNK).cast()),
+                )
+            };
+            _mm512_sub_epi8(_mm512_max_epu8(l, r), _mm512_min_epu8(l, r))
         };
-        let texture = lanes(window(ndisp, x));
-        let (best, best_k, others, below, above) =
-            (lanes(best), lanes(best_k), lanes(others), lanes(below), lanes(above));
-        let found =
-            Found { texture: &texture, best: &best, best_k: &best_k, others: &others, below: &below, above: &above };
-        let end = (x + LANES).min(out.len());
-        found.disparities(params, &mut out[x..end]);
+        let sums = sums.as_mut_ptr().cast::<u16>();
+        // SAFETY: 32 sums within `sums` or a local array.
+        let load = |at: *const u16| unsafe { _mm512_loadu_si512(at.cast::<__m512i>()) };
+        // SAFETY: as `load`; nothing else refers to them while this runs.
+        let store = |at: *mut u16, v: __m512i| unsafe { _mm512_storeu_si512(at.cast::<__m512i>(), v) };
+        let widen = |bytes: __m512i, signed: bool| {
+            let (low, high) = (_mm512_castsi512_si256(bytes), _mm512_extracti64x4_epi64::<1>(bytes));
+            if signed {
+                [_mm512_cvtepi8_epi16(low), _mm512_cvtepi8_epi16(high)]
+            } else {
+                [_mm512_cvtepu8_epi16(low), _mm512_cvtepu8_epi16(high)]
+            }
+        };
+        // First every window column's sums are moved down to row y (or summed
+        // afresh), then the window slides along them.
+        let columns = found.cost.len() + block - 1;
+        if restart {
+            for i in 0..columns {
+                for c in 0..CHUNKS {
+                    let mut column = [_mm512_setzero_si512(); 2];
+                    for yy in self.y - half..=self.y + half {
+                        let [low, high] = widen(differences((left(yy), right(yy)), i, c), false);
+                        column = [_mm512_add_epi16(column[0], low), _mm512_add_epi16(column[1], high)];
+                    }
+                    let at = sums.wrapping_add(i * column_len + c * CHUNK);
+                    store(at, column[0]);
+                    store(at.wrapping_add(32), column[1]);
+                }
+            }
+        } else {
+            let (entering, leaving) =
+                ((left(self.y + half), right(self.y + half)), (left(self.y - half - 1), right(self.y - half - 1)));
+            for i in 0..columns {
+                for c in 0..CHUNKS {
+                    // Entering less leaving: both within 0..=126, so the change fits a byte.
+                    let change = _mm512_sub_epi8(differences(entering, i, c), differences(leaving, i, c));
+                    let [low, high] = widen(change, true);
+                    let at = sums.wrapping_add(i * column_len + c * CHUNK);
+                    store(at, _mm512_add_epi16(load(at), low));
+                    store(at.wrapping_add(32), _mm512_add_epi16(load(at.wrapping_add(32)), high));
+                }
+            }
+        }
+        let enter = |window: &mut [[__m512i; 2]; CHUNKS], i: usize| {
+            for (c, w) in window.iter_mut().enumerate() {
+                let at = sums.wrapping_add(i * column_len + c * CHUNK);
+                *w = [_mm512_add_epi16(w[0], load(at)), _mm512_add_epi16(w[1], load(at.wrapping_add(32)))];
+            }
+        };
+        // Window column i, left behind: its sums were stored `block` columns ago.
+        let leave = |window: &mut [[__m512i; 2]; CHUNKS], i: usize| {
+            for (c, w) in window.iter_mut().enumerate() {
+                let at = sums.wrapping_add(i * column_len + c * CHUNK);
+                *w = [_mm512_sub_epi16(w[0], load(at)), _mm512_sub_epi16(w[1], load(at.wrapping_add(32)))];
+            }
+        };
+        // The window's sums, two registers of 16-bit costs per chunk; padding lanes are set to u16::MAX.
+        let padding: [[__m512i; 2]; CHUNKS] = std::array::from_fn(|c| {
+            let lanes: [u16; CHUNK] = std::array::from_fn(|g| if self.valid[c] >> g & 1 == 1 { 0 } else { u16::MAX });
+            [load(lanes.as_ptr()), load(lanes[32..].as_ptr())]
+        });
+        let padded = self.valid.iter().any(|&v| v != u64::MAX);
+        let mut window = [[_mm512_setzero_si512(); 2]; CHUNKS];
+        for i in 0..block - 1 {
+            enter(&mut window, i);
+        }
+        let mut costs = [0u16; MOST + 1];
+        let Matches { cost, k, below, above, ambiguous } = found;
+        let slots = cost.iter_mut().zip(k.iter_mut()).zip(below.iter_mut().zip(above.iter_mut())).zip(ambiguous);
+        for (x, (((cost, k), (below, above)), ambiguous)) in slots.enumerate() {
+            enter(&mut window, x + block - 1);
+            let mut lanes = window;
+            if padded {
+                for (chunk, pad) in lanes.iter_mut().zip(&padding) {
+                    *chunk = [_mm512_or_si512(chunk[0], pad[0]), _mm512_or_si512(chunk[1], pad[1])];
+                }
+            }
+            let (best, unsure) = self.best(&lanes, &mut costs);
+            (*cost, *k, *below, *above) = (best.cost as u16, best.k, best.below as u16, best.above as u16);
+            *ambiguous = unsure;
+            leave(&mut window, x);
+        }
+    }
+
+    /// The best match of a column whose window costs are `lanes` (lane g of
+    /// chunk c being disparity max_d − 64c − g), and whether another is as
+    /// good; `costs` is room to spill them in.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    fn best(&self, lanes: &[[__m512i; 2]; CHUNKS], costs: &mut [u16; MOST + 1]) -> (Match, bool) {
+        let mut least = _mm512_min_epu16(lanes[0][0], lanes[0][1]);
+        for chunk in &lanes[1..] {
+            least = _mm512_min_epu16(least, _mm512_min_epu16(chunk[0], chunk[1]));
+        }
+        let least = _mm256_min_epu16(_mm512_castsi512_si256(least), _mm512_extracti64x4_epi64::<1>(least));
+        let least = _mm_min_epu16(_mm256_castsi256_si128(least), _mm256_extracti128_si256::<1>(least));
+        let least = _mm_minpos_epu16(least);
+        // Broadcast within the vector unit: a round trip through a scalar register takes longer.
+        let (best, broadcast) = ((_mm_cvtsi128_si32(least) & 0xffff) as i32, _mm512_broadcastw_epi16(least));
+        let chunk_mask =
+            |c: usize, test: &dyn Fn(__m512i) -> u32| u64::from(test(lanes[c][0])) | u64::from(test(lanes[c][1])) << 32;
+        // Ties go to the larger disparity: the first lane.
+        let (mut g, mut c) = (0, 0);
+        while c < CHUNKS {
+            let equal = chunk_mask(c, &|v| _mm512_cmpeq_epi16_mask(v, broadcast));
+            if equal != 0 {
+                g = c * CHUNK + equal.trailing_zeros() as usize;
+                break;
+            }
+            c += 1;
+        }
+        // Another match is as good where a lane beyond the best's neighbours is
+        // within the threshold: the lowest and highest such lanes tell.
+        let ambiguous = self.unique && {
+            let threshold = self.verdict.threshold(best);
+            let mut within = self.valid;
+            match threshold {
+                ..0 => within = [0; CHUNKS],
+                0..=0xfffe => {
+                    let bound = _mm512_set1_epi16(threshold as u16 as i16);
+                    for (c, w) in within.iter_mut().enumerate() {
+                        // Padding lanes hold u16::MAX, above the bound.
+                        *w = chunk_mask(c, &|v| _mm512_cmple_epu16_mask(v, bound));
+                    }
+                }
+                _ => {}
+            }
+            let lowest = (0..CHUNKS).find(|&c| within[c] != 0).map(|c| c * CHUNK + within[c].trailing_zeros() as usize);
+            let highest = (0..CHUNKS)
+                .rev()
+                .find(|&c| within[c] != 0)
+                .map(|c| c * CHUNK + 63 - within[c].leading_zeros() as usize);
+            lowest.is_some_and(|l| l + 1 < g) || highest.is_some_and(|h| h > g + 1)
+        };
+        for (c, chunk) in lanes.iter().enumerate() {
+            for (h, &v) in chunk.iter().enumerate() {
+                // SAFETY: 32 costs within `costs`.
+                unsafe { _mm512_storeu_si512(costs.as_mut_ptr().wrapping_add(c * CHUNK + h * 32).cast(), v) };
+            }
+        }
+        // A neighbour beyond the range is read but never used (see `Verdict::disparity`).
+        let found = Match {
+            cost: best,
+            k: (self.params.num_disparities as usize - 1 - g) as u16,
+            below: i32::from(costs[g + 1]),
+            above: i32::from(costs[g.saturating_sub(1)]),
+        };
+        (found, ambiguous)
+    }
+}
+
+/// 32 column sums, aligned so that loading them never splits a cache line.
+#[derive(Clone, Copy)]
+#[repr(C, align(64))]
+struct Lanes([u16; 32]);
+
+/// A row's best matches, column by column, for [`Verdict`] to judge in one
+/// pass that the compiler vectorises (its division above all).
+struct Matches {
+    // 16 bits each, as the costs here are: half the bytes to write and read back.
+    cost: Vec<u16>,
+    k: Vec<u16>,
+    below: Vec<u16>,
+    above: Vec<u16>,
+    ambiguous: Vec<bool>,
+}
+
+impl Matches {
+    fn new(columns: usize) -> Self {
+        Self {
+            cost: vec![0; columns],
+            k: vec![0; columns],
+            below: vec![0; columns],
+            above: vec![0; columns],
+            ambiguous: vec![false; columns],
+        }
+    }
+
+    /// Each column's disparity into `out`, in whole vectors (the division's above all).
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl")]
+    fn disparities(&self, verdict: &Verdict, texture: &[i32], out: &mut [i16]) {
+        let lanes = out
+            .iter_mut()
+            .zip(texture.iter().zip(&self.ambiguous))
+            .zip(self.cost.iter().zip(&self.k).zip(self.below.iter().zip(&self.above)));
+        for ((o, (&texture, &ambiguous)), ((&cost, &k), (&below, &above))) in lanes {
+            let (cost, below, above) = (i32::from(cost), i32::from(below), i32::from(above));
+            *o = verdict.disparity(texture, ambiguous, Match { cost, k, below, above });
+        }
     }
 }

@@ -1,14 +1,13 @@
 //! A native StereoBM: OpenCV's block matcher (Konolige's SAD search, as in
 //! OpenCV 4's `stereobm.cpp`) with the same integer arithmetic, so that every
-//! output pixel equals OpenCV's, computed in a layout the compiler vectorises.
+//! output pixel equals OpenCV's.
 //!
-//! OpenCV walks the image column by column with one vector lane per
-//! disparity, and must reduce across lanes at every pixel to find the best
-//! match. Here each row is swept once per disparity with one lane per
-//! *column*: the window sums, the running minimum, the uniqueness test and
-//! the subpixel neighbours are all lane-wise, so nothing is reduced across
-//! lanes and the same code fills 16-bit lanes of any width (SSE, AVX2,
-//! AVX-512, NEON; see [`search`]).
+//! Two searches compute it. Where the CPU has AVX-512, [`avx512`] keeps
+//! OpenCV's layout (one lane per disparity, 64 to a register of bytes) and
+//! reduces across the lanes at every pixel. Everywhere else the portable
+//! [`search`] sweeps each row once per disparity with one lane per *column*,
+//! so that nothing is reduced across lanes and the same code fills 16-bit
+//! lanes of any width (SSE, AVX2, NEON).
 //!
 //! Pure Rust, no OpenCV: the `stereo.bm` operator chooses between this and
 //! OpenCV's with its `engine` parameter.
@@ -195,7 +194,7 @@ impl BlockMatcher {
     }
 
     /// Keeps to the portable search even where this CPU has a faster one
-    /// (AVX-512BW), to compare the two: their results are the same.
+    /// (AVX-512), to compare the two: their results are the same.
     pub fn portable(mut self) -> Self {
         self.portable = true;
         self
@@ -230,16 +229,29 @@ impl BlockMatcher {
             return Err(BlockMatchError::BlockTooLarge { block, width, height });
         }
         let invalid = self.params.invalid();
-        disparity.fill(invalid);
-        let Some((columns, rows)) = self.params.searched(width, height) else { return Ok(()) };
+        let Some((columns, rows)) = self.params.searched(width, height) else {
+            disparity.fill(invalid);
+            return Ok(());
+        };
+        // The search writes every searched pixel: only the rest is filled here.
+        disparity[..rows.start * width].fill(invalid);
+        disparity[rows.end * width..].fill(invalid);
+        for row in disparity[rows.start * width..rows.end * width].chunks_exact_mut(width) {
+            row[..columns.start].fill(invalid);
+            row[columns.end..].fill(invalid);
+        }
 
         let [fl, fr] = &mut self.filtered;
         // Padded rows: the search reads whole vectors past the last column.
         let stride = width + search::ROW_PADDING;
         let cap = self.params.pre_filter_cap;
         for (view, out) in [(&left, &mut *fl), (&right, &mut *fr)] {
-            out.clear();
-            out.resize(height * stride, cap as u8);
+            // The prefilters write every row's `width` pixels; the padding past
+            // them is read only by search lanes whose results are discarded.
+            if out.len() != height * stride {
+                out.clear();
+                out.resize(height * stride, cap as u8);
+            }
             match self.params.pre_filter {
                 PreFilter::Xsobel => prefilter::xsobel(view, cap as u8, out, stride),
                 PreFilter::NormalizedResponse => {

@@ -1,6 +1,8 @@
 //! StereoBM's two prefilters, with OpenCV's integer arithmetic and its border
 //! rules (which the matcher's windows see near the image edges).
 
+use multiversion::multiversion;
+
 use super::GrayView;
 
 /// OpenCV's clip table: `v` limited to ±cap, shifted to 0..=2·cap.
@@ -13,6 +15,7 @@ fn clip(v: i32, cap: i32) -> u8 {
 /// As OpenCV's: rows are taken in pairs with the neighbours mirrored at the
 /// top and bottom; the first and last columns, and the last row of an
 /// odd-height image, hold `cap` (a zero response).
+#[multiversion(targets("x86_64+avx512f+avx512bw+avx512vl", "x86_64+avx2+fma", "x86_64+sse4.1", "aarch64+neon"))]
 pub(super) fn xsobel(src: &GrayView, cap: u8, dst: &mut [u8], stride: usize) {
     let (width, height) = (src.width, src.height);
     let cap_i = i32::from(cap);

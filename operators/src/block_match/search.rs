@@ -364,41 +364,89 @@ fn finish<C: Cost>(band: &Band<C>, params: &BlockMatchParams, out: &mut [i16]) {
 
 /// What a search found for each column: its texture, best cost and index,
 /// smallest other cost and the costs at the best's neighbours.
-pub(super) struct Found<'a, C> {
-    pub texture: &'a [C],
-    pub best: &'a [C],
-    pub best_k: &'a [u16],
-    pub others: &'a [C],
-    pub below: &'a [C],
-    pub above: &'a [C],
+struct Found<'a, C> {
+    texture: &'a [C],
+    best: &'a [C],
+    best_k: &'a [u16],
+    others: &'a [C],
+    below: &'a [C],
+    above: &'a [C],
 }
 
 impl<C: Cost> Found<'_, C> {
-    /// The texture and uniqueness tests, then OpenCV's subpixel
-    /// interpolation: a disparity for each of `out`'s columns.
+    /// A disparity for each of `out`'s columns.
     #[inline(always)]
-    pub(super) fn disparities(&self, params: &BlockMatchParams, out: &mut [i16]) {
-        let invalid = params.invalid();
-        let last = (params.num_disparities - 1) as u16;
-        let (ratio, texture_min, min_d) = (params.uniqueness_ratio, params.texture_threshold, params.min_disparity);
+    fn disparities(&self, params: &BlockMatchParams, out: &mut [i16]) {
+        let verdict = Verdict::new(params);
         let lanes = out
             .iter_mut()
             .zip(self.texture.iter().zip(self.best.iter().zip(self.best_k)))
             .zip(self.others.iter().zip(self.below.iter().zip(self.above)));
         for ((o, (&texture, (&best, &k))), (&others, (&below, &above))) in lanes {
             let cost = best.get();
-            // OpenCV's int arithmetic, wrapping where its would.
-            let threshold = cost.wrapping_add(cost.wrapping_mul(ratio) / 100);
-            let ambiguous = ratio > 0 && others != C::NONE && others.get() <= threshold;
-            // Beyond either end of the range, OpenCV mirrors the other neighbour.
-            let p = if k == 0 { above } else { below }.get();
-            let q = if k == last { below } else { above }.get();
-            let slope = p - q;
-            let denominator = p + q - 2 * cost + slope.abs();
-            let quotient = (f64::from(slope.wrapping_mul(256)) / f64::from(denominator)) as i32;
-            let fraction = if denominator != 0 { quotient } else { 0 };
-            let value = ((min_d + i32::from(k)) * 256 + fraction + 15) >> 4;
-            *o = if texture.get() < texture_min || ambiguous { invalid } else { value as i16 };
+            let ambiguous = verdict.unique && others != C::NONE && others.get() <= verdict.threshold(cost);
+            let found = Match { cost, k, below: below.get(), above: above.get() };
+            *o = verdict.disparity(texture.get(), ambiguous, found);
         }
+    }
+}
+
+/// A column's best match: its cost and disparity index, and the costs at
+/// the indices below and above it.
+pub(super) struct Match {
+    pub cost: i32,
+    pub k: u16,
+    pub below: i32,
+    pub above: i32,
+}
+
+/// OpenCV's verdict on a column's best match: the texture and uniqueness
+/// tests, then its subpixel interpolation, in OpenCV's int arithmetic
+/// (wrapping where its would).
+pub(super) struct Verdict {
+    /// Whether the uniqueness test runs (a ratio above 0).
+    pub unique: bool,
+    ratio: i32,
+    texture_min: i32,
+    min_d: i32,
+    last: u16,
+    invalid: i16,
+}
+
+impl Verdict {
+    pub(super) fn new(params: &BlockMatchParams) -> Self {
+        Self {
+            unique: params.uniqueness_ratio > 0,
+            ratio: params.uniqueness_ratio,
+            texture_min: params.texture_threshold,
+            min_d: params.min_disparity,
+            last: (params.num_disparities - 1) as u16,
+            invalid: params.invalid(),
+        }
+    }
+
+    /// The cost at or below which another match makes the best ambiguous.
+    #[inline(always)]
+    pub(super) fn threshold(&self, best: i32) -> i32 {
+        best.wrapping_add(best.wrapping_mul(self.ratio) / 100)
+    }
+
+    /// The disparity (× 16), or the invalid value where the block has too
+    /// little texture or another match is as good.
+    #[inline(always)]
+    pub(super) fn disparity(&self, texture: i32, ambiguous: bool, found: Match) -> i16 {
+        let Match { cost, k, below, above } = found;
+        // Beyond either end of the range, OpenCV mirrors the other neighbour.
+        let p = if k == 0 { above } else { below };
+        let q = if k == self.last { below } else { above };
+        let slope = p - q;
+        let denominator = p + q - 2 * cost + slope.abs();
+        // Every step is computed and the result selected, so that loops of this vectorise.
+        let divisor = if denominator != 0 { denominator } else { 1 };
+        let quotient = (f64::from(slope.wrapping_mul(256)) / f64::from(divisor)) as i32;
+        let fraction = if denominator != 0 { quotient } else { 0 };
+        let value = ((self.min_d + i32::from(k)) * 256 + fraction + 15) >> 4;
+        let valid = (texture >= self.texture_min) & !ambiguous;
+        if valid { value as i16 } else { self.invalid }
     }
 }
