@@ -12,10 +12,11 @@
 //! but the window columns' sums.
 //!
 //! The portable search has one lane per column instead, and pays for it in
-//! the window's sums along the lanes; this layout pays a reduction per pixel
-//! and comes out about twice as fast (`cargo bench --bench stereo`). The
-//! arithmetic is the same (the same costs, ties and [`Verdict`]), so the
-//! disparities are too.
+//! the window's sums along the lanes. The same layout in these intrinsics
+//! ran at 1.5× OpenCV's speed; this one pays a reduction per pixel instead
+//! and runs at about 3× (`cargo bench --bench stereo`). The arithmetic is
+//! the portable search's (the same costs, ties and [`Verdict`]), so the
+//! disparities are the same.
 
 use std::arch::x86_64::{
     __m512i, _mm_cvtsi128_si32, _mm_min_epu16, _mm_minpos_epu16, _mm256_castsi256_si128, _mm256_extracti128_si256,
