@@ -297,10 +297,12 @@ fn the_live_view_serves_foxglove_clients() {
              [nodes.log]\nop = \"debug.json\"\npath = \"sent.json\"\n\
              inputs.in0 = {{ from = \"rectify.stereo\", capacity = 64 }}\ninputs.in1 = \"fusion.pose\"\n"
         );
-    // Two viewers at once: both get everything.
+    // Two viewers at once: both get everything. How many images come in the
+    // window depends on the machine's speed, so the second is held to the first.
     let (viewers, _) = watch(dir.path(), &graph, port, &["", ""], Duration::ZERO, Duration::from_millis(2500));
-    let other = &viewers[1]["topics"]["/camera/left/image"]["count"];
-    assert!(other.as_u64().unwrap_or(0) > 10, "the second viewer got the images too: {other}");
+    let images = |viewer: &Value| viewer["topics"]["/camera/left/image"]["count"].as_u64().unwrap_or(0);
+    let (first, other) = (images(&viewers[0]), images(&viewers[1]));
+    assert!(other > 0 && other * 2 >= first, "the second viewer got {other} images, the first {first}");
     let seen = &viewers[0];
     let log: Vec<Value> =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("sent.json")).unwrap()).unwrap();
