@@ -100,16 +100,7 @@ fn band_in<const CHUNKS: usize>(
         // SAFETY: the CPU has AVX-512 (asserted above).
         unsafe { texture_row(params, images, &window_columns, y, restart, &mut texture_sums, &mut texture) };
         let row = &mut out[i * width + columns.start..i * width + columns.end];
-        let pass = Pass {
-            params,
-            images,
-            verdict: &verdict,
-            valid,
-            unique: verdict.unique,
-            first: window_columns.start,
-            y,
-            max_d,
-        };
+        let pass = Pass { params, images, verdict: &verdict, valid, first: window_columns.start, y, max_d };
         // SAFETY: the CPU has AVX-512, and the reads are within the images
         // and `sums` (asserted above).
         unsafe { pass.row(restart, &mut sums, &mut found) };
@@ -159,8 +150,6 @@ struct Pass<'a, const CHUNKS: usize> {
     verdict: &'a Verdict,
     /// Each chunk's lanes within the disparity range.
     valid: [u64; CHUNKS],
-    /// Whether the uniqueness test runs.
-    unique: bool,
     /// The first window column.
     first: usize,
     y: usize,
@@ -305,7 +294,7 @@ impl<const CHUNKS: usize> Pass<'_, CHUNKS> {
         }
         // Another match is as good where a lane beyond the best's neighbours is
         // within the threshold: the lowest and highest such lanes tell.
-        let ambiguous = self.unique && {
+        let ambiguous = self.verdict.unique && {
             let threshold = self.verdict.threshold(best);
             let mut within = self.valid;
             match threshold {
