@@ -14,19 +14,7 @@ pub use crate::block_match::PreFilter;
 use crate::block_match::{BlockMatchError, BlockMatchParams, BlockMatcher};
 use crate::cv::{gray_mat, gray_view};
 
-use super::{Matcher, Window, check_window, matcher_inputs, matcher_outputs, share_cores};
-
-/// Which implementation of the block matcher runs.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
-#[serde(rename_all = "kebab-case")]
-pub enum BmEngine {
-    /// flow's own (`flow_operators::block_match`): OpenCV's disparities pixel
-    /// for pixel, with AVX-512 where the CPU has it, in row bands on `threads`.
-    #[default]
-    Native,
-    /// OpenCV's StereoBM, on OpenCV's thread pool.
-    Opencv,
-}
+use super::{Engine, Matcher, Window, check_window, matcher_inputs, matcher_outputs, share_cores};
 
 /// Computes a disparity map with OpenCV's block matching algorithm (StereoBM)
 /// from rectified pairs, and its density (percent of matched pixels over the
@@ -75,7 +63,7 @@ pub struct StereoBm {
     /// Valid region of the right image.
     pub roi2: [i32; 4],
     /// flow's implementation (`native`) or OpenCV's (`opencv`).
-    pub engine: BmEngine,
+    pub engine: Engine,
     /// Row bands the native matcher computes at once, each on its own thread
     /// (OpenCV's uses OpenCV's thread pool instead); 0: the node's share of
     /// the cores (cores / workers: 2 with one worker on two cores, 1 with two).
@@ -101,7 +89,7 @@ impl Default for StereoBm {
             smaller_block_size: 0,
             roi1: [0; 4],
             roi2: [0; 4],
-            engine: BmEngine::Native,
+            engine: Engine::Native,
             threads: 0,
         }
     }
@@ -127,7 +115,7 @@ impl BuiltinOperator for StereoBm {
         });
         problems.require(self.threads <= 64, || BuildError::param("threads", "`threads` must be at most 64"));
         problems.finish()?;
-        if self.engine == BmEngine::Native {
+        if self.engine == Engine::Native {
             if self.disp12_max_diff >= 0 {
                 return Err(BuildError::param(
                     "disp12_max_diff",
@@ -147,7 +135,7 @@ impl BuiltinOperator for StereoBm {
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
         share_cores(ctx)?;
         let window = self.window();
-        if self.engine == BmEngine::Native {
+        if self.engine == Engine::Native {
             let threads = if self.threads == 0 { ctx.threads } else { self.threads };
             let matcher =
                 BlockMatcher::new(self.block_match_params(), threads).map_err(|e| BuildError::new(e.to_string()))?;

@@ -1,10 +1,11 @@
-//! Stereo matching: `stereo.bm` (flow's block matcher or OpenCV's) and
-//! `stereo.sgbm`, and what they share: the matcher node and the density of a
-//! disparity map.
+//! Stereo matching: `rectify`, `stereo.bm` (flow's block matcher or OpenCV's)
+//! and `stereo.sgbm`, and what they share: the choice of implementation, the
+//! matcher node and the density of a disparity map.
 
 pub mod bm;
 pub mod pointcloud;
 pub mod rectify;
+mod remap;
 pub mod sgbm;
 
 use std::sync::Arc;
@@ -15,8 +16,22 @@ use flow_engine::{
 };
 use opencv::calib3d::StereoMatcherTrait;
 use opencv::core::CV_16SC1;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
 
 use crate::cv::{OutputPixels, gray_mat};
+
+/// Which implementation of an operator runs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum Engine {
+    /// flow's own: OpenCV's output pixel for pixel, in a fraction of the time
+    /// (SIMD where the CPU has it), on the node's share of the cores.
+    #[default]
+    Native,
+    /// OpenCV's, on OpenCV's thread pool.
+    Opencv,
+}
 
 /// The part of the image a matcher can compute, and what counts as a match.
 #[derive(Debug, Clone, Copy)]

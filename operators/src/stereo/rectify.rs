@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use flow_engine::payload::{Image, StereoGeometry, StereoPair};
+use flow_engine::payload::{Image, PixelFormat, StereoGeometry, StereoPair};
 use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, NodeError, NodeImpl, NodeKind, Outputs, Payload, PortSpec,
     PortType, Transform,
@@ -13,6 +13,8 @@ use opencv::{calib3d, imgproc};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use super::Engine;
+use super::remap::{BilinearMap, Source};
 use crate::calib::{StereoCalibration, matrix};
 use crate::cv::{OutputPixels, mat_type, plain_mat};
 
@@ -32,8 +34,10 @@ pub enum Interpolation {
 /// Undistorts and rectifies stereo pairs with a stereo calibration (OpenCV's
 /// FileStorage YAML, as `calibrate.stereo` writes it; OpenCV's stereo
 /// sample's intrinsics.yml + extrinsics.yml; or a ROS camera_info pair). The maps are computed
-/// once, in OpenCV's fixed-point form; each frame is then only two remaps.
-/// `scale` below 1 downsizes the output (the projections are scaled with it).
+/// once, in OpenCV's fixed-point form; each frame is then only two remaps (flow's
+/// for bilinear 8-bit images, the same pixels as OpenCV's; the two images at once
+/// on a node with two threads or more). `scale` below 1 downsizes the output (the
+/// projections are scaled with it).
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Rectify {
@@ -56,6 +60,9 @@ pub struct Rectify {
     /// Interpolation.
     #[serde(default)]
     pub interpolation: Interpolation,
+    /// flow's remap (`native`: bilinear 8-bit images; others go to OpenCV's) or OpenCV's (`opencv`).
+    #[serde(default)]
+    pub engine: Engine,
 }
 
 fn one() -> f64 {
@@ -81,7 +88,8 @@ impl BuiltinOperator for Rectify {
     fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
         super::share_cores(ctx)?;
         let calibration = self.load(ctx)?;
-        let maps = Maps::new(&calibration, self.scale)
+        let native = self.engine == Engine::Native && self.interpolation == Interpolation::Linear;
+        let maps = Maps::new(&calibration, self.scale, native)
             .map_err(|e| BuildError::new(format!("computing the rectification maps: {e}")))?;
         let interpolation = match self.interpolation {
             Interpolation::Nearest => imgproc::INTER_NEAREST,
@@ -94,6 +102,7 @@ impl BuiltinOperator for Rectify {
         Ok(NodeImpl::Transform(Box::new(Rectifier {
             maps,
             interpolation,
+            threads: ctx.threads,
             input_size: calibration.cameras.image_size,
             geometry,
         })))
@@ -127,22 +136,29 @@ impl Rectify {
     }
 }
 
-/// Both cameras' fixed-point remap tables.
+/// One camera's fixed-point remap tables: OpenCV's, and flow's copy of them.
+struct CameraMap {
+    opencv: (Mat, Mat),
+    native: Option<BilinearMap>,
+}
+
+/// Both cameras' remap tables.
 struct Maps {
-    left: (Mat, Mat),
-    right: (Mat, Mat),
+    left: CameraMap,
+    right: CameraMap,
     size: Size,
 }
 
 impl Maps {
-    fn new(c: &StereoCalibration, scale: f64) -> opencv::Result<Self> {
+    /// The tables for output `scale`; with `native`, flow's copies too.
+    fn new(c: &StereoCalibration, scale: f64, native: bool) -> opencv::Result<Self> {
         let size = Size::new(
             (c.cameras.image_size.0 as f64 * scale).round() as i32,
             (c.cameras.image_size.1 as f64 * scale).round() as i32,
         );
         let scaled =
             |p: &[f64]| -> Vec<f64> { p.iter().enumerate().map(|(i, v)| if i < 8 { v * scale } else { *v }).collect() };
-        let map = |m: &[f64], d: &[f64], r: &[f64], p: &[f64]| -> opencv::Result<(Mat, Mat)> {
+        let map = |m: &[f64], d: &[f64], r: &[f64], p: &[f64]| -> opencv::Result<CameraMap> {
             let (mut map1, mut map2) = (Mat::default(), Mat::default());
             let distortion = matrix(d, 1)?;
             calib3d::init_undistort_rectify_map(
@@ -155,7 +171,8 @@ impl Maps {
                 &mut map1,
                 &mut map2,
             )?;
-            Ok((map1, map2))
+            let native = if native { Some(BilinearMap::from_opencv(&map1, &map2)?) } else { None };
+            Ok(CameraMap { opencv: (map1, map2), native })
         };
         Ok(Self {
             left: map(&c.cameras.m1, &c.cameras.d1, &c.r1, &c.p1)?,
@@ -165,18 +182,43 @@ impl Maps {
     }
 }
 
+/// Bytes per pixel of a format of 8-bit channels that flow's remap takes.
+fn eight_bit_channels(format: PixelFormat) -> Option<usize> {
+    match format {
+        PixelFormat::Gray8 => Some(1),
+        PixelFormat::Rgb8 | PixelFormat::Bgr8 => Some(3),
+        PixelFormat::Rgba8 | PixelFormat::Bgra8 => Some(4),
+        _ => None,
+    }
+}
+
 struct Rectifier {
     maps: Maps,
     interpolation: i32,
+    /// The node's share of the cores: with two, the images are remapped at once.
+    threads: usize,
     input_size: (u32, u32),
     geometry: StereoGeometry,
 }
 
 impl Rectifier {
-    fn remap(&self, image: &Image, (map1, map2): &(Mat, Mat)) -> Result<Image, NodeError> {
+    fn remap(&self, image: &Image, map: &CameraMap) -> Result<Image, NodeError> {
+        let (w, h) = (self.maps.size.width as u32, self.maps.size.height as u32);
+        if let (Some(native), Some(channels)) = (&map.native, eight_bit_channels(image.format())) {
+            let source = Source {
+                data: image.data(),
+                width: image.width() as usize,
+                height: image.height() as usize,
+                stride: image.stride(),
+                channels,
+            };
+            let mut pixels = vec![0; w as usize * h as usize * channels];
+            native.apply(source, &mut pixels);
+            return Ok(Image::packed(w, h, image.format(), pixels)?);
+        }
         // Colour stays colour (point clouds are coloured from it); matching converts to gray itself.
         let (src, format) = plain_mat(image)?;
-        let (w, h) = (self.maps.size.width as u32, self.maps.size.height as u32);
+        let (map1, map2) = &map.opencv;
         let pixels = OutputPixels::new(w, h, format.bytes_per_pixel()).fill(mat_type(format), |dst| {
             imgproc::remap(&src, dst, map1, map2, self.interpolation, BORDER_CONSTANT, Scalar::all(0.0))
         })?;
@@ -195,12 +237,16 @@ impl Transform for Rectifier {
             )
             .into());
         }
-        let rectified = StereoPair {
-            left: self.remap(&pair.left, &self.maps.left)?,
-            right: self.remap(&pair.right, &self.maps.right)?,
-            skew_ns: pair.skew_ns,
-            geometry: Some(self.geometry),
+        let (left, right) = if self.threads >= 2 {
+            std::thread::scope(|scope| {
+                let left = scope.spawn(|| self.remap(&pair.left, &self.maps.left));
+                let right = self.remap(&pair.right, &self.maps.right);
+                (left.join().unwrap_or_else(|_| Err("remapping the left image panicked".into())), right)
+            })
+        } else {
+            (self.remap(&pair.left, &self.maps.left), self.remap(&pair.right, &self.maps.right))
         };
+        let rectified = StereoPair { left: left?, right: right?, skew_ns: pair.skew_ns, geometry: Some(self.geometry) };
         Ok(out.send(0, Payload::Stereo(Arc::new(rectified)))?)
     }
 }
