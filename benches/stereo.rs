@@ -3,7 +3,7 @@
 //! Times flow's block matcher (64 disparities, blocks 15 and 21; its
 //! AVX-512 and portable searches, on 1 and 2 row bands) against OpenCV's
 //! StereoBM on 1 and 2 threads, on the same images in the same run; then
-//! `rectify` (both images), `stereo.bm` and `stereo.sgbm` through the
+//! `rectify` (both images; flow's remap and OpenCV's), `stereo.bm` and `stereo.sgbm` through the
 //! operator, single-threaded and with 2 threads (OpenCV's, and the native
 //! matcher's bands); then `rectify` and `stereo.bm` fed colour, YUYV and
 //! Bayer pairs beside gray ones, and OpenCV's conversions of those formats
@@ -273,9 +273,11 @@ fn main() {
     let remap_two = time_opencv_remap(&pair, &calibration, 30);
     println!("{:<22} {remap_one:>10.1} {remap_two:>10.1}", "OpenCV remap alone (2)");
     let rectify = format!("calibration = {:?}\n", calibration.to_str().unwrap());
+    let opencv_rectify = format!("{rectify}engine = \"opencv\"\n");
     let opencv_bm = format!("{bm}engine = \"opencv\"\n");
     for (label, op, params, output) in [
         ("rectify", "rectify", rectify.as_str(), PortType::Stereo),
+        ("rectify (OpenCV's)", "rectify", opencv_rectify.as_str(), PortType::Stereo),
         ("stereo.bm", "stereo.bm", bm, PortType::Disparity),
         ("stereo.bm (OpenCV's)", "stereo.bm", opencv_bm.as_str(), PortType::Disparity),
         ("stereo.sgbm", "stereo.sgbm", sgbm, PortType::Disparity),

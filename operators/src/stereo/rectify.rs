@@ -14,7 +14,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::Engine;
-use super::remap::{BilinearMap, Source};
+use super::remap::{BilinearMap, Source, accelerated};
 use crate::calib::{StereoCalibration, matrix};
 use crate::cv::{OutputPixels, mat_type, plain_mat};
 
@@ -35,8 +35,8 @@ pub enum Interpolation {
 /// FileStorage YAML, as `calibrate.stereo` writes it; OpenCV's stereo
 /// sample's intrinsics.yml + extrinsics.yml; or a ROS camera_info pair). The maps are computed
 /// once, in OpenCV's fixed-point form; each frame is then only two remaps (flow's
-/// for bilinear 8-bit images, the same pixels as OpenCV's; the two images at once
-/// on a node with two threads or more). `scale` below 1 downsizes the output (the
+/// for bilinear gray images on CPUs with AVX-512, the same pixels as OpenCV's in a
+/// quarter of the time). `scale` below 1 downsizes the output (the
 /// projections are scaled with it).
 #[derive(Debug, Clone, Deserialize, Serialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -60,7 +60,7 @@ pub struct Rectify {
     /// Interpolation.
     #[serde(default)]
     pub interpolation: Interpolation,
-    /// flow's remap (`native`: bilinear 8-bit images; others go to OpenCV's) or OpenCV's (`opencv`).
+    /// flow's remap (`native`: bilinear gray images with AVX-512; others go to OpenCV's) or OpenCV's (`opencv`).
     #[serde(default)]
     pub engine: Engine,
 }
@@ -102,7 +102,6 @@ impl BuiltinOperator for Rectify {
         Ok(NodeImpl::Transform(Box::new(Rectifier {
             maps,
             interpolation,
-            threads: ctx.threads,
             input_size: calibration.cameras.image_size,
             geometry,
         })))
@@ -182,21 +181,9 @@ impl Maps {
     }
 }
 
-/// Bytes per pixel of a format of 8-bit channels that flow's remap takes.
-fn eight_bit_channels(format: PixelFormat) -> Option<usize> {
-    match format {
-        PixelFormat::Gray8 => Some(1),
-        PixelFormat::Rgb8 | PixelFormat::Bgr8 => Some(3),
-        PixelFormat::Rgba8 | PixelFormat::Bgra8 => Some(4),
-        _ => None,
-    }
-}
-
 struct Rectifier {
     maps: Maps,
     interpolation: i32,
-    /// The node's share of the cores: with two, the images are remapped at once.
-    threads: usize,
     input_size: (u32, u32),
     geometry: StereoGeometry,
 }
@@ -204,17 +191,18 @@ struct Rectifier {
 impl Rectifier {
     fn remap(&self, image: &Image, map: &CameraMap) -> Result<Image, NodeError> {
         let (w, h) = (self.maps.size.width as u32, self.maps.size.height as u32);
-        if let (Some(native), Some(channels)) = (&map.native, eight_bit_channels(image.format())) {
-            let source = Source {
-                data: image.data(),
-                width: image.width() as usize,
-                height: image.height() as usize,
-                stride: image.stride(),
-                channels,
-            };
-            let mut pixels = vec![0; w as usize * h as usize * channels];
+        let source = Source {
+            data: image.data(),
+            width: image.width() as usize,
+            height: image.height() as usize,
+            stride: image.stride(),
+        };
+        if let Some(native) =
+            map.native.as_ref().filter(|_| image.format() == PixelFormat::Gray8 && accelerated(&source))
+        {
+            let mut pixels = vec![0; w as usize * h as usize];
             native.apply(source, &mut pixels);
-            return Ok(Image::packed(w, h, image.format(), pixels)?);
+            return Ok(Image::packed(w, h, PixelFormat::Gray8, pixels)?);
         }
         // Colour stays colour (point clouds are coloured from it); matching converts to gray itself.
         let (src, format) = plain_mat(image)?;
@@ -237,16 +225,12 @@ impl Transform for Rectifier {
             )
             .into());
         }
-        let (left, right) = if self.threads >= 2 {
-            std::thread::scope(|scope| {
-                let left = scope.spawn(|| self.remap(&pair.left, &self.maps.left));
-                let right = self.remap(&pair.right, &self.maps.right);
-                (left.join().unwrap_or_else(|_| Err("remapping the left image panicked".into())), right)
-            })
-        } else {
-            (self.remap(&pair.left, &self.maps.left), self.remap(&pair.right, &self.maps.right))
+        let rectified = StereoPair {
+            left: self.remap(&pair.left, &self.maps.left)?,
+            right: self.remap(&pair.right, &self.maps.right)?,
+            skew_ns: pair.skew_ns,
+            geometry: Some(self.geometry),
         };
-        let rectified = StereoPair { left: left?, right: right?, skew_ns: pair.skew_ns, geometry: Some(self.geometry) };
         Ok(out.send(0, Payload::Stereo(Arc::new(rectified)))?)
     }
 }

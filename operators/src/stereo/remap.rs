@@ -1,10 +1,9 @@
 //! OpenCV's bilinear remap with fixed-point maps, in Rust: `cv::remap` with
 //! the `CV_16SC2` + `CV_16UC1` tables that `initUndistortRectifyMap` gives and
-//! a constant black border, for 8-bit images. The same integer arithmetic
-//! gives the same pixels (the tests compare them with OpenCV's), in a fraction
-//! of the time on gray images with AVX-512: OpenCV's takes about 5 ms for a
-//! 1280x720 gray image on one core here, more than the rest of a pair's way to
-//! the matcher.
+//! a constant black border, for gray images. The same integer arithmetic
+//! gives the same pixels (the tests compare them with OpenCV's), in a quarter
+//! of the time with AVX-512: OpenCV's takes about 5 ms for a 1280x720 gray
+//! image on one core here, more than the rest of a pair's way to the matcher.
 
 use std::ops::Range;
 
@@ -48,17 +47,15 @@ pub(crate) struct BilinearMap {
     fraction: Vec<u16>,
 }
 
-/// An 8-bit image of interleaved channels to sample.
+/// A gray image to sample.
 #[derive(Clone, Copy)]
 pub(crate) struct Source<'a> {
-    /// Its pixels: at least `stride · (height - 1) + width · channels` bytes.
+    /// Its pixels: at least `stride · (height - 1) + width` bytes.
     pub data: &'a [u8],
     pub width: usize,
     pub height: usize,
     /// Bytes from one row to the next.
     pub stride: usize,
-    /// Bytes per pixel, one per channel.
-    pub channels: usize,
 }
 
 impl BilinearMap {
@@ -77,111 +74,45 @@ impl BilinearMap {
         Ok(Self { width, height, whole, fraction })
     }
 
-    /// Samples `source` at every output pixel into `out` (packed rows of
-    /// `source.channels` bytes a pixel). Neighbours outside the source count as black.
+    /// Samples `source` at every output pixel into `out` (packed rows). Neighbours
+    /// outside the source count as black.
     pub(crate) fn apply(&self, source: Source<'_>, out: &mut [u8]) {
-        let channels = source.channels;
-        assert_eq!(out.len(), self.width * self.height * channels, "the output is the map's size");
-        let needed = if source.height == 0 { 0 } else { source.stride * (source.height - 1) + source.width * channels };
-        assert!(source.data.len() >= needed && source.stride >= source.width * channels, "the source holds its rows");
+        assert_eq!(out.len(), self.width * self.height, "the output is the map's size");
+        let needed = if source.height == 0 { 0 } else { source.stride * (source.height - 1) + source.width };
+        assert!(source.data.len() >= needed && source.stride >= source.width, "the source holds its rows");
         #[cfg(target_arch = "x86_64")]
-        if channels == 1 && avx512::runs(&source) {
+        if avx512::runs(&source) {
             // SAFETY: the CPU has AVX-512 and the source fits its offsets (`runs`); the
             // output holds a byte for every pixel of the map (asserted above).
-            unsafe { avx512::gray(self, &source, out) };
+            unsafe { avx512::apply(self, &source, out) };
             return;
         }
         self.apply_to(0..self.whole.len(), source, out);
     }
 
-    /// [`BilinearMap::apply`] to the output pixels `pixels` only.
+    /// [`BilinearMap::apply`] to the output pixels `pixels` only, one at a time.
     fn apply_to(&self, pixels: Range<usize>, source: Source<'_>, out: &mut [u8]) {
-        match source.channels {
-            1 => self.apply_channels::<1>(pixels, source, out),
-            3 => self.apply_channels::<3>(pixels, source, out),
-            4 => self.apply_channels::<4>(pixels, source, out),
-            _ => self.apply_any(pixels, source, out),
-        }
-    }
-
-    /// The maps' and the output's parts for output `pixels`.
-    fn part<'m, 'o>(
-        &'m self,
-        pixels: Range<usize>,
-        channels: usize,
-        out: &'o mut [u8],
-    ) -> impl Iterator<Item = ((&'m [i16; 2], &'m u16), &'o mut [u8])> {
-        let bytes = pixels.start * channels..pixels.end * channels;
-        self.whole[pixels.clone()].iter().zip(&self.fraction[pixels]).zip(out[bytes].chunks_exact_mut(channels))
-    }
-
-    /// [`BilinearMap::apply_to`] for `CN` channels, known at compile time.
-    fn apply_channels<const CN: usize>(&self, pixels: Range<usize>, source: Source<'_>, out: &mut [u8]) {
-        let interior = Interior::of(&source);
-        for ((&[x, y], &fraction), pixel) in self.part(pixels, CN, out) {
-            let w = weights(fraction);
-            match interior.offset(x, y) {
-                Some(at) => {
-                    let (top, bottom) = (&source.data[at..at + 2 * CN], &source.data[at + source.stride..][..2 * CN]);
-                    for k in 0..CN {
-                        pixel[k] = rounded(
-                            u32::from(top[k]) * w[0]
-                                + u32::from(top[CN + k]) * w[1]
-                                + u32::from(bottom[k]) * w[2]
-                                + u32::from(bottom[CN + k]) * w[3],
-                        );
-                    }
-                }
-                None => sample_at_border(&source, x, y, &w, pixel),
-            }
-        }
-    }
-
-    /// [`BilinearMap::apply_to`] for any number of channels.
-    fn apply_any(&self, pixels: Range<usize>, source: Source<'_>, out: &mut [u8]) {
-        for ((&[x, y], &fraction), pixel) in self.part(pixels, source.channels, out) {
-            sample_at_border(&source, x, y, &weights(fraction), pixel);
+        let value = |x: i32, y: i32| -> u32 {
+            let inside = x >= 0 && y >= 0 && (x as usize) < source.width && (y as usize) < source.height;
+            if inside { u32::from(source.data[y as usize * source.stride + x as usize]) } else { 0 }
+        };
+        let maps = self.whole[pixels.clone()].iter().zip(&self.fraction[pixels.clone()]);
+        for ((&[x, y], &fraction), pixel) in maps.zip(&mut out[pixels]) {
+            let (x, y, w) = (i32::from(x), i32::from(y), weights(fraction));
+            *pixel = rounded(
+                value(x, y) * w[0] + value(x + 1, y) * w[1] + value(x, y + 1) * w[2] + value(x + 1, y + 1) * w[3],
+            );
         }
     }
 }
 
-/// Where a pixel and its right and lower neighbours all lie in the source.
-struct Interior {
-    /// The last x and y with a neighbour after them.
-    last: (i32, i32),
-    stride: usize,
-    channels: usize,
-}
-
-impl Interior {
-    fn of(source: &Source<'_>) -> Self {
-        let last = (source.width as i32 - 2, source.height as i32 - 2);
-        Self { last, stride: source.stride, channels: source.channels }
-    }
-
-    /// The byte offset of (`x`, `y`) when its neighbours lie inside too.
-    fn offset(&self, x: i16, y: i16) -> Option<usize> {
-        let (x, y) = (i32::from(x), i32::from(y));
-        (x >= 0 && y >= 0 && x <= self.last.0 && y <= self.last.1)
-            .then(|| y as usize * self.stride + x as usize * self.channels)
-    }
-}
-
-/// One pixel whose neighbours may lie outside the source (black there).
-fn sample_at_border(source: &Source<'_>, x: i16, y: i16, w: &[u32; 4], pixel: &mut [u8]) {
-    let value = |x: i32, y: i32, k: usize| -> u32 {
-        let inside = x >= 0 && y >= 0 && (x as usize) < source.width && (y as usize) < source.height;
-        if inside { u32::from(source.data[y as usize * source.stride + x as usize * source.channels + k]) } else { 0 }
-    };
-    let (x, y) = (i32::from(x), i32::from(y));
-    for (k, channel) in pixel.iter_mut().enumerate() {
-        *channel = rounded(
-            value(x, y, k) * w[0]
-                + value(x + 1, y, k) * w[1]
-                + value(x, y + 1, k) * w[2]
-                + value(x + 1, y + 1, k) * w[3],
-        );
-    }
+/// Whether flow's remap is faster than OpenCV's on this CPU (it has the AVX-512
+/// path; one pixel at a time is not) for `source`.
+pub(crate) fn accelerated(source: &Source<'_>) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return avx512::runs(source);
+    #[cfg(not(target_arch = "x86_64"))]
+    return false;
 }
 
 /// Gray images sixteen pixels at a time. A rectification's sixteen
@@ -207,13 +138,13 @@ mod avx512 {
             && source.data.len() >= source.stride + 4
     }
 
-    /// [`BilinearMap::apply`] of a one-channel `source` (which [`runs`]).
+    /// [`BilinearMap::apply`] of a `source` that [`runs`].
     ///
     /// # Safety
     /// The CPU has AVX-512F, BW and VBMI; `out` holds the map's pixels; `source`'s data
     /// holds its rows and fits in 32-bit offsets.
     #[target_feature(enable = "avx512f,avx512bw,avx512vbmi")]
-    pub(super) unsafe fn gray(map: &BilinearMap, source: &Source<'_>, out: &mut [u8]) {
+    pub(super) unsafe fn apply(map: &BilinearMap, source: &Source<'_>, out: &mut [u8]) {
         let n = map.whole.len();
         // Gathers read four bytes from a pixel's offset and its offset a row on.
         let last_offset = (source.data.len() - source.stride - 4) as i32;
@@ -300,7 +231,7 @@ mod avx512 {
 
 #[cfg(test)]
 mod tests {
-    use opencv::core::{BORDER_CONSTANT, Scalar, Size};
+    use opencv::core::{BORDER_CONSTANT, CV_8UC1, Scalar, Size};
     use opencv::{calib3d, imgproc};
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
@@ -349,18 +280,18 @@ mod tests {
             let (coordinates, fractions) = maps(width, height, k1, angle, zoom);
             let map = BilinearMap::from_opencv(&coordinates, &fractions).unwrap();
             // Packed rows, and rows padded past their pixels, as a camera's buffers can be.
-            for (channels, padding) in [(1, 0), (1, 5), (2, 0), (3, 0), (4, 3)] {
-                let stride = width as usize * channels + padding;
+            for padding in [0, 5] {
+                let stride = width as usize + padding;
                 let pixels: Vec<u8> = (0..stride * height as usize).map(|_| rng.random()).collect();
-                let source = Source { data: &pixels, width: width as usize, height: height as usize, stride, channels };
-                let mut ours = vec![0; width as usize * height as usize * channels];
+                let source = Source { data: &pixels, width: width as usize, height: height as usize, stride };
+                let mut ours = vec![0; width as usize * height as usize];
                 map.apply(source, &mut ours);
+                let mut one_at_a_time = vec![0; ours.len()];
+                map.apply_to(0..ours.len(), source, &mut one_at_a_time);
 
-                let typ = opencv::core::CV_MAKETYPE(opencv::core::CV_8U, channels as i32);
-                let mut image = Mat::new_rows_cols_with_default(height, width, typ, Scalar::all(0.0)).unwrap();
-                let row = width as usize * channels;
-                for (y, packed) in image.data_bytes_mut().unwrap().chunks_exact_mut(row).enumerate() {
-                    packed.copy_from_slice(&pixels[y * stride..][..row]);
+                let mut image = Mat::new_rows_cols_with_default(height, width, CV_8UC1, Scalar::all(0.0)).unwrap();
+                for (y, packed) in image.data_bytes_mut().unwrap().chunks_exact_mut(width as usize).enumerate() {
+                    packed.copy_from_slice(&pixels[y * stride..][..width as usize]);
                 }
                 let mut theirs = Mat::default();
                 imgproc::remap(
@@ -374,9 +305,11 @@ mod tests {
                 )
                 .unwrap();
                 let theirs = theirs.data_bytes().unwrap();
-                let differing = ours.iter().zip(theirs).filter(|(a, b)| a != b).count();
-                assert_eq!(differing, 0, "{width}x{height}, {channels} channels: {differing} bytes differ");
-                assert!(ours.iter().any(|&v| v == 0) && ours.iter().any(|&v| v > 200), "borders and pixels");
+                for (name, pixels) in [("vectors", &ours), ("one at a time", &one_at_a_time)] {
+                    let differing = pixels.iter().zip(theirs).filter(|(a, b)| a != b).count();
+                    assert_eq!(differing, 0, "{width}x{height}, padding {padding}, {name}: {differing} pixels differ");
+                }
+                assert!(ours.contains(&0) && ours.iter().any(|&v| v > 200), "borders and pixels");
             }
         }
     }
