@@ -269,6 +269,8 @@ struct Previous {
     tracks: Vec<Seen>,
     /// The skew its pair's stamps gave, ns.
     stamped_skew_ns: Option<i64>,
+    /// The time from the frame before it, over which its tracks' `flow_px` were measured, ns.
+    interval_ns: i64,
 }
 
 /// A feature as a pair saw it.
@@ -428,9 +430,15 @@ impl Odometry {
         followed: &mut Vec<(Seen, Point2f)>,
     ) -> Option<PairSkew> {
         let previous = self.previous.as_ref()?;
+        // Dropped frames space the three frames unevenly.
+        let ratio = match (previous.interval_ns, time.interval_ns) {
+            (before, now) if before > 0 && now > 0 => before as f64 / now as f64,
+            _ => 1.0,
+        };
         let path = |t: &Seen, p: &Point2f, shift_px| {
             let flow = vertical_flow(t, p);
-            RowShift::between(t.flow_px.unwrap_or(flow), flow, shift_px)
+            // A fresh corner's row is taken as moving at the same rate before.
+            RowShift::between(t.flow_px.unwrap_or(flow * ratio), flow, ratio, shift_px)
         };
         let rows: Vec<RowShift> = followed.iter().map(|(t, p)| path(t, p, f64::from(t.right_drop_px))).collect();
         let stamped = previous.stamped_skew_ns;
@@ -640,7 +648,7 @@ impl Transform for Odometry {
             }
         };
         self.pose *= motion.inverse();
-        self.previous = Some(Previous { left, tracks, stamped_skew_ns: pair.skew_ns });
+        self.previous = Some(Previous { left, tracks, stamped_skew_ns: pair.skew_ns, interval_ns: dt });
         let status = VoStatus {
             frame: msg.header.seq,
             status: if outcome.lost.is_some() { "lost" } else { "ok" }.into(),

@@ -29,11 +29,18 @@ pub struct RowShift {
 }
 
 impl RowShift {
-    /// A row seen at three frames a frame interval apart, the pair's own the middle one:
-    /// `came_px` its change into that frame, `goes_px` out of it. The right row lies on
-    /// the way out.
-    pub fn between(came_px: f64, goes_px: f64, shift_px: f64) -> Self {
-        Self { flow_px: (came_px + goes_px) / 2.0, bend_px: (goes_px - came_px) / 2.0, shift_px }
+    /// A row seen at three frames, the pair's own the middle one: `came_px` its change
+    /// into that frame, over an interval `ratio` times as long as the next one, and
+    /// `goes_px` its change over the next (dropped frames space them unevenly). The right
+    /// row lies on the way out, and the rates are per next interval.
+    pub fn between(came_px: f64, goes_px: f64, ratio: f64, shift_px: f64) -> Self {
+        // The parabola through -came_px at -ratio, 0 at 0 and goes_px at 1.
+        let span = ratio * (1.0 + ratio);
+        Self {
+            flow_px: (goes_px * ratio * ratio + came_px) / span,
+            bend_px: (goes_px * ratio - came_px) / span,
+            shift_px,
+        }
     }
 
     /// How much lower the row is `fraction` of a frame interval on, px.
@@ -262,6 +269,21 @@ mod tests {
             assert!((m.fraction - fraction).abs() < 0.01, "{} for {fraction}", m.fraction);
             assert!(m.variance > 0.0 && m.variance.sqrt() < 0.01, "sigma {}", m.variance.sqrt());
         }
+    }
+
+    #[test]
+    fn a_row_between_unevenly_spaced_frames_follows_its_path() {
+        // A row at y(t) = 30 t - 400 t² px (t in s), seen at -66.7 ms (a frame dropped
+        // before this one), 0 and +33.3 ms.
+        let y = |t: f64| 30.0 * t - 400.0 * t * t;
+        let (before, after) = (2.0 / 30.0, 1.0 / 30.0);
+        let row = RowShift::between(y(0.0) - y(-before), y(after), before / after, 0.0);
+        for fraction in [-0.5, 0.25, 0.8] {
+            assert!((row.moved(fraction) - y(fraction * after)).abs() < 1e-12, "at {fraction}");
+        }
+        // Evenly spaced, it is the mean rate and half the change.
+        let even = RowShift::between(1.0, 3.0, 1.0, 0.5);
+        assert_eq!(even, RowShift { flow_px: 2.0, bend_px: 1.0, shift_px: 0.5 });
     }
 
     #[test]
