@@ -125,6 +125,7 @@ fn a_simulated_walk_without_skew_drifts_little() {
 
 /// A graph replaying `walk.mcap` through rectify into one `vo.stereo` per `(name, skew)`, each
 /// writing `NAME.tum` and its statuses to `status.json` (input `inN` for the Nth), and the truth.
+/// A name starting `filtered` takes the pairs the density filter keeps instead of all.
 fn skew_graph(variants: &[(&str, &str)]) -> String {
     let mut graph = String::from(
         "[nodes.replay]\nop = \"mcap.replay\"\npath = \"walk.mcap\"\n\
@@ -135,9 +136,15 @@ fn skew_graph(variants: &[(&str, &str)]) -> String {
     for (i, (name, _)) in variants.iter().enumerate() {
         graph += &format!("inputs.in{i} = \"{name}.status\"\n");
     }
+    if variants.iter().any(|(name, _)| name.starts_with("filtered")) {
+        graph += "[nodes.bm]\nop = \"stereo.bm\"\ninputs.stereo = \"rectify.stereo\"\n\
+                  [nodes.filter]\nop = \"filter.density\"\ninputs.stereo = \"rectify.stereo\"\n\
+                  inputs.disparity = \"bm.disparity\"\n";
+    }
     for (name, skew) in variants {
+        let pairs = if name.starts_with("filtered") { "filter.stereo" } else { "rectify.stereo" };
         graph += &format!(
-            "[nodes.{name}]\nop = \"vo.stereo\"\nskew = \"{skew}\"\ninputs.stereo = \"rectify.stereo\"\n\
+            "[nodes.{name}]\nop = \"vo.stereo\"\nskew = \"{skew}\"\ninputs.stereo = \"{pairs}\"\n\
              [nodes.{name}_tum]\nop = \"trajectory.write\"\npath = \"{name}.tum\"\ninputs.pose = \"{name}.pose\"\n"
         );
     }
@@ -163,12 +170,12 @@ fn skew_aware_vo_on_software_synced_pairs_at_least_triples_the_distance_accuracy
     // and as if synchronised.
     let dir = tempfile::tempdir().unwrap();
     common::simulate(dir.path(), "parking-loop", "20", (640, 360), &["--sync", "software"]);
-    let variants = [("aware", "measured"), ("estimated", "estimated"), ("blind", "ignored")];
+    let variants = [("aware", "measured"), ("estimated", "estimated"), ("blind", "ignored"), ("filtered", "measured")];
     std::fs::write(dir.path().join("vo.toml"), skew_graph(&variants)).unwrap();
     let run = flow_in(dir.path(), &["run", "--quiet", "vo.toml"]);
     assert!(run.status.success(), "{}", stderr(&run));
     let mut args = vec!["eval", "--truth", "truth.tum", "-o", "eval"];
-    let estimates: Vec<String> = variants.iter().map(|(name, _)| format!("{name}={name}.tum")).collect();
+    let estimates: Vec<String> = variants[..3].iter().map(|(name, _)| format!("{name}={name}.tum")).collect();
     for estimate in &estimates {
         args.extend(["--estimate", estimate]);
     }
@@ -194,7 +201,7 @@ fn skew_aware_vo_on_software_synced_pairs_at_least_triples_the_distance_accuracy
     }
     // The images' estimate of each pair's skew, against the true one (the simulator's stamps
     // are exact here): the estimated VO uses every frame.
-    let [aware, estimated, _] = <[_; 3]>::try_from(statuses(dir.path(), 3)).unwrap();
+    let [aware, estimated, _, filtered] = <[_; 4]>::try_from(statuses(dir.path(), 4)).unwrap();
     let errors: Vec<f64> = estimated
         .iter()
         .skip(1)
@@ -208,6 +215,11 @@ fn skew_aware_vo_on_software_synced_pairs_at_least_triples_the_distance_accuracy
     assert!(rms < 2.0, "the estimated skew is {rms:.2} ms RMS off the truth");
     let lost = estimated.iter().filter(|s| s["status"] != "ok").count();
     assert!(lost * 50 <= estimated.len(), "{lost} of {} frames lost with the skew estimated", estimated.len());
+    // The density filter's drops space the frames unevenly; the images' estimate must still
+    // agree with the exact stamps (+0.81 ms when it took the frames as evenly spaced).
+    let disagreement = filtered.last().unwrap()["skew_disagreement_ms"].as_f64().unwrap();
+    println!("disagreement on {} filtered frames: {disagreement:+.2} ms", filtered.len());
+    assert!(filtered.len() < aware.len() && disagreement.abs() < 0.5, "{disagreement:+.2} ms on exact stamps");
 }
 
 #[test]
