@@ -127,7 +127,7 @@ mod avx512 {
 
     use super::{BilinearMap, FRACTION_BITS, STEPS, Source, WEIGHT_BITS};
 
-    /// Whether this CPU runs [`gray`], and its 32-bit offsets reach all of `source`.
+    /// Whether this CPU runs [`apply`], and its 32-bit offsets reach all of `source`.
     pub(super) fn runs(source: &Source<'_>) -> bool {
         std::is_x86_feature_detected!("avx512f")
             && std::is_x86_feature_detected!("avx512bw")
@@ -183,7 +183,7 @@ mod avx512 {
             }
             let (left, right) = (_mm512_reduce_min_epi32(x), _mm512_reduce_max_epi32(x));
             let (first, last) = (_mm512_reduce_min_epi32(y), _mm512_reduce_max_epi32(y));
-            // All four coordinates are inside the source, so non-negative.
+            // Every lane is inside the source, so its coordinates are non-negative.
             let window_end = (last as usize + 1) * source.stride + left as usize + 64;
             let (top, bottom) = if right - left < 63 && last - first <= 1 && window_end <= source.data.len() {
                 let row = |y: i32| {
