@@ -363,7 +363,7 @@ struct Publisher {
     tree: Tree,
     /// The newest link of each moving edge of the tree, sent together.
     moving: BTreeMap<(&'static str, &'static str), Link>,
-    /// When the cameras were last described (calibration, transforms).
+    /// When the cameras were last described to every viewer (calibration, transforms).
     described_at: Option<Instant>,
     metrics: LiveMetrics,
     previous: Option<(Instant, LiveSnapshot)>,
@@ -461,7 +461,6 @@ impl Publisher {
                 newest[input] = Some(msg);
             }
             for (sink, _) in catch_up {
-                self.described_at = None;
                 for (input, msg) in newest.iter().enumerate().filter_map(|(i, m)| m.as_ref().map(|m| (i, m))) {
                     self.publish(input, msg, Some(sink));
                 }
@@ -520,10 +519,13 @@ impl Publisher {
                 self.image(topics::LEFT.name, &pair.left, CAMERA_LEFT, stamp, target);
                 self.image(topics::RIGHT.name, &pair.right, CAMERA_RIGHT, right_ns, target);
                 let rig = RigModel::of_pair(pair, self.rig.as_ref());
-                if let Some(rig) =
-                    rig.filter(|_| self.described_at.is_none_or(|at| at.elapsed() >= Duration::from_secs(1)))
-                {
-                    self.described_at = Some(Instant::now());
+                // A viewer catching up is described at once; everyone, once a second (a
+                // viewer's catch-up does not put off the others').
+                let due = target.is_some() || self.described_at.is_none_or(|at| at.elapsed() >= Duration::from_secs(1));
+                if let Some(rig) = rig.filter(|_| due) {
+                    if target.is_none() {
+                        self.described_at = Some(Instant::now());
+                    }
                     let [left, right] = rig.calibrations(stamp);
                     self.send(topics::LEFT_CALIBRATION.name, stamp, &left, target);
                     self.send(topics::RIGHT_CALIBRATION.name, stamp, &right, target);
