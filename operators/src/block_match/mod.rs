@@ -104,6 +104,11 @@ pub struct GrayView<'a> {
 }
 
 impl GrayView<'_> {
+    /// Whether `data` holds all its rows.
+    pub fn holds_its_rows(&self) -> bool {
+        self.stride >= self.width && self.data.len() >= (self.height.max(1) - 1) * self.stride + self.width
+    }
+
     fn row(&self, y: usize) -> &[u8] {
         &self.data[y * self.stride..y * self.stride + self.width]
     }
@@ -209,8 +214,7 @@ impl BlockMatcher {
     /// every left pixel, [`BlockMatchParams::invalid`] where there is none.
     pub fn compute(&mut self, left: GrayView, right: GrayView, disparity: &mut [i16]) -> Result<(), BlockMatchError> {
         let (width, height) = (left.width, left.height);
-        let fits = |v: &GrayView| v.stride >= v.width && v.data.len() >= (v.height.max(1) - 1) * v.stride + v.width;
-        if (right.width, right.height) != (width, height) || !fits(&left) || !fits(&right) {
+        if (right.width, right.height) != (width, height) || !left.holds_its_rows() || !right.holds_its_rows() {
             return Err(BlockMatchError::Images(format!(
                 "left {width}x{height}, right {}x{}, disparity of {} pixels",
                 right.width,

@@ -14,7 +14,8 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::Engine;
-use super::remap::{BilinearMap, Source, accelerated};
+use super::remap::{BilinearMap, accelerated};
+use crate::block_match::GrayView;
 use crate::calib::{StereoCalibration, matrix};
 use crate::cv::{OutputPixels, mat_type, plain_mat};
 
@@ -191,7 +192,7 @@ struct Rectifier {
 impl Rectifier {
     fn remap(&self, image: &Image, map: &CameraMap) -> Result<Image, NodeError> {
         let (w, h) = (self.maps.size.width as u32, self.maps.size.height as u32);
-        let source = Source {
+        let source = GrayView {
             data: image.data(),
             width: image.width() as usize,
             height: image.height() as usize,

@@ -10,6 +10,8 @@ use std::ops::Range;
 use opencv::core::{CV_16SC2, CV_16UC1, Mat, Vec2s};
 use opencv::prelude::*;
 
+use crate::block_match::GrayView;
+
 /// Fraction bits of a map coordinate (OpenCV's `INTER_BITS`): 32 steps a pixel.
 const FRACTION_BITS: u32 = 5;
 
@@ -47,17 +49,6 @@ pub(crate) struct BilinearMap {
     fraction: Vec<u16>,
 }
 
-/// A gray image to sample.
-#[derive(Clone, Copy)]
-pub(crate) struct Source<'a> {
-    /// Its pixels: at least `stride · (height - 1) + width` bytes.
-    pub data: &'a [u8],
-    pub width: usize,
-    pub height: usize,
-    /// Bytes from one row to the next.
-    pub stride: usize,
-}
-
 impl BilinearMap {
     /// Reads OpenCV's tables: `coordinates` `CV_16SC2`, `fractions` `CV_16UC1`, of one size.
     pub(crate) fn from_opencv(coordinates: &Mat, fractions: &Mat) -> opencv::Result<Self> {
@@ -76,10 +67,9 @@ impl BilinearMap {
 
     /// Samples `source` at every output pixel into `out` (packed rows). Neighbours
     /// outside the source count as black.
-    pub(crate) fn apply(&self, source: Source<'_>, out: &mut [u8]) {
+    pub(crate) fn apply(&self, source: GrayView<'_>, out: &mut [u8]) {
         assert_eq!(out.len(), self.width * self.height, "the output is the map's size");
-        let needed = if source.height == 0 { 0 } else { source.stride * (source.height - 1) + source.width };
-        assert!(source.data.len() >= needed && source.stride >= source.width, "the source holds its rows");
+        assert!(source.holds_its_rows(), "the source holds its rows");
         #[cfg(target_arch = "x86_64")]
         if avx512::runs(&source) {
             // SAFETY: the CPU has AVX-512 and the source fits its offsets (`runs`); the
@@ -91,7 +81,7 @@ impl BilinearMap {
     }
 
     /// [`BilinearMap::apply`] to the output pixels `pixels` only, one at a time.
-    fn apply_to(&self, pixels: Range<usize>, source: Source<'_>, out: &mut [u8]) {
+    fn apply_to(&self, pixels: Range<usize>, source: GrayView<'_>, out: &mut [u8]) {
         let value = |x: i32, y: i32| -> u32 {
             let inside = x >= 0 && y >= 0 && (x as usize) < source.width && (y as usize) < source.height;
             if inside { u32::from(source.data[y as usize * source.stride + x as usize]) } else { 0 }
@@ -108,7 +98,7 @@ impl BilinearMap {
 
 /// Whether flow's remap is faster than OpenCV's on this CPU (it has the AVX-512
 /// path; one pixel at a time is not) for `source`.
-pub(crate) fn accelerated(source: &Source<'_>) -> bool {
+pub(crate) fn accelerated(source: &GrayView<'_>) -> bool {
     #[cfg(target_arch = "x86_64")]
     return avx512::runs(source);
     #[cfg(not(target_arch = "x86_64"))]
@@ -125,10 +115,10 @@ pub(crate) fn accelerated(source: &Source<'_>) -> bool {
 mod avx512 {
     use std::arch::x86_64::*;
 
-    use super::{BilinearMap, FRACTION_BITS, STEPS, Source, WEIGHT_BITS};
+    use super::{BilinearMap, FRACTION_BITS, GrayView, STEPS, WEIGHT_BITS};
 
     /// Whether this CPU runs [`apply`], and its 32-bit offsets reach all of `source`.
-    pub(super) fn runs(source: &Source<'_>) -> bool {
+    pub(super) fn runs(source: &GrayView<'_>) -> bool {
         std::is_x86_feature_detected!("avx512f")
             && std::is_x86_feature_detected!("avx512bw")
             && std::is_x86_feature_detected!("avx512vbmi")
@@ -144,7 +134,7 @@ mod avx512 {
     /// The CPU has AVX-512F, BW and VBMI; `out` holds the map's pixels; `source`'s data
     /// holds its rows and fits in 32-bit offsets.
     #[target_feature(enable = "avx512f,avx512bw,avx512vbmi")]
-    pub(super) unsafe fn apply(map: &BilinearMap, source: &Source<'_>, out: &mut [u8]) {
+    pub(super) unsafe fn apply(map: &BilinearMap, source: &GrayView<'_>, out: &mut [u8]) {
         let n = map.whole.len();
         // Gathers read four bytes from a pixel's offset and its offset a row on.
         let last_offset = (source.data.len() - source.stride - 4) as i32;
@@ -283,7 +273,7 @@ mod tests {
             for padding in [0, 5] {
                 let stride = width as usize + padding;
                 let pixels: Vec<u8> = (0..stride * height as usize).map(|_| rng.random()).collect();
-                let source = Source { data: &pixels, width: width as usize, height: height as usize, stride };
+                let source = GrayView { data: &pixels, width: width as usize, height: height as usize, stride };
                 let mut ours = vec![0; width as usize * height as usize];
                 map.apply(source, &mut ours);
                 let mut one_at_a_time = vec![0; ours.len()];
