@@ -3,7 +3,8 @@
 //! Runs `vo.stereo` on the KITTI 06 frames in ../shared/data (1226x370, when
 //! present) and on a simulated 1280x720 walk rectified with its true
 //! calibration, with one engine worker and with two, and reports the
-//! operator's median and mean ms per frame. The engine shares the cores
+//! operator's median and mean ms per frame, with flow's Lucas-Kanade (the
+//! default) and with OpenCV's in the same run, and how many times faster. The engine shares the cores
 //! between its workers and the nodes' own threads (OpenCV's pool, the native
 //! matcher's bands): one worker on two cores gives each node two threads,
 //! two workers one each. The full offline chain at 720p (rectify + StereoBM +
@@ -60,10 +61,16 @@ fn main() {
         calibration.to_str().unwrap()
     );
     let vo = "[nodes.vo]\nop = \"vo.stereo\"\ninputs.stereo = \"STEREO\"\n[nodes.sink]\nop = \"null\"\ninputs.in = \"vo.pose\"\n";
+    // The same VO with OpenCV's Lucas-Kanade, for the ratio.
+    let with_opencv_flow =
+        |graph: &str| graph.replace("op = \"vo.stereo\"\n", "op = \"vo.stereo\"\nengine = \"opencv\"\n");
     let chain = "[nodes.bm]\nop = \"stereo.bm\"\nnum_disparities = 64\nblock_size = 15\ninputs.stereo = \"rectify.stereo\"\n[nodes.filter]\nop = \"filter.density\"\ninputs.stereo = \"rectify.stereo\"\ninputs.disparity = \"bm.disparity\"\n";
     let kitti = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/kitti06_0-50");
-    println!("vo.stereo per frame, ms (median / mean)\n");
-    println!("{:<34} {:>16} {:>16}", "", "1 worker", "2 workers");
+    println!("vo.stereo per frame, ms (median / mean), with flow's Lucas-Kanade and with OpenCV's (same run)\n");
+    println!(
+        "{:<28} {:>13} {:>13} {:>6} {:>13} {:>13} {:>6}",
+        "", "1 worker", "OpenCV's LK", "ratio", "2 workers", "OpenCV's LK", "ratio"
+    );
     let mut rows: Vec<(String, String, Vec<&str>)> = Vec::new();
     if kitti.is_dir() {
         let graph = format!(
@@ -85,10 +92,16 @@ fn main() {
         let cells: Vec<String> = [1, 2]
             .map(|workers| {
                 let (p50, mean) = run(graph, nodes, workers).0[0];
-                format!("{p50:.1} / {mean:.1}")
+                let (cv_p50, cv_mean) = run(&with_opencv_flow(graph), nodes, workers).0[0];
+                format!(
+                    "{:>13} {:>13} {:>5.2}x",
+                    format!("{p50:.1} / {mean:.1}"),
+                    format!("{cv_p50:.1} / {cv_mean:.1}"),
+                    cv_mean / mean
+                )
             })
             .to_vec();
-        println!("{name:<34} {:>16} {:>16}", cells[0], cells[1]);
+        println!("{name:<28} {} {}", cells[0], cells[1]);
     }
     println!("\noffline chain at 1280x720, ms per frame (mean), 1 / 2 workers:");
     for workers in [1, 2] {

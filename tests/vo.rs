@@ -65,6 +65,26 @@ fn kitti_06_frames_0_to_50() {
     assert_eq!(kitti_lines.lines().count(), 51);
     assert!(kitti_lines.lines().all(|l| l.split_whitespace().count() == 12));
     evo_reads(dir.path());
+    same_trajectory_with_opencv_flow(dir.path());
+}
+
+/// Runs `dir`'s vo.toml again with OpenCV's Lucas-Kanade in `vo.stereo`: flow's gives the
+/// same points to the bit, so the trajectory must be the same to the byte.
+fn same_trajectory_with_opencv_flow(dir: &Path) {
+    let graph = std::fs::read_to_string(dir.join("vo.toml")).unwrap();
+    let opencv = graph
+        .replace("op = \"vo.stereo\"\n", "op = \"vo.stereo\"\nengine = \"opencv\"\n")
+        .replace("\"vo.tum\"", "\"vo-opencv.tum\"");
+    assert_ne!(graph, opencv);
+    std::fs::write(dir.join("vo-opencv.toml"), opencv).unwrap();
+    let run = flow_in(dir, &["run", "--quiet", "vo-opencv.toml"]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let (ours, theirs) =
+        (std::fs::read(dir.join("vo.tum")).unwrap(), std::fs::read(dir.join("vo-opencv.tum")).unwrap());
+    assert!(
+        !ours.is_empty() && ours == theirs,
+        "vo.stereo's trajectory differs between flow's and OpenCV's Lucas-Kanade"
+    );
 }
 
 /// evo (the public trajectory evaluation tool), when installed, reads our TUM files.
@@ -121,6 +141,7 @@ fn a_simulated_walk_without_skew_drifts_little() {
         Some(evo) => assert!((ours - evo).abs() <= 1e-3 * evo.max(1e-9), "flow {ours:.6} m, evo {evo:.6} m"),
         None => eprintln!("skipped the evo RPE check: `evo_rpe` is not installed (pip install evo)"),
     }
+    same_trajectory_with_opencv_flow(dir.path());
 }
 
 /// A graph replaying `walk.mcap` through rectify into one `vo.stereo` per `(name, skew)`, each

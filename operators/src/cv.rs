@@ -116,6 +116,22 @@ pub(crate) fn gray_view(mat: &impl MatTraitConst) -> Result<GrayView<'_>, NodeEr
     Ok(GrayView { data, width, height, stride })
 }
 
+/// The whole buffer an 8-bit gray `Mat` is a region of (its parent's, for a
+/// region of interest), and the index of the Mat's first pixel in it.
+pub(crate) fn gray_buffer(mat: &impl MatTraitConst) -> Result<(&[u8], usize), NodeError> {
+    if mat.typ() != CV_8UC1 {
+        return Err("expected an 8-bit gray image".into());
+    }
+    let (start, end, first) = (mat.datastart(), mat.dataend(), mat.data());
+    if start.is_null() || end < start || first < start || first > end {
+        return Err("an image without its buffer".into());
+    }
+    // SAFETY: OpenCV's `datastart..dataend` is the allocation every region of
+    // it reads from, alive for as long as the Mat (which shares it) lives.
+    let data = unsafe { std::slice::from_raw_parts(start, end.offset_from(start) as usize) };
+    Ok((data, first as usize - start as usize))
+}
+
 /// OpenCV's conversion of a format to BGR; `None` for gray and BGR(A),
 /// which OpenCV's codecs take as they are.
 fn to_bgr(format: PixelFormat) -> Option<i32> {

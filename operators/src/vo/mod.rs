@@ -7,6 +7,7 @@
 //! tracks up with fresh corners where the grid has room ([`tracker`]).
 
 mod fading;
+mod lucas_kanade;
 pub mod motion;
 pub mod offset;
 pub mod skew;
@@ -31,6 +32,7 @@ use self::skew::{PairSkew, RowShift, SkewEstimate};
 use self::tracker::{Pyramid, TrackerConfig};
 use crate::calib::StereoCalibration;
 use crate::cv::gray_mat;
+use crate::stereo::Engine;
 
 /// Stereo visual odometry in the manner of StereoScan (Geiger, Ziegler and
 /// Stiller 2011), written from the paper: corners spread over a grid, tracked
@@ -67,6 +69,9 @@ pub struct StereoVo {
     /// Pyramid levels above the full image.
     #[schemars(range(min = 0, max = 8))]
     pub levels: i32,
+    /// flow's Lucas-Kanade (`native`: OpenCV's points to the bit, with AVX2; without it OpenCV's
+    /// runs) or OpenCV's (`opencv`).
+    pub engine: Engine,
     /// Largest forward-backward disagreement of a track, px; 0 skips the check.
     #[schemars(range(min = 0.0))]
     pub check_px: f32,
@@ -131,6 +136,7 @@ impl Default for StereoVo {
             per_bucket: 2,
             window_px: 11,
             levels: 3,
+            engine: Engine::Native,
             check_px: 0.5,
             row_px: 1.0,
             max_disparity: 256.0,
@@ -226,6 +232,8 @@ impl BuiltinOperator for StereoVo {
             window_px: self.window_px,
             levels: self.levels,
             check_px: self.check_px,
+            engine: self.engine,
+            threads: ctx.threads,
         };
         let estimator = Estimator {
             iterations: self.ransac_iterations,
