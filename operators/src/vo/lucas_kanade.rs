@@ -674,3 +674,61 @@ impl Tracker<'_> {
         level > 0 || Sample::at([next[0] - half, next[1] - half], window, (to.cols, to.rows)).is_some()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CRITERIA: Criteria = Criteria { window: 5, max_iterations: 30, epsilon: 0.01, min_eigenvalue: 1e-4 };
+
+    /// A `cols` x `rows` image padded by `pad`, its pixels a ramp with some texture.
+    fn padded(cols: usize, rows: usize, pad: usize) -> Vec<u8> {
+        let step = cols + 2 * pad;
+        (0..step * (rows + 2 * pad))
+            .map(|i| ((i % step) * 7 + (i / step) * 13) as u8 ^ (i as u8).rotate_left(3))
+            .collect()
+    }
+
+    #[test]
+    fn a_level_without_its_padding_is_refused() {
+        let data = padded(20, 10, 3);
+        let step = 26;
+        assert!(Level::new(&data, 3 * step + 3, step, (20, 10), 3).is_some());
+        // Asking for more padding than the buffer holds, above or below.
+        assert!(Level::new(&data, 3 * step + 3, step, (20, 10), 4).is_none());
+        assert!(Level::new(&data, 3 * step + 3, step, (20, 11), 3).is_none());
+        assert!(Level::new(&data, 3 * step + 3, 20, (20, 10), 3).is_none());
+    }
+
+    #[test]
+    fn levels_padded_by_less_than_the_window_are_an_error() {
+        let data = padded(20, 10, 3);
+        let level = Level::new(&data, 3 * 26 + 3, 26, (20, 10), 3).unwrap();
+        let gradient = Gradient::of(&level);
+        let (mut next, mut found) = (vec![[10.0, 5.0]], vec![true]);
+        let tracked = track((&[level], &[gradient]), &[level], CRITERIA, &[[10.0, 5.0]], &mut next, &mut found, 1);
+        assert!(matches!(tracked, Err(LevelsError::Unpadded { pad: 3, window: 5 })), "{tracked:?}");
+    }
+
+    #[test]
+    fn a_point_tracked_into_its_own_image_stays_put() {
+        let data = padded(40, 30, 6);
+        let level = Level::new(&data, 6 * 52 + 6, 52, (40, 30), 6).unwrap();
+        let gradient = Gradient::of(&level);
+        let points = [[20.0, 15.0], [f32::NAN, 2.0], [-30.0, 4.0]];
+        let (mut next, mut found) = (points.to_vec(), vec![false; 3]);
+        track((&[level], &[gradient]), &[level], CRITERIA, &points, &mut next, &mut found, 2).unwrap();
+        assert_eq!(found, [true, false, false]);
+        assert!((next[0][0] - 20.0).abs() < 1e-3 && (next[0][1] - 15.0).abs() < 1e-3, "{:?}", next[0]);
+    }
+
+    #[test]
+    fn floor_and_round_are_the_library_s() {
+        for v in [-11.0f32, -10.5, -0.25, -0.0, 0.0, 0.5, 1.5, 2.5, 3.75, 1279.999, 16383.5, 16384.0] {
+            assert_eq!(floor(v), v.floor() as i32, "floor {v}");
+            if v >= 0.0 {
+                assert_eq!(round(v), v.round_ties_even() as i32, "round {v}");
+            }
+        }
+    }
+}
