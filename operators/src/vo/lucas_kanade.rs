@@ -160,6 +160,10 @@ pub fn track(
     threads: usize,
 ) -> Result<(), LevelsError> {
     let levels = from.len().min(to.len()).min(gradients.len());
+    if levels == 0 {
+        found.fill(false);
+        return Ok(());
+    }
     // The window reads up to its side past the image (OpenCV asserts the same).
     let unpadded = from[..levels].iter().chain(&to[..levels]).find(|l| l.pad < criteria.window);
     if let Some(level) = unpadded {
@@ -708,6 +712,9 @@ mod tests {
         let (mut next, mut found) = (vec![[10.0, 5.0]], vec![true]);
         let tracked = track((&[level], &[gradient]), &[level], CRITERIA, &[[10.0, 5.0]], &mut next, &mut found, 1);
         assert!(matches!(tracked, Err(LevelsError::Unpadded { pad: 3, window: 5 })), "{tracked:?}");
+        // No levels at all: nothing is found.
+        track((&[], &[]), &[], CRITERIA, &[[10.0, 5.0]], &mut next, &mut found, 1).unwrap();
+        assert_eq!(found, [false]);
     }
 
     #[test]
