@@ -49,7 +49,9 @@ pub struct TrackerConfig {
 pub struct Pyramid {
     /// For OpenCV's Lucas-Kanade.
     levels: Vector<Mat>,
-    /// The same levels (shared buffers), to borrow pixels from.
+    /// The same levels (shared buffers, padding and all), to borrow pixels
+    /// from: a Vector's Mats come out by value, and `Mat::clone` would copy
+    /// the pixels without their padding, so this is the Vector's shallow copy.
     mats: Vec<Mat>,
     gradients: OnceLock<Vec<Gradient>>,
 }
