@@ -10,6 +10,7 @@
 pub mod bag;
 pub mod info;
 pub mod read;
+mod read_ahead;
 pub mod record;
 pub mod replay;
 mod ros2;

@@ -16,8 +16,8 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use super::info::loss_report;
 use super::read::{Located, McapReader, ReadOptions};
+use super::read_ahead::ReadAhead;
 use super::topics::{self as table, Carries, JsonRecord, LinearAcceleration, RotationVector};
 use super::{bag, nanos, ros2};
 use crate::view::frames;
@@ -134,6 +134,11 @@ pub struct McapReplay {
     #[serde(default = "default_max_chunk_mib")]
     #[schemars(range(min = 1, max = 65536))]
     pub max_chunk_mib: u64,
+    /// How much message data a thread reads ahead of the replay, MiB: a
+    /// paced replay sends each frame on time while the disk stalls.
+    #[serde(default = "default_read_ahead_mib")]
+    #[schemars(range(min = 1, max = 65536))]
+    pub read_ahead_mib: u64,
 }
 
 /// The topics flow's recorder writes, as serde defaults.
@@ -177,6 +182,10 @@ fn yes() -> bool {
 
 fn default_max_chunk_mib() -> u64 {
     1024
+}
+
+fn default_read_ahead_mib() -> u64 {
+    256
 }
 
 fn default_reorder() -> f64 {
@@ -232,15 +241,16 @@ impl BuiltinOperator for McapReplay {
         problems.finish()
     }
 
-    fn build(self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
-        let readers = self.open_all(&ctx.resolve(&self.path))?;
+    fn build(mut self, ctx: &BuildContext) -> Result<NodeImpl, BuildError> {
+        // Resolved once: the warnings name the file the user can find.
+        self.path = ctx.resolve(&self.path);
+        let readers = self.open_all(&self.path)?;
         let expected = readers.iter().map(|(_, reader)| expected_messages(reader, &self)).sum();
         Ok(NodeImpl::Source(Box::new(Replay {
             files: readers.into_iter().map(|(file, _)| file).collect(),
-            file: 0,
             routes: self.routes(),
             config: self,
-            reader: None,
+            reading: None,
             loop_index: 0,
             loop_offset: 0,
             first_log: None,
@@ -396,12 +406,11 @@ enum Route {
 struct Replay {
     /// The recording's files, read one after the other (a bag's splits).
     files: Vec<PathBuf>,
-    /// The file being read.
-    file: usize,
     config: McapReplay,
     /// Topic → where its messages go.
     routes: HashMap<String, Route>,
-    reader: Option<McapReader>,
+    /// This loop's reading, until its last message is in the window.
+    reading: Option<ReadAhead>,
     loop_index: u32,
     /// Added to stamps so they keep increasing across loops.
     loop_offset: i64,
@@ -487,12 +496,12 @@ impl Ord for Queued {
 
 impl Source for Replay {
     fn produce(&mut self, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
-        if self.reader.is_none() && self.window.is_empty() {
+        if self.reading.is_none() && self.window.is_empty() {
             if self.loop_index == self.config.loops {
                 return Ok(SourceStatus::End);
             }
-            self.file = 0;
-            self.reader = Some(McapReader::open(&self.files[0], self.config.read_options())?);
+            let budget = self.config.read_ahead_mib << 20;
+            self.reading = Some(ReadAhead::start(self.files.clone(), self.config.read_options(), budget)?);
             self.loop_index += 1;
         }
         let window = (self.config.reorder_ms * 1e6) as u64;
@@ -503,24 +512,18 @@ impl Source for Replay {
             if matches!((earliest, self.latest_read), (Some(e), Some(l)) if l - e >= window) {
                 break;
             }
-            let next = self.reader.as_mut().and_then(Iterator::next);
-            self.warn_new_damage();
-            match next {
-                Some(located) => {
+            match self.reading.as_mut().and_then(Iterator::next) {
+                Some(Ok(located)) => {
                     let log_time = located.message.log_time;
                     self.read += 1;
                     self.latest_read = Some(self.latest_read.map_or(log_time, |l| l.max(log_time)));
                     self.window.push(Reverse(Queued(log_time, self.read, located)));
                 }
+                Some(Err(error)) => return Err(error.into()),
                 None => {
-                    self.report_losses();
-                    self.reader = None;
-                    // A bag's next split continues the same stream (the window spans the seam).
-                    if self.file + 1 == self.files.len() {
-                        break;
-                    }
-                    self.file += 1;
-                    self.reader = Some(McapReader::open(&self.files[self.file], self.config.read_options())?);
+                    // A bag's splits are one stream: the window spans their seams.
+                    self.reading = None;
+                    break;
                 }
             }
         }
@@ -528,26 +531,26 @@ impl Source for Replay {
             self.end_loop();
             return Ok(SourceStatus::Continue);
         };
-        let replayed = self.replay(&located.message, out);
-        if self.reader.is_none() && self.window.is_empty() {
-            self.end_loop();
-        }
-        match replayed {
-            Ok(status) => Ok(status),
+        let status = match self.replay(&located.message, out) {
+            Ok(status) => status,
             Err(error) => {
                 self.undecodable += 1;
                 if self.undecodable <= LOGGED_DECODE_ERRORS {
                     tracing::warn!(
-                        file = %self.files[self.file].display(),
+                        file = %self.config.path.display(),
                         "skipped a message that cannot be replayed: topic `{}`, log time {:.6} s, record at byte {}: {error}",
                         located.message.channel.topic,
                         located.message.log_time as f64 / 1e9,
                         located.offset
                     );
                 }
-                Ok(SourceStatus::Continue)
+                SourceStatus::Continue
             }
+        };
+        if self.reading.is_none() && self.window.is_empty() {
+            self.end_loop();
         }
+        Ok(status)
     }
 
     fn expected_messages(&self) -> Option<u64> {
@@ -559,9 +562,13 @@ impl Replay {
     fn end_loop(&mut self) {
         // Every message of the loop has been replayed now (the window is empty).
         for line in std::mem::take(&mut self.unused).report(self.config.pair_tolerance_ms) {
-            tracing::warn!(file = %self.files[self.file].display(), "{line}");
+            tracing::warn!(file = %self.config.path.display(), "{line}");
         }
-        self.reader = None;
+        if self.undecodable > 0 {
+            let count = std::mem::take(&mut self.undecodable);
+            tracing::warn!(file = %self.config.path.display(), "{count} messages could not be decoded and were skipped");
+        }
+        self.reading = None;
         self.window.clear();
         self.latest_read = None;
         self.pending_left = None;
@@ -575,28 +582,6 @@ impl Replay {
     fn geometry(&self) -> Option<StereoGeometry> {
         let [Some(left), Some(right)] = &self.projections else { return None };
         geometry_of(left, right)
-    }
-
-    /// Says at once what a damaged part of the file held.
-    fn warn_new_damage(&mut self) {
-        let Some(reader) = self.reader.as_mut() else { return };
-        for damage in reader.new_damage() {
-            tracing::warn!(file = %self.files[self.file].display(), "the recording is damaged at {damage}; replay goes on after it");
-        }
-    }
-
-    /// At the end of a loop: everything this loop could not replay, in one report.
-    fn report_losses(&mut self) {
-        let Some(reader) = &self.reader else { return };
-        let unread = reader.unread_by_topic().unwrap_or_default();
-        let report = loss_report(reader.size(), reader.is_complete(), reader.damage(), &unread);
-        if !report.is_empty() {
-            tracing::warn!(file = %self.files[self.file].display(), "replay ended with losses:\n{}", report.trim_end());
-        }
-        if self.undecodable > 0 {
-            tracing::warn!(file = %self.files[self.file].display(), "{} messages could not be decoded and were skipped", self.undecodable);
-        }
-        self.undecodable = 0;
     }
 
     fn replay(&mut self, message: &mcap::Message<'_>, out: &mut Outputs) -> Result<SourceStatus, NodeError> {
