@@ -188,20 +188,24 @@ impl Edge {
             }
             Policy::Block => {}
             Policy::DropOldest => {
-                if self.full() && state.queue.pop_front().is_some() {
+                if self.full()
+                    && let Some(oldest) = state.queue.pop_front()
+                {
                     self.len.fetch_sub(1, Ordering::SeqCst);
                     state.counters.dropped += 1;
+                    trace_dropped(&oldest);
                 }
             }
             Policy::DropNewest => {
                 if self.full() {
                     state.counters.dropped += 1;
+                    trace_dropped(&msg);
                     return 0;
                 }
             }
             Policy::Latest => {
                 let cleared = state.queue.len();
-                state.queue.clear();
+                state.queue.drain(..).for_each(|old| trace_dropped(&old));
                 self.len.fetch_sub(cleared, Ordering::SeqCst);
                 state.counters.dropped += cleared as u64;
             }
@@ -336,6 +340,11 @@ impl Edge {
     pub(crate) fn counters(&self) -> EdgeCounters {
         self.lock().counters
     }
+}
+
+/// Which message a policy dropped, for finding when drops happen (`FLOW_LOG=flow_engine::queue=debug`).
+fn trace_dropped(msg: &Message) {
+    tracing::debug!(stamp_ns = msg.header.stamp.nanos, seq = msg.header.seq, "a queue policy dropped a message");
 }
 
 #[cfg(test)]

@@ -185,7 +185,7 @@ fn default_max_chunk_mib() -> u64 {
 }
 
 fn default_read_ahead_mib() -> u64 {
-    256
+    64
 }
 
 fn default_reorder() -> f64 {

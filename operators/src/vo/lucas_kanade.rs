@@ -193,11 +193,16 @@ pub fn track(
     let mut sorted_next: Vec<[f32; 2]> = order.iter().map(|&i| next[i]).collect();
     let mut sorted_found = vec![false; points.len()];
     let chunk = points.len().div_ceil(threads.max(1)).max(64);
+    let mut chunks = sorted.chunks(chunk).zip(sorted_next.chunks_mut(chunk)).zip(sorted_found.chunks_mut(chunk));
+    let first = chunks.next();
     std::thread::scope(|scope| {
-        let chunks = sorted.chunks(chunk).zip(sorted_next.chunks_mut(chunk)).zip(sorted_found.chunks_mut(chunk));
         for ((points, next), found) in chunks {
             let tracker = &tracker;
             scope.spawn(move || tracker.run(points, next, found));
+        }
+        // The calling thread takes a chunk itself: with one thread, none is started.
+        if let Some(((points, next), found)) = first {
+            tracker.run(points, next, found);
         }
     });
     for (k, &i) in order.iter().enumerate() {
