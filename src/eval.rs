@@ -128,11 +128,11 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<ExitCode> {
         ..SkewClasses::at_fps(args.fps)
     };
     let report = Report::new(inputs, classes);
-    print!("{}", report.markdown());
+    out!("{}", report.markdown());
     if let Some(dir) = &args.output {
         let written = report.write(dir).with_context(|| format!("writing the report into {}", dir.display()))?;
         for path in written {
-            eprintln!("wrote {}", path.display());
+            note!("wrote {}", path.display());
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -1,5 +1,23 @@
 //! `flow`: check, draw, describe and run dataflow graphs declared in TOML.
 
+/// `print!` that never panics: a closed stdout (`flow list | head`) loses
+/// the rest of the text, not the command's work.
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = write!(std::io::stdout(), $($arg)*);
+    }};
+}
+
+/// `eprintln!` that never panics: a closed stderr (`flow run ... 2>&1 | head`)
+/// loses the message, not the run's results.
+macro_rules! note {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
 mod describe;
 mod eval;
 mod phone_replay;
@@ -126,6 +144,9 @@ fn main() -> ExitCode {
         .with_env_filter(log_filter())
         .with_writer(std::io::stderr)
         .with_ansi(cli.color.enabled())
+        // A closed stderr (`flow run ... 2>&1 | head`) loses the log, not the run: the
+        // subscriber's report of a failed write would itself panic on it.
+        .log_internal_errors(false)
         .init();
     match dispatch(cli) {
         Ok(code) => code,
@@ -136,8 +157,8 @@ fn main() -> ExitCode {
                 _ => None,
             });
             match diagnostics {
-                Some(diagnostics) => eprintln!("{diagnostics}"),
-                None => eprintln!("error: {err:#}"),
+                Some(diagnostics) => note!("{diagnostics}"),
+                None => note!("error: {err:#}"),
             }
             ExitCode::FAILURE
         }
@@ -157,15 +178,15 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Check { graph } => {
             let plan = load_plan(&graph, &registry)?;
             plan.check_context()?;
-            println!("{}: ok ({} nodes, {} edges)", graph.display(), plan.nodes.len(), plan.edges.len());
+            out!("{}: ok ({} nodes, {} edges)\n", graph.display(), plan.nodes.len(), plan.edges.len());
             Ok(ExitCode::SUCCESS)
         }
         Command::Graph { graph } => {
-            print!("{}", flow_engine::dot::to_dot(&load_plan(&graph, &registry)?));
+            out!("{}", flow_engine::dot::to_dot(&load_plan(&graph, &registry)?));
             Ok(ExitCode::SUCCESS)
         }
         Command::List { markdown } => {
-            print!("{}", if markdown { describe::markdown(&registry) } else { describe::text(&registry) });
+            out!("{}", if markdown { describe::markdown(&registry) } else { describe::text(&registry) });
             Ok(ExitCode::SUCCESS)
         }
         Command::McapInfo { file, check, no_crc } => {
@@ -174,9 +195,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
             let mut intact = true;
             for part in flow_operators::mcap::bag::files(&file)? {
                 let info = flow_operators::mcap::info::info(&part, options)?;
-                print!("{}", info.render(&part));
+                out!("{}", info.render(&part));
                 if check && !info.is_intact() {
-                    eprintln!("{}: damaged or incomplete (see above)", part.display());
+                    note!("{}: damaged or incomplete (see above)", part.display());
                     intact = false;
                 }
             }
@@ -184,14 +205,14 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         #[cfg(feature = "v4l")]
         Command::Devices => {
-            print!("{}", flow_operators::capture::v4l2::describe_devices());
+            out!("{}", flow_operators::capture::v4l2::describe_devices());
             Ok(ExitCode::SUCCESS)
         }
         #[cfg(not(feature = "v4l"))]
         Command::Devices => bail!("this flow was built without the `v4l` feature: rebuild with default features"),
         Command::Inspect { op } => match registry.get(&op) {
             Some(descriptor) => {
-                print!("{}", describe::operator_text(descriptor));
+                out!("{}", describe::operator_text(descriptor));
                 Ok(ExitCode::SUCCESS)
             }
             None => match registry.nearest(&op) {

@@ -110,7 +110,7 @@ pub fn execute(plan: &flow_engine::Plan, how: &How) -> anyhow::Result<ExitCode> 
         if stall.nothing_moved_for(running.activity(), how.stall) {
             // Slow operators move nothing for a while too, so this warns and does not stop.
             bar.suspend(|| {
-                eprintln!(
+                note!(
                     "warning: no message has moved for {} s. {}. If a merge waits on an input whose producer \
                      holds messages back or drops them (e.g. after filter.density or fusion), give the merge's \
                      other inputs more `capacity` (ARCHITECTURE.md, Scheduling).",
@@ -131,18 +131,18 @@ pub fn execute(plan: &flow_engine::Plan, how: &How) -> anyhow::Result<ExitCode> 
         std::fs::write(path, json).with_context(|| format!("writing metrics to {}", path.display()))?;
     }
     if !how.quiet {
-        println!("{}", report.summary_table());
+        out!("{}\n", report.summary_table());
     }
     if let Some(failure) = report.failures.first() {
         bail!("node `{}` ({}) failed: {}", failure.node, failure.op, failure.error);
     }
     let drops = report.total_drops();
     if drops > 0 {
-        eprintln!("note: {drops} messages were dropped by queue policies (see the edge table)");
+        note!("note: {drops} messages were dropped by queue policies (see the edge table)");
     }
     let discarded = report.total_discarded();
     if discarded > 0 {
-        eprintln!(
+        note!(
             "note: the stop's drain ran out of time (--drain-s {:.1}): {discarded} queued messages were discarded, \
              and the sinks closed with what they had",
             how.drain.as_secs_f64()
@@ -153,7 +153,7 @@ pub fn execute(plan: &flow_engine::Plan, how: &How) -> anyhow::Result<ExitCode> 
     }
     let empty = empty_sources(plan, &report);
     if !empty.is_empty() {
-        eprintln!(
+        note!(
             "warning: {} sent nothing: check paths, topics and devices (`flow mcap-info` lists a recording's \
              topics); if that is expected, set `allow_empty = true` on the node",
             empty.join(", ")
@@ -222,7 +222,7 @@ impl Drain {
         {
             self.reported = true;
             bar.suspend(|| {
-                eprintln!(
+                note!(
                     "warning: still waiting for {} to finish its current call; a second Ctrl-C exits at once \
                      (unfinished outputs stay as `*.partial`)",
                     running.unfinished().join(", ")

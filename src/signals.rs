@@ -40,11 +40,11 @@ pub fn install(stop: StopToken) -> anyhow::Result<Interrupt> {
             for signal in signals.forever() {
                 let code = 128 + signal as u8;
                 if seen.0.swap(code, Ordering::SeqCst) != 0 {
-                    eprintln!("\ninterrupted twice: exiting at once (unfinished outputs stay as `*.partial`)");
+                    note!("\ninterrupted twice: exiting at once (unfinished outputs stay as `*.partial`)");
                     signal_hook::low_level::exit(code.into());
                 }
                 let name = if signal == SIGTERM { "SIGTERM" } else { "Ctrl-C" };
-                eprintln!("\n{name}: stopping, draining queues and closing sinks (again to exit at once)");
+                note!("\n{name}: stopping, draining queues and closing sinks (again to exit at once)");
                 stop.stop();
             }
         })

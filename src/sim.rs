@@ -88,7 +88,7 @@ pub fn sim(registry: &Registry, args: &SimArgs) -> anyhow::Result<ExitCode> {
     let how = super::run::How::new(RunOptions::default(), args.quiet);
     let code = super::run::execute(&plan, &how)?;
     if !args.quiet {
-        eprintln!("wrote {} ({}, {} s)", args.output.display(), scenario.scenario.name, scenario.scenario.duration_s);
+        note!("wrote {} ({}, {} s)", args.output.display(), scenario.scenario.name, scenario.scenario.duration_s);
     }
     Ok(code)
 }

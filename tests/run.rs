@@ -112,6 +112,42 @@ fn a_source_that_sends_nothing_fails_the_run_unless_the_graph_allows_it() {
 }
 
 #[test]
+fn a_closed_stderr_loses_the_log_not_the_run() {
+    // `flow run ... 2>&1 | head`: the reader goes away while the run logs. Every
+    // message a `latest` queue drops is logged at debug, so the log never stops.
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("g.toml"),
+        r#"
+[nodes.c]
+op = "test.counter"
+count = 3000
+[nodes.slow]
+op = "debug.slow"
+delay_ms = 0.2
+inputs.in = { from = "c.out", capacity = 1, policy = "latest" }
+[nodes.log]
+op = "debug.json"
+path = "out.json"
+inputs.in0 = "c.out"
+"#,
+    )
+    .unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_flow"))
+        .args(["run", "--quiet", "g.toml"])
+        .current_dir(dir.path())
+        .env("FLOW_LOG", "flow_engine::queue=debug")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stderr.take()); // the reader is gone before the first line
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status}");
+    assert_eq!(records(&dir.path().join("out.json")).len(), 3000, "the sink wrote everything");
+}
+
+#[test]
 fn an_operator_error_names_the_node_and_keeps_the_output_valid() {
     let (dir, graph) = graph_copy("failing.toml");
     let output = flow_in(dir.path(), &["run", "--quiet", graph.to_str().unwrap()]);

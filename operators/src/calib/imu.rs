@@ -1,5 +1,6 @@
 //! `calibrate.imu`: the accelerometer's bias from a stationary stretch.
 
+use std::io::Write as _;
 use std::path::PathBuf;
 
 use flow_engine::{
@@ -93,7 +94,8 @@ impl Sink for BiasEstimator {
         let mut calibration = StereoCalibration::read(&self.path)?;
         calibration.accel_bias = Some([bias.x, bias.y, bias.z]);
         calibration.write(&self.path, &[("accel_bias_samples", self.still as f64)])?;
-        eprintln!(
+        let _ = writeln!(
+            std::io::stderr(),
             "accelerometer bias {:.4} {:.4} {:.4} m/s² from {} still samples; written to {}",
             bias.x,
             bias.y,

@@ -1,5 +1,6 @@
 //! `calibrate.stereo`: chessboard stereo calibration with OpenCV.
 
+use std::io::Write as _;
 use std::path::PathBuf;
 
 use flow_engine::{
@@ -388,7 +389,8 @@ impl Sink for Calibrator {
             baseline = report.baseline,
             "stereo calibration written"
         );
-        eprintln!(
+        let _ = writeln!(
+            std::io::stderr(),
             "calibration: rms {:.4} px, epipolar error {:.4} px, {} views used ({} moving and {} without the board rejected), baseline {:.4}; written to {} (ROS camera_info: {}, {})",
             report.rms,
             report.epipolar_error,

@@ -133,6 +133,11 @@ pub struct McapReader {
     complete: bool,
     /// The compressions of the chunks met so far (`""` for none).
     compressions: BTreeSet<String>,
+    /// The data section's CRC over the bytes read so far (`hashed` of
+    /// them): hashed as each record is read, while its bytes are in the
+    /// cache, rather than in a second pass over the whole file at its end.
+    data_crc: crc32fast::Hasher,
+    hashed: usize,
 }
 
 impl McapReader {
@@ -193,6 +198,8 @@ impl McapReader {
             finished: false,
             complete,
             compressions: BTreeSet::new(),
+            data_crc: crc32fast::Hasher::new(),
+            hashed: 0,
         };
         // The summary repeats every schema and channel: with them known up
         // front, losing the chunk that first defined them loses only its messages.
@@ -304,6 +311,8 @@ impl McapReader {
         }
         let end = start + RECORD_HEADER + length as usize;
         self.offset = end;
+        // The data section's CRC covers everything before the data-end record.
+        self.hash_through(if opcode == op::DATA_END { start } else { end });
         let skipped_chunk = self.skipped_chunk.take();
         match opcode {
             op::FOOTER | op::DATA_END => {
@@ -474,7 +483,7 @@ impl McapReader {
         else {
             return;
         };
-        let computed = crc32fast::hash(&self.map[..start]);
+        let computed = self.data_crc.clone().finalize();
         if data_end.data_section_crc != 0 && data_end.data_section_crc != computed {
             self.damaged(
                 0,
@@ -484,6 +493,14 @@ impl McapReader {
                     data_end.data_section_crc
                 ),
             );
+        }
+    }
+
+    /// Adds the bytes up to `end` (skipped ones too) to the data section's CRC.
+    fn hash_through(&mut self, end: usize) {
+        if self.options.verify_crcs && self.hashed < end {
+            self.data_crc.update(&self.map[self.hashed..end]);
+            self.hashed = end;
         }
     }
 
@@ -727,6 +744,21 @@ mod tests {
         let (count, damage, unread) = read_all(&path);
         assert_eq!((count, damage), (30, vec![]));
         assert_eq!(unread, Some(BTreeMap::new()));
+    }
+
+    #[test]
+    fn a_changed_byte_outside_the_chunks_fails_the_data_sections_crc() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = recording(dir.path(), 3, 10);
+        // The last byte before the second chunk: the first chunk's message index.
+        let second = chunk_offsets(&path)[1];
+        let mut data = std::fs::read(&path).unwrap();
+        data[second - 1] ^= 0x01;
+        std::fs::write(&path, data).unwrap();
+        let (count, damage, _) = read_all(&path);
+        assert_eq!(count, 30, "every message is still read");
+        assert_eq!(damage.len(), 1, "{damage:?}");
+        assert!(damage[0].reason.starts_with("data section CRC mismatch"), "{}", damage[0].reason);
     }
 
     #[test]

@@ -501,7 +501,13 @@ impl Source for Replay {
                 return Ok(SourceStatus::End);
             }
             let budget = self.config.read_ahead_mib << 20;
-            self.reading = Some(ReadAhead::start(self.files.clone(), self.config.read_options(), budget)?);
+            let reading = ReadAhead::start(self.files.clone(), self.config.read_options(), budget)?;
+            if self.loop_index == 0 {
+                // Read ahead before the first message starts the pacer's clock. A later loop goes
+                // on at once: a pause there would send its first frames late, in a burst.
+                reading.fill();
+            }
+            self.reading = Some(reading);
             self.loop_index += 1;
         }
         let window = (self.config.reorder_ms * 1e6) as u64;

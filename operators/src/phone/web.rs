@@ -167,7 +167,8 @@ fn announce(address: SocketAddr, tls: bool) {
         None => local.clone(),
     };
     // Printed, not logged: the one thing a user must read to connect a phone.
-    eprintln!(
+    let _ = writeln!(
+        std::io::stderr(),
         "\nphone.web: open {url} in the phone's browser (over USB: `adb reverse tcp:{port} tcp:{port}`, then {local})"
     );
     use std::io::IsTerminal;
@@ -176,7 +177,7 @@ fn announce(address: SocketAddr, tls: bool) {
     {
         use qrcode::render::unicode::Dense1x2;
         let picture = code.render::<Dense1x2>().dark_color(Dense1x2::Light).light_color(Dense1x2::Dark).build();
-        eprintln!("{picture}");
+        let _ = writeln!(std::io::stderr(), "{picture}");
     }
     tracing::info!(%address, %url, "phone.web: listening");
 }
