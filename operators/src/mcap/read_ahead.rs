@@ -61,7 +61,14 @@ impl Iterator for ReadAhead {
     /// The next message, waiting for the thread if it is behind; `None` once
     /// every file has been read (or a file could not be opened: then its error first).
     fn next(&mut self) -> Option<Self::Item> {
-        let next = self.messages.recv().ok()?;
+        let Ok(next) = self.messages.recv() else {
+            // Every file is read, or the reader panicked (a bug): then the panic goes on
+            // here, where the replay's node reports it, as when it read in line.
+            if let Some(Err(panic)) = self.thread.take().map(JoinHandle::join) {
+                std::panic::resume_unwind(panic);
+            }
+            return None;
+        };
         if let Ok(located) = &next {
             self.budget.release(message_bytes(located));
         }
