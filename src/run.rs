@@ -98,8 +98,9 @@ impl How {
 
 /// Runs a checked plan with a progress bar and signal handling, and reports.
 pub fn execute(plan: &flow_engine::Plan, how: &How) -> anyhow::Result<ExitCode> {
+    let interrupt = crate::signals::install()?;
     let running = flow_engine::start(plan, &how.options)?;
-    let interrupt = crate::signals::install(running.stop_token())?;
+    interrupt.stops(running.stop_token());
 
     let bar = progress_bar(how.quiet, running.progress().expected);
     let mut stall = StallWatch::new(running.activity());

@@ -65,6 +65,23 @@ fn signal(child: &Child, signal: i32) {
     assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0);
 }
 
+/// Waits until the file at `path` holds at least `len` bytes: the graph has
+/// started (the sinks create their files as it starts, after the signal
+/// handlers are in place), and with `len > 0` messages flow. A loaded machine
+/// can take longer than any fixed sleep to get there.
+fn wait_for_file(path: &Path, len: u64) {
+    let started = Instant::now();
+    while !std::fs::metadata(path).is_ok_and(|file| file.len() >= len) {
+        assert!(started.elapsed() < Duration::from_secs(60), "{} had no {len} bytes within a minute", path.display());
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Waits until the recorder has begun writing (its buffered writer's first flush).
+fn wait_for_recording(dir: &Path) {
+    wait_for_file(&dir.join("rec.mcap.partial"), 1);
+}
+
 /// Waits for the run to end (a minute at most: a hang fails the test).
 fn finish(mut child: Child) -> i32 {
     let started = Instant::now();
@@ -113,7 +130,8 @@ fn sigint_or_sigterm_once_finishes_every_recording() {
     {
         let dir = tempfile::tempdir().unwrap();
         let child = start(dir.path(), &graph);
-        std::thread::sleep(Duration::from_millis(1500));
+        wait_for_recording(dir.path());
+        std::thread::sleep(Duration::from_millis(1000));
         signal(&child, sig);
         assert_eq!(finish(child), code, "exit code after signal {sig}");
         assert_whole(dir.path());
@@ -124,7 +142,8 @@ fn sigint_or_sigterm_once_finishes_every_recording() {
 fn a_stalled_graph_stops_on_the_first_signal() {
     let dir = tempfile::tempdir().unwrap();
     let child = start(dir.path(), STALLED);
-    std::thread::sleep(Duration::from_millis(800));
+    wait_for_file(&dir.path().join("out.json.partial"), 0);
+    std::thread::sleep(Duration::from_millis(500));
     signal(&child, libc::SIGINT);
     let output_code = finish(child);
     assert_eq!(output_code, 130);
@@ -140,7 +159,8 @@ fn a_second_signal_exits_at_once_and_never_crashes() {
     for run in 0..30 {
         let dir = tempfile::tempdir().unwrap();
         let child = start(dir.path(), &if run % 2 == 0 { CAMERAS.to_string() } else { sim() });
-        std::thread::sleep(Duration::from_millis(700));
+        wait_for_recording(dir.path());
+        std::thread::sleep(Duration::from_millis(300));
         signal(&child, libc::SIGINT);
         std::thread::sleep(Duration::from_millis(10));
         signal(&child, libc::SIGINT);
