@@ -236,6 +236,11 @@ fn skew_aware_vo_on_software_synced_pairs_at_least_triples_the_distance_accuracy
     assert!(rms < 2.0, "the estimated skew is {rms:.2} ms RMS off the truth");
     let lost = estimated.iter().filter(|s| s["status"] != "ok").count();
     assert!(lost * 50 <= estimated.len(), "{lost} of {} frames lost with the skew estimated", estimated.len());
+    // The first pair has no flow to predict its late right image's rows by: it must still keep
+    // its corners, or the second frame's motion (a 0.9° turn here) is lost for good.
+    for (name, status) in [("measured", &aware), ("estimated", &estimated)] {
+        assert_eq!(status[1]["status"], "ok", "the second frame's motion, skew {name}: {}", status[1]);
+    }
     // The density filter's drops space the frames unevenly; the images' estimate must still
     // agree with the exact stamps (+0.81 ms when it took the frames as evenly spaced).
     let disagreement = filtered.last().unwrap()["skew_disagreement_ms"].as_f64().unwrap();

@@ -498,14 +498,6 @@ impl Odometry {
                 slack_down: uncertainty * down.abs() as f32,
             })
             .collect();
-        // Fresh corners, whose flow is not known yet: the typical track's, its row within twice
-        // the typical shift.
-        let typical = |of: fn(&Carry) -> f32| median(carries.iter().map(of).collect());
-        let fresh_carry = Carry {
-            down: 0.0,
-            right: typical(|c| c.right),
-            slack_down: 2.0 * typical(|c| c.down.abs()) + typical(|c| c.slack_down),
-        };
         let points: Vec<Point2f> = followed.iter().map(|(_, p)| *p).chain(fresh.iter().copied()).collect();
         let guesses: Vec<Point2f> = followed
             .iter()
@@ -531,6 +523,23 @@ impl Odometry {
                 Some((before.at, seen(p, &r, Some(*down))))
             })
             .collect();
+        let maybe_skewed = skew_ns != 0 || (stamped.is_none() && self.config.skew != SkewSource::Ignored);
+        let fresh_carry = if followed.is_empty() && maybe_skewed {
+            // Nothing followed, so no flow is known (the first frame, or every track lost): the
+            // fresh matches' own typical row offset is the carry. Checked as if synchronised, a
+            // skewed pair kept a handful of corners and the next frame's motion was lost.
+            let drops = fresh.iter().zip(fresh_now).filter_map(|(p, r)| r.map(|r| r.y - p.y)).collect();
+            Carry { down: median(drops), right: 0.0, slack_down: 0.0 }
+        } else {
+            // Fresh corners, whose flow is not known yet: the typical track's, its row within
+            // twice the typical shift.
+            let typical = |of: fn(&Carry) -> f32| median(carries.iter().map(of).collect());
+            Carry {
+                down: 0.0,
+                right: typical(|c| c.right),
+                slack_down: 2.0 * typical(|c| c.down.abs()) + typical(|c| c.slack_down),
+            }
+        };
         let fresh_matches = fresh
             .iter()
             .zip(fresh_now)
