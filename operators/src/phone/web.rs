@@ -105,9 +105,10 @@ impl BuiltinOperator for PhoneWeb {
         };
         let (admission, https) = (Admission::from(&self.server), self.https);
         let transport: StartTransport = Box::new(move |shared, events| {
+            // The certificate first: once the port is open, a client may already ask for it.
+            let tls = https.then(|| secure(&certificate_dir, address)).flatten();
             let listener = TcpListener::bind(address)
                 .map_err(|e| format!("phone.web cannot listen on {address}: {e} (is another server on that port?)"))?;
-            let tls = https.then(|| secure(&certificate_dir, address)).flatten();
             announce(address, tls.is_some());
             let pushers = Pushers::default();
             let serve = move |stream: TcpStream, peer: SocketAddr, slot: Slot| {
