@@ -26,7 +26,7 @@ use opencv::core::Point2f;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use self::motion::{Camera, Correspondence, Estimator, Frames, Observation, Skew, scaled};
+use self::motion::{Camera, Correspondence, Estimator, Frames, Observation, Skew, SkewFit, scaled};
 use self::offset::OffsetEstimate;
 use self::skew::{PairSkew, RowShift, SkewEstimate};
 use self::tracker::{Pyramid, TrackerConfig};
@@ -240,6 +240,7 @@ impl BuiltinOperator for StereoVo {
             inlier_px: self.inlier_px,
             seed: 0x5eed,
             measure_offset: self.calibrate_offset,
+            skew_before: SkewFit::Held,
         };
         Ok(NodeImpl::Transform(Box::new(Odometry {
             offset: OffsetEstimate::new(self.disparity_offset_px),
@@ -340,6 +341,12 @@ impl PairTime {
     }
 }
 
+/// The previous pair's skew as this frame's rows measured it (ns, ns²), and as its stamps gave it.
+struct Settling {
+    by_rows: Option<(f64, f64)>,
+    stamped_ns: Option<i64>,
+}
+
 /// What happened to one frame.
 struct Outcome {
     motion: Option<Isometry3<f64>>,
@@ -430,13 +437,14 @@ impl Odometry {
     /// row lies between the point's left rows then and now (interpolation, not the
     /// extrapolation its own frame could only make). Unless its stamps are used, it places the
     /// previous right camera, and the tracks whose rows it does not explain are dropped as
-    /// mismatched.
+    /// mismatched. The pair is folded into the running estimate once the motion has measured
+    /// its skew too ([`Odometry::fold_previous_skew`]).
     fn settle_previous_skew(
         &mut self,
         time: PairTime,
         camera: &mut Camera,
         followed: &mut Vec<(Seen, Point2f)>,
-    ) -> Option<PairSkew> {
+    ) -> Option<Settling> {
         let previous = self.previous.as_ref()?;
         // Dropped frames space the three frames unevenly.
         let ratio = match (previous.interval_ns, time.interval_ns) {
@@ -449,15 +457,41 @@ impl Odometry {
             RowShift::between(t.flow_px.unwrap_or(flow * ratio), flow, ratio, shift_px)
         };
         let rows: Vec<RowShift> = followed.iter().map(|(t, p)| path(t, p, f64::from(t.right_drop_px))).collect();
-        let stamped = previous.stamped_skew_ns;
-        let settled = self.skew.update(time.measure(&rows), stamped.map(|ns| ns as f64));
-        if self.config.skew != SkewSource::Ignored && self.stamped(stamped).is_none() {
-            camera.skew.before = time.of_interval(settled.estimated_ns.round() as i64);
+        let settling = Settling { by_rows: time.measure(&rows), stamped_ns: previous.stamped_skew_ns };
+        if self.config.skew != SkewSource::Ignored && self.stamped(settling.stamped_ns).is_none() {
+            camera.skew.before = time.of_interval(self.skew.estimate(settling.by_rows).round() as i64);
             let fraction = camera.skew.before;
             let row_px = self.config.row_px;
             followed.retain(|(t, p)| on_row(0.0, t.right_drop_px, path(t, p, 0.0).moved(fraction) as f32, row_px));
         }
-        Some(settled)
+        Some(settling)
+    }
+
+    /// How this frame's motion treats the previous pair's skew: with its stamps used, it
+    /// measures it alongside, to check them; else it adjusts it with the motion. Either from
+    /// the rows' measurement, or without one from the cameras' offset (fractions of this interval).
+    fn skew_fit(&self, time: PairTime, settling: Option<&Settling>) -> SkewFit {
+        let Some(settling) = settling.filter(|_| self.config.skew != SkewSource::Ignored && time.interval_ns > 0)
+        else {
+            return SkewFit::Held;
+        };
+        let interval = time.interval_ns as f64;
+        let (ns, variance) = settling.by_rows.unwrap_or_else(|| self.skew.prior());
+        let (fraction, variance) = (ns / interval, variance / (interval * interval));
+        match self.stamped(settling.stamped_ns) {
+            Some(_) => SkewFit::Measured(fraction, variance),
+            None => SkewFit::Adjusted(fraction, variance),
+        }
+    }
+
+    /// Folds the previous pair into the skew's running estimate: what the motion made of its
+    /// skew (rows and disparities) where the rows measured it, else nothing (the motion's then
+    /// leaned on the running estimate itself).
+    fn fold_previous_skew(&mut self, time: PairTime, settling: Settling, by_motion: Option<(f64, f64)>) -> PairSkew {
+        let interval = time.interval_ns as f64;
+        let by_both = by_motion.map(|(fraction, variance)| (fraction * interval, variance * interval * interval));
+        let measured = settling.by_rows.and(by_both).or(settling.by_rows);
+        self.skew.update(measured, settling.stamped_ns.map(|ns| ns as f64))
     }
 
     /// Finds the followed tracks and the fresh corners in the right image in one pass, from
@@ -564,7 +598,7 @@ impl Odometry {
         let mut camera = *camera;
         let mut followed = self.follow(&camera, prior, left)?;
         let tracked = followed.len();
-        let previous_skew = self.settle_previous_skew(time, &mut camera, &mut followed);
+        let settling = self.settle_previous_skew(time, &mut camera, &mut followed);
         let existing: Vec<Point2f> = followed.iter().map(|(_, p)| *p).collect();
         // Detection costs as much as tracking: only when the tracks have thinned.
         let fresh = if existing.len() * 10 < self.config.max_features * 9 {
@@ -574,8 +608,16 @@ impl Odometry {
         };
         let (matches, skew_ns) = self.match_right(time, &followed, &fresh, left, right)?;
         let pairs = matches.followed;
-        let mut outcome =
-            Outcome { motion: None, lost: None, tracked, matched: pairs.len(), inliers: 0, skew_ns, previous_skew };
+        let mut outcome = Outcome {
+            motion: None,
+            lost: None,
+            tracked,
+            matched: pairs.len(),
+            inliers: 0,
+            skew_ns,
+            previous_skew: None,
+        };
+        let mut skew_by_motion = None;
         let mut next = matches.fresh;
         let synchronised = match self.config.skew {
             SkewSource::Ignored => time.stamped_skew_ns,
@@ -591,7 +633,11 @@ impl Odometry {
             let expected = Frames::new(&camera, prior);
             let correspondences: Vec<Correspondence> =
                 pairs.iter().map(|(before, now)| Correspondence::new(&expected, *before, now.at)).collect();
-            let estimator = Estimator { measure_offset: self.estimator.measure_offset && both, ..self.estimator };
+            let estimator = Estimator {
+                measure_offset: self.estimator.measure_offset && both,
+                skew_before: self.skew_fit(time, settling.as_ref()),
+                ..self.estimator
+            };
             match estimator.estimate(&camera, &correspondences, prior) {
                 None => outcome.lost = Some("too few matches to estimate the motion"),
                 Some(m) if m.inliers.len() < self.config.min_inliers => {
@@ -608,11 +654,13 @@ impl Odometry {
                     if let Some((measured, variance)) = m.disparity_offset {
                         self.offset.update(measured, variance);
                     }
+                    skew_by_motion = m.skew_before;
                     // Inliers carry on; outliers are dropped, fresh corners take their place.
                     next.extend(m.inliers.iter().map(|&i| pairs[i].1));
                 }
             }
         }
+        outcome.previous_skew = settling.map(|settling| self.fold_previous_skew(time, settling, skew_by_motion));
         Ok((outcome, next))
     }
 }

@@ -129,6 +129,10 @@ struct Sighting {
     depth: f64,
     by_point: Matrix3<f64>,
     by_motion: Matrix3x6<f64>,
+    /// How the right column moves with the disparity offset: 1, or 0 where it does not count.
+    by_offset: f64,
+    /// How the right column moves with the pair's skew (fraction of the frame interval).
+    by_skew: f64,
 }
 
 impl Frames {
@@ -163,6 +167,7 @@ impl Frames {
         if self.camera.skew.now.is_none() {
             sighting.by_point.set_row(2, &RowVector3::zeros());
             sighting.by_motion.set_row(2, &RowVector6::zeros());
+            (sighting.by_offset, sighting.by_skew) = (0.0, 0.0);
         }
         Some(sighting)
     }
@@ -194,8 +199,11 @@ impl Frames {
     ) -> Option<Sighting> {
         let left = projection_jacobian(&self.camera, &p);
         let (mut by_point, mut by_motion) = (left * p_by_point, left * p_by_motion);
-        let q = match shift {
-            None => p,
+        // The right camera at skew s is (R(sω), s·t) of the motion (ω, t): it moves by ω × (q - s·t) + t.
+        let (turn_axis, moved) = (self.motion.rotation.scaled_axis(), self.motion.translation.vector);
+        let along_skew = |q: &Point3<f64>| turn_axis.cross(&(q.coords - fraction * moved)) + moved;
+        let (q, by_skew) = match shift {
+            None => (p, (left.row(2) * along_skew(&p))[0]),
             Some(shift) => {
                 let q = shift * p;
                 let turn = shift.rotation.to_rotation_matrix().into_inner();
@@ -204,11 +212,11 @@ impl Frames {
                 let right = projection_jacobian(&self.camera, &q).row(2).into_owned();
                 by_point.set_row(2, &(right * turn * p_by_point));
                 by_motion.set_row(2, &(right * q_by_motion));
-                q
+                (q, (right * along_skew(&q))[0])
             }
         };
         let observation = self.camera.project_pair(&p, &q)?;
-        Some(Sighting { observation, depth: p.z, by_point, by_motion })
+        Some(Sighting { observation, depth: p.z, by_point, by_motion, by_offset: 1.0, by_skew })
     }
 }
 
@@ -241,6 +249,20 @@ pub struct Estimator {
     pub seed: u64,
     /// Also estimate the disparity offset that fits this frame best (the motion keeps the camera's).
     pub measure_offset: bool,
+    /// What becomes of the previous pair's skew.
+    pub skew_before: SkewFit,
+}
+
+/// What the motion's estimate does with the previous pair's skew.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SkewFit {
+    /// Takes the camera's.
+    Held,
+    /// Takes the camera's, and measures it alongside from a prior (fraction of the frame
+    /// interval, variance): to check the stamps that gave the camera's.
+    Measured(f64, f64),
+    /// Adjusts it with the motion from a prior (fraction, variance): the images' estimate.
+    Adjusted(f64, f64),
 }
 
 /// The motion found and the correspondences that agree with it.
@@ -252,6 +274,9 @@ pub struct Motion {
     pub inliers: Vec<usize>,
     /// With [`Estimator::measure_offset`]: this frame's disparity offset and its variance, px and px².
     pub disparity_offset: Option<(f64, f64)>,
+    /// Unless [`SkewFit::Held`]: the previous pair's skew and its variance, fractions of this
+    /// frame's interval.
+    pub skew_before: Option<(f64, f64)>,
 }
 
 /// Squared reprojection error of one correspondence under `frames`' motion.
@@ -301,22 +326,45 @@ fn huber(r: &Vector3<f64>, huber_px: f64) -> f64 {
     if huber_px > 0.0 && norm > huber_px { huber_px / norm } else { 1.0 }
 }
 
-/// A step of the joint parameters: the motion's left perturbation (ω, τ), then the disparity offset.
-type JointStep = SVector<f64, 7>;
+/// A step of the joint parameters: the motion's left perturbation (ω, τ), the disparity
+/// offset, the previous pair's skew.
+type JointStep = SVector<f64, 8>;
 
 /// The derivative of a projection (ul, v, ur) with respect to the joint parameters.
-type JointJacobian = SMatrix<f64, 3, 7>;
+type JointJacobian = SMatrix<f64, 3, 8>;
 
 /// A point's part of the normal equations: its 3x3 block inverted, its coupling to the joint parameters, its gradient.
 type PointBlock = (Matrix3<f64>, JointJacobian, Vector3<f64>);
+
+/// Where the disparity offset and the previous pair's skew sit among the joint parameters.
+const OFFSET: usize = 6;
+const SKEW_BEFORE: usize = 7;
+
+/// What a joint adjustment may change besides the motion and the points.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Freed {
+    /// The camera's disparity offset.
+    pub offset: bool,
+    /// The previous pair's skew, from a prior (fraction of this frame's interval, variance):
+    /// what its rows say.
+    pub skew_before: Option<(f64, f64)>,
+}
+
+/// How much further off the adjustment's measurement of a pair's skew is than its residuals
+/// say (standard deviations): against the simulator's true skews, 1.6-2.5 times (median over
+/// a run). Constant velocity within the frame is a model error the residuals do not show.
+const SKEW_ERROR_PER_RESIDUALS: f64 = 2.0;
 
 /// What a joint adjustment found.
 #[derive(Debug, Clone, Copy)]
 pub struct Adjusted {
     /// The motion.
     pub transform: Isometry3<f64>,
-    /// With a free offset: the disparity offset that fits these two frames best and its variance, px and px².
+    /// With the offset freed: the disparity offset that fits these two frames best and its variance, px and px².
     pub disparity_offset: Option<(f64, f64)>,
+    /// With the skew freed: the previous pair's skew that fits best and its variance, fractions
+    /// of this frame's interval.
+    pub skew_before: Option<(f64, f64)>,
 }
 
 /// Two-frame bundle adjustment: the motion and every chosen point together,
@@ -325,9 +373,13 @@ pub struct Adjusted {
 /// disparity noise, which is largest for far points). The points' blocks are
 /// eliminated (Schur complement), so a step costs O(points).
 ///
-/// With `free_offset` the camera's disparity offset is adjusted too. It is
-/// observable because it biases depth by how far a point is: only the right
-/// offset lets near and far points tell the same motion.
+/// Freed, the camera's disparity offset is adjusted too. It is observable
+/// because it biases depth by how far a point is: only the right offset lets
+/// near and far points tell the same motion. So is the previous pair's skew:
+/// it moves that pair's right camera along the motion, which shifts the
+/// disparities by the turn (alike for every point) and by the advance (more
+/// for near points), and only the right skew lets the disparities agree with
+/// the left images' parallax.
 pub fn refine_jointly(
     camera: &Camera,
     all: &[Correspondence],
@@ -335,17 +387,19 @@ pub fn refine_jointly(
     start: Isometry3<f64>,
     steps: usize,
     huber_px: f64,
-    free_offset: bool,
+    freed: Freed,
 ) -> Option<Adjusted> {
     let (mut t, mut camera) = (start, *camera);
     let mut points: Vec<Point3<f64>> = chosen.iter().map(|&i| all[i].point).collect();
-    // The offset moves the right column of both frames' observations alike.
-    let offset_column = Vector3::new(0.0, 0.0, 1.0);
-    let mut variance = f64::NAN;
+    let held: Vec<usize> = [(OFFSET, freed.offset), (SKEW_BEFORE, freed.skew_before.is_some())]
+        .into_iter()
+        .filter_map(|(index, free)| (!free).then_some(index))
+        .collect();
+    let mut variances = JointStep::from_element(f64::NAN);
     for _ in 0..steps {
-        let mut s = SMatrix::<f64, 7, 7>::zeros();
+        let mut s = SMatrix::<f64, 8, 8>::zeros();
         let mut b = JointStep::zeros();
-        let (mut squared, mut used) = (0.0, 0usize);
+        let (mut squared, mut used, mut coordinates) = (0.0, 0usize, 0usize);
         let mut blocks: Vec<Option<PointBlock>> = Vec::with_capacity(points.len());
         let frames = Frames::new(&camera, t);
         for (k, &i) in chosen.iter().enumerate() {
@@ -357,13 +411,9 @@ pub fn refine_jointly(
             let (r0, r1) = (residual(&c.before, &before.observation), frames.residual_now(&c.now, &now.observation));
             let (w0, w1) = (huber(&r0, huber_px), huber(&r1, huber_px));
             (squared, used) = (squared + w0 * r0.norm_squared() + w1 * r1.norm_squared(), used + 1);
+            coordinates += if camera.skew.now.is_some() { 6 } else { 5 };
             let (j0, j1) = (before.by_point, now.by_point);
-            let mut jt0 = JointJacobian::zeros();
-            let mut jt1 = JointJacobian::zeros();
-            jt0.fixed_view_mut::<3, 6>(0, 0).copy_from(&before.by_motion);
-            jt1.fixed_view_mut::<3, 6>(0, 0).copy_from(&now.by_motion);
-            jt0.set_column(6, &offset_column);
-            jt1.set_column(6, &offset_column);
+            let (jt0, jt1) = (joint_jacobian(&before, true), joint_jacobian(&now, false));
             let hpp = w0 * j0.transpose() * j0 + w1 * j1.transpose() * j1;
             let hpt = w0 * j0.transpose() * jt0 + w1 * j1.transpose() * jt1;
             let gp = w0 * j0.transpose() * r0 + w1 * j1.transpose() * r1;
@@ -374,18 +424,30 @@ pub fn refine_jointly(
             b -= hpt.transpose() * inverse * gp;
             blocks.push(Some((inverse, hpt, gp)));
         }
-        let delta = if free_offset {
-            let cholesky = s.cholesky()?;
-            // Residual variance per coordinate: 6 per point, less 3 for the point and 7 shared.
-            let dof = (3 * used).saturating_sub(7).max(1) as f64;
-            variance = cholesky.inverse()[(6, 6)] * squared / dof;
-            cholesky.solve(&b)
-        } else {
-            let motion = s.fixed_view::<6, 6>(0, 0).into_owned().cholesky()?.solve(&b.fixed_rows::<6>(0).into_owned());
-            JointStep::from_iterator(motion.iter().copied().chain([0.0]))
-        };
+        // Residual variance per coordinate: each point's coordinates less its 3 and the shared ones.
+        let dof = coordinates.saturating_sub(3 * used + 8 - held.len()).max(1) as f64;
+        let noise2 = squared / dof;
+        if let Some((mean, variance)) = freed.skew_before {
+            // The prior weighs against the adjustment's own measurement of the skew, whose error
+            // is the residuals' noise scaled by SKEW_ERROR_PER_RESIDUALS.
+            let weight = SKEW_ERROR_PER_RESIDUALS.powi(2) * noise2 / variance;
+            s[(SKEW_BEFORE, SKEW_BEFORE)] += weight;
+            b[SKEW_BEFORE] += weight * (mean - camera.skew.before);
+        }
+        // A held parameter's row says only that it stays.
+        for &index in &held {
+            s.set_row(index, &SMatrix::<f64, 1, 8>::zeros());
+            s.set_column(index, &JointStep::zeros());
+            s[(index, index)] = 1.0;
+            b[index] = 0.0;
+        }
+        let cholesky = s.cholesky()?;
+        let delta = cholesky.solve(&b);
+        variances = cholesky.inverse().diagonal() * noise2;
+        variances[SKEW_BEFORE] *= SKEW_ERROR_PER_RESIDUALS.powi(2);
         t = stepped(t, &delta.fixed_rows::<6>(0).into_owned())?;
-        camera.disparity_offset += delta[6];
+        camera.disparity_offset += delta[OFFSET];
+        camera.skew.before += delta[SKEW_BEFORE];
         for (x, block) in points.iter_mut().zip(&blocks) {
             if let Some((inverse, hpt, gp)) = block {
                 *x += inverse * (gp - hpt * delta);
@@ -395,8 +457,23 @@ pub fn refine_jointly(
             break;
         }
     }
-    let disparity_offset = free_offset.then_some((camera.disparity_offset, variance));
-    Some(Adjusted { transform: t, disparity_offset })
+    Some(Adjusted {
+        transform: t,
+        disparity_offset: freed.offset.then_some((camera.disparity_offset, variances[OFFSET])),
+        skew_before: freed.skew_before.map(|_| (camera.skew.before, variances[SKEW_BEFORE])),
+    })
+}
+
+/// A sighting's derivative with respect to the joint parameters; the offset moves every right
+/// column that counts alike, the previous pair's skew only that pair's.
+fn joint_jacobian(sighting: &Sighting, previous_pair: bool) -> JointJacobian {
+    let mut j = JointJacobian::zeros();
+    j.fixed_view_mut::<3, 6>(0, 0).copy_from(&sighting.by_motion);
+    j[(2, OFFSET)] = sighting.by_offset;
+    if previous_pair {
+        j[(2, SKEW_BEFORE)] = sighting.by_skew;
+    }
+    j
 }
 
 /// Gauss-Newton from `start` over the chosen correspondences; each step
@@ -473,16 +550,32 @@ impl Estimator {
         // Refine on every inlier, then adjust motion and points together on the inliers of that.
         let mut t = refine(camera, all, &best, best_t, 10, self.inlier_px)?;
         let mut inliers = inliers_of(&t);
-        let mut disparity_offset = None;
+        let (mut disparity_offset, mut skew_before) = (None, None);
         if inliers.len() >= 3 {
-            t = refine_jointly(camera, all, &inliers, t, 6, self.inlier_px, false)?.transform;
+            let adjusted_skew = match self.skew_before {
+                SkewFit::Adjusted(mean, variance) => Some((mean, variance)),
+                _ => None,
+            };
+            let adjust = |skew_before| {
+                refine_jointly(camera, all, &inliers, t, 6, self.inlier_px, Freed { skew_before, offset: false })
+            };
+            // Where the skew cannot be told (the adjustment degenerate), it is held.
+            let adjusted = adjust(adjusted_skew).or_else(|| adjust(None))?;
+            (t, skew_before) = (adjusted.transform, adjusted.skew_before);
             inliers = inliers_of(&t);
+            let measured = |freed| refine_jointly(camera, all, &inliers, t, 6, self.inlier_px, freed);
             if self.measure_offset && inliers.len() >= 3 {
-                disparity_offset = refine_jointly(camera, all, &inliers, t, 6, self.inlier_px, true)
-                    .and_then(|adjusted| adjusted.disparity_offset);
+                disparity_offset =
+                    measured(Freed { offset: true, ..Freed::default() }).and_then(|a| a.disparity_offset);
+            }
+            if let SkewFit::Measured(mean, variance) = self.skew_before
+                && inliers.len() >= 3
+            {
+                skew_before = measured(Freed { skew_before: Some((mean, variance)), ..Freed::default() })
+                    .and_then(|a| a.skew_before);
             }
         }
-        Some(Motion { transform: t, inliers, disparity_offset })
+        Some(Motion { transform: t, inliers, disparity_offset, skew_before })
     }
 }
 
@@ -546,7 +639,8 @@ mod tests {
     fn recovers_a_car_like_motion_despite_outliers() {
         let motion = car_like_motion();
         let all = scene(&motion, 40);
-        let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: false };
+        let estimator =
+            Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: false, skew_before: SkewFit::Held };
         let found = estimator.estimate(&CAMERA, &all, Isometry3::identity()).unwrap();
         let error = found.transform * motion.inverse();
         assert!(error.translation.vector.norm() < 0.01, "translation error {}", error.translation.vector.norm());
@@ -578,7 +672,8 @@ mod tests {
         // Right images 40% and 70% of a frame late while a car drives 0.3 m a frame (9 m/s at 30 fps).
         let (motion, skew) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: Some(0.7) });
         let observed = skewed_scene(&motion, skew);
-        let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: false };
+        let estimator =
+            Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: false, skew_before: SkewFit::Held };
         // The prediction VO starts from: the last frame's motion, 10% off.
         let prior = scaled(&motion, 0.9);
         let error_with = |camera: Camera| {
@@ -597,13 +692,46 @@ mod tests {
     }
 
     #[test]
+    fn the_previous_pairs_skew_is_read_off_the_disparities() {
+        // Right images 40% of a frame late while a car drives 0.3 m and turns 0.6° a frame; the
+        // rows put the previous pair's skew at 30%, give or take 20%.
+        let (motion, truth) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: Some(0.7) });
+        let observed = skewed_scene(&motion, truth);
+        let camera = Camera { skew: Skew { before: 0.3, now: None }, ..CAMERA };
+        let expected = Frames::new(&camera, motion);
+        let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
+        let estimator =
+            |skew_before| Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: false, skew_before };
+        let translation_error = |found: &Motion| (found.transform * motion.inverse()).translation.vector.norm();
+        let held = estimator(SkewFit::Held).estimate(&camera, &all, motion).unwrap();
+        assert_eq!(held.skew_before, None);
+        let (fraction, variance) = (0.3, 0.2 * 0.2);
+        for fit in [SkewFit::Measured(fraction, variance), SkewFit::Adjusted(fraction, variance)] {
+            let found = estimator(fit).estimate(&camera, &all, motion).unwrap();
+            let (skew, variance) = found.skew_before.unwrap();
+            assert!((skew - 0.4).abs() < 0.01 && variance.sqrt() < 0.01, "{fit:?}: skew {skew} ± {}", variance.sqrt());
+            match fit {
+                // Measured alongside, the motion is the held skew's.
+                SkewFit::Measured(..) => assert_eq!(found.transform, held.transform),
+                _ => assert!(
+                    translation_error(&found) * 3.0 < translation_error(&held),
+                    "{} m adjusted, {} m held",
+                    translation_error(&found),
+                    translation_error(&held)
+                ),
+            }
+        }
+    }
+
+    #[test]
     fn a_wild_skew_gives_a_finite_motion_or_none() {
         // A driver's stamp seconds off: the skew is thousands of frame intervals.
         let observed = skewed_scene(&scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: Some(0.7) });
         let camera = Camera { skew: Skew { before: 3e3, now: Some(-3e3) }, ..CAMERA };
         let expected = Frames::new(&camera, Isometry3::identity());
         let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
-        let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: true };
+        let estimator =
+            Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: true, skew_before: SkewFit::Held };
         if let Some(found) = estimator.estimate(&camera, &all, Isometry3::identity()) {
             assert!(found.transform.to_homogeneous().iter().all(|v| v.is_finite()), "{}", found.transform);
         }
@@ -621,7 +749,8 @@ mod tests {
     #[test]
     fn too_few_points_is_no_motion() {
         let all = scene(&Isometry3::identity(), 0);
-        let estimator = Estimator { iterations: 10, inlier_px: 2.0, seed: 1, measure_offset: false };
+        let estimator =
+            Estimator { iterations: 10, inlier_px: 2.0, seed: 1, measure_offset: false, skew_before: SkewFit::Held };
         assert!(estimator.estimate(&CAMERA, &all[..2], Isometry3::identity()).is_none());
     }
 
@@ -631,7 +760,8 @@ mod tests {
         let truth = Camera { disparity_offset: 0.3, ..CAMERA };
         let motion = car_like_motion();
         let all = scene_through(&truth, &motion, 0);
-        let estimator = Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: true };
+        let estimator =
+            Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: true, skew_before: SkewFit::Held };
         let found = estimator.estimate(&CAMERA, &all, Isometry3::identity()).unwrap();
         let (offset, variance) = found.disparity_offset.unwrap();
         assert!(

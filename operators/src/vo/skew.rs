@@ -69,6 +69,12 @@ const LEAST_TRACKS: usize = 8;
 /// so that a handful of rows that happen to agree do not claim a perfect fit.
 const LEAST_ROW_NOISE_PX: f64 = 0.05;
 
+/// How much further off a pair's measurement is than its rows' scatter says (standard
+/// deviations): the rows share one error, their path's model (a gait or a car's pitch is no
+/// parabola), so their mean is not as good as that of independent rows. Against the
+/// simulator's true skews the scatter's sigma was 8-17 times too small (median over a run).
+const ROWS_ERROR_PER_SCATTER: f64 = 8.0;
+
 /// Tukey's biweight constant, in robust standard deviations: 95% efficiency
 /// on normal noise, and a row off by more (a mismatch) weighs nothing.
 const TUKEY: f64 = 4.685;
@@ -120,7 +126,8 @@ pub fn measure(rows: &[RowShift]) -> Option<Measurement> {
         fraction += (along / across).clamp(-STEP, STEP);
         information = across;
     }
-    Some(Measurement { fraction, variance: scale * scale / information }).filter(|m| m.fraction.is_finite())
+    let variance = (ROWS_ERROR_PER_SCATTER * scale).powi(2) / information;
+    Some(Measurement { fraction, variance }).filter(|m| m.fraction.is_finite())
 }
 
 /// The median (`None` for no values).
@@ -130,6 +137,16 @@ pub(super) fn median(mut values: Vec<f64>) -> Option<f64> {
     }
     let middle = values.len() / 2;
     Some(*values.select_nth_unstable_by(middle, f64::total_cmp).1)
+}
+
+/// Two independent measurements (value, variance) of one quantity as one; one that is not
+/// finite, or claims no variance, is none.
+pub fn combined(a: Option<(f64, f64)>, b: Option<(f64, f64)>) -> Option<(f64, f64)> {
+    let valid = |m: Option<(f64, f64)>| m.filter(|(x, v)| x.is_finite() && v.is_finite() && *v > 0.0);
+    match (valid(a), valid(b)) {
+        (Some((x, u)), Some((y, v))) => Some(((x * v + y * u) / (u + v), u * v / (u + v))),
+        (one, None) | (None, one) => one,
+    }
 }
 
 /// Pairs over which the cameras' offset is averaged: free-running cameras
@@ -209,16 +226,26 @@ impl SkewEstimate {
         self.spread.value().max(LEAST_SPREAD_NS * LEAST_SPREAD_NS)
     }
 
-    /// Folds in one pair: its rows' measurement (ns, ns²) if they gave one, and
-    /// the skew its stamps give if they do; returns the pair's estimate: the
-    /// measurement and the prior weighed by their variances (the prior's mean
-    /// without a measurement, or with one too far off to be the cameras' skew).
-    pub fn update(&mut self, measured: Option<(f64, f64)>, stamped_ns: Option<f64>) -> PairSkew {
+    /// A measurement (ns, ns²) close enough to the offset to be the cameras' skew, not a bad frame.
+    fn plausible(&self, measured: Option<(f64, f64)>) -> Option<(f64, f64)> {
         let (offset, prior_variance) = self.prior();
-        let plausible = measured
-            .filter(|(ns, variance)| (ns - offset).powi(2) <= PLAUSIBLE_SIGMAS.powi(2) * (prior_variance + variance));
-        let estimated_ns = plausible
-            .map_or(offset, |(ns, variance)| (offset * variance + ns * prior_variance) / (prior_variance + variance));
+        measured
+            .filter(|(ns, variance)| (ns - offset).powi(2) <= PLAUSIBLE_SIGMAS.powi(2) * (prior_variance + variance))
+    }
+
+    /// What a pair's measurement (ns, ns²) makes of its skew, ns: the measurement and the prior
+    /// weighed by their variances (the prior's mean without a measurement, or with one too far
+    /// off to be the cameras' skew).
+    pub fn estimate(&self, measured: Option<(f64, f64)>) -> f64 {
+        let (offset, prior_variance) = self.prior();
+        self.plausible(measured)
+            .map_or(offset, |(ns, variance)| (offset * variance + ns * prior_variance) / (prior_variance + variance))
+    }
+
+    /// Folds in one pair: its measurement (ns, ns²) if its images gave one, and the skew its
+    /// stamps give if they do; returns the pair's [`SkewEstimate::estimate`].
+    pub fn update(&mut self, measured: Option<(f64, f64)>, stamped_ns: Option<f64>) -> PairSkew {
+        let (offset, estimated_ns, plausible) = (self.prior().0, self.estimate(measured), self.plausible(measured));
         if let Some((ns, variance)) = plausible {
             self.offset.add(ns, self.spread_ns2() + variance);
             self.spread.add(((ns - offset).powi(2) - variance).max(0.0), 1.0);
@@ -267,7 +294,11 @@ mod tests {
         for fraction in [-0.3, 0.0, 0.45, 0.9] {
             let m = measure(&rows(fraction, 300)).expect("a measurement");
             assert!((m.fraction - fraction).abs() < 0.01, "{} for {fraction}", m.fraction);
-            assert!(m.variance > 0.0 && m.variance.sqrt() < 0.01, "sigma {}", m.variance.sqrt());
+            assert!(
+                m.variance > 0.0 && m.variance.sqrt() < ROWS_ERROR_PER_SCATTER * 0.01,
+                "sigma {}",
+                m.variance.sqrt()
+            );
         }
     }
 
