@@ -21,12 +21,12 @@ use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, MessageKind, NodeError, NodeImpl, NodeKind, Outputs, Payload,
     PortSpec, PortType, Ports, Problems, Transform,
 };
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Point2};
 use opencv::core::Point2f;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use self::motion::{Camera, Correspondence, Estimator, Frames, Observation, Skew, SkewFit, scaled};
+use self::motion::{Camera, Correspondence, Estimator, Frames, Observation, Skew, SkewFit, scaled, turn_between};
 use self::offset::OffsetEstimate;
 use self::skew::{PairSkew, RowShift, SkewEstimate};
 use self::tracker::{Pyramid, TrackerConfig};
@@ -156,6 +156,12 @@ impl Default for StereoVo {
 /// during the skew shifts the right image, which would be taken for an offset (at 20°/s
 /// and 460 px focal length, 0.1 ms is 0.02 px).
 const SYNCHRONISED_NS: i64 = 100_000;
+
+/// An estimated skew this well known (one standard deviation, ns) and within
+/// [`SYNCHRONISED_NS`] makes its pair synchronised. Before the images have told it (the
+/// cameras' prior is ±20 ms), a pair is not: a late right image taken as synchronised at the
+/// second frame lost that frame's motion.
+const SETTLED_SKEW_SIGMA_NS: f64 = 3e6;
 
 flow_engine::ports! {
     /// What `vo.stereo` sends.
@@ -368,12 +374,14 @@ fn on_row(left_row: f32, right_row: f32, shift: f32, row_px: f32) -> bool {
 }
 
 /// How far a skewed pair's right image has carried a point beyond where the left image
-/// shows it, px (its last flow times the skew), and how much more its row may be off.
+/// shows it, px (its last flow times the skew), and how much more it may have (an expected
+/// skew's uncertainty times the flow).
 #[derive(Debug, Clone, Copy)]
 struct Carry {
     down: f32,
     right: f32,
     slack_down: f32,
+    slack_right: f32,
 }
 
 impl Carry {
@@ -384,7 +392,7 @@ impl Carry {
     fn admits(&self, p: &Point2f, r: &Point2f, row_px: f32, max_disparity: f32) -> bool {
         let disparity = p.x - r.x;
         on_row(p.y, r.y, self.down, row_px + self.slack_down)
-            && disparity + self.right > 0.0
+            && disparity + self.right + self.slack_right > 0.0
             && disparity < max_disparity
     }
 }
@@ -406,6 +414,13 @@ impl Odometry {
     /// Where the stamps' skew is used: `skew = "measured"`, for a pair that has one.
     fn stamped(&self, skew_ns: Option<i64>) -> Option<i64> {
         skew_ns.filter(|_| self.config.skew == SkewSource::Measured)
+    }
+
+    /// Whether a pair whose skew is modelled as `skew_ns` was taken at one instant: by its
+    /// stamps, or by an estimate settled that close.
+    fn known_synchronised(&self, time: PairTime, skew_ns: i64) -> bool {
+        let known = self.stamped(time.stamped_skew_ns).is_some() || self.skew.prior().1.sqrt() <= SETTLED_SKEW_SIGMA_NS;
+        known && skew_ns.abs() <= SYNCHRONISED_NS
     }
 
     /// Follows the previous frame's tracks into this left image, from where the prior motion
@@ -530,6 +545,7 @@ impl Odometry {
                 down: (fraction * down) as f32,
                 right: (fraction * sideways) as f32,
                 slack_down: uncertainty * down.abs() as f32,
+                slack_right: uncertainty * sideways.abs() as f32,
             })
             .collect();
         let points: Vec<Point2f> = followed.iter().map(|(_, p)| *p).chain(fresh.iter().copied()).collect();
@@ -563,7 +579,13 @@ impl Odometry {
             // fresh matches' own typical row offset is the carry. Checked as if synchronised, a
             // skewed pair kept a handful of corners and the next frame's motion was lost.
             let drops = fresh.iter().zip(fresh_now).filter_map(|(p, r)| r.map(|r| r.y - p.y)).collect();
-            Carry { down: median(drops), right: 0.0, slack_down: 0.0 }
+            // While the rig turns, a late right image shows the far points moved sideways: their
+            // disparities, the lowest ones, come out below zero by the turn.
+            let mut disparities: Vec<f32> =
+                fresh.iter().zip(fresh_now).filter_map(|(p, r)| r.map(|r| p.x - r.x)).collect();
+            disparities.sort_by(f32::total_cmp);
+            let lowest = disparities.get(disparities.len() / 20).copied().unwrap_or(0.0);
+            Carry { down: median(drops), right: (0.5 - lowest).max(0.0), slack_down: 0.0, slack_right: 0.0 }
         } else {
             // Fresh corners, whose flow is not known yet: the typical track's, its row within
             // twice the typical shift.
@@ -572,6 +594,7 @@ impl Odometry {
                 down: 0.0,
                 right: typical(|c| c.right),
                 slack_down: 2.0 * typical(|c| c.down.abs()) + typical(|c| c.slack_down),
+                slack_right: typical(|c| c.slack_right),
             }
         };
         let fresh_matches = fresh
@@ -599,6 +622,18 @@ impl Odometry {
         let mut followed = self.follow(&camera, prior, left)?;
         let tracked = followed.len();
         let settling = self.settle_previous_skew(time, &mut camera, &mut followed);
+        // No velocity yet to predict the motion: the left images' turn is the better guess (a
+        // car's 35°/s in a frame is 1.2°, and a skewed pair's right camera turns with it).
+        let prior = match self.velocity {
+            None => {
+                let seen: Vec<_> = followed
+                    .iter()
+                    .map(|(t, p)| (Point2::new(t.at.ul, t.at.v), Point2::new(f64::from(p.x), f64::from(p.y))))
+                    .collect();
+                turn_between(&camera, &seen).map_or(prior, |turn| Isometry3::from_parts(Default::default(), turn))
+            }
+            Some(_) => prior,
+        };
         let existing: Vec<Point2f> = followed.iter().map(|(_, p)| *p).collect();
         // Detection costs as much as tracking: only when the tracks have thinned.
         let fresh = if existing.len() * 10 < self.config.max_features * 9 {
@@ -620,16 +655,16 @@ impl Odometry {
         let mut skew_by_motion = None;
         let mut next = matches.fresh;
         let synchronised = match self.config.skew {
-            SkewSource::Ignored => time.stamped_skew_ns,
-            _ => Some(skew_ns),
-        }
-        .is_some_and(|skew| skew.abs() <= SYNCHRONISED_NS);
+            SkewSource::Ignored => time.stamped_skew_ns.is_some_and(|skew| skew.abs() <= SYNCHRONISED_NS),
+            _ => self.known_synchronised(time, skew_ns),
+        };
         // Both frames' disparities enter the offset's measurement.
         let both = std::mem::replace(&mut self.last_synchronised, synchronised) && synchronised;
         if self.previous.is_some() {
             // A skewed right image lies beyond this frame's interval, where only extrapolation
             // would place it: it counts next frame, as the previous pair.
-            camera.skew.now = (skew_ns.abs() <= SYNCHRONISED_NS).then(|| time.of_interval(skew_ns));
+            let counts = self.config.skew == SkewSource::Ignored || synchronised;
+            camera.skew.now = counts.then(|| time.of_interval(skew_ns));
             let expected = Frames::new(&camera, prior);
             let correspondences: Vec<Correspondence> =
                 pairs.iter().map(|(before, now)| Correspondence::new(&expected, *before, now.at)).collect();

@@ -11,7 +11,7 @@
 //! pairs measure the motion as well as synchronised ones.
 
 use nalgebra::{
-    Isometry3, Matrix3, Matrix3x6, Matrix6, Point3, RowVector3, RowVector6, SMatrix, SVector, Translation3,
+    Isometry3, Matrix3, Matrix3x6, Matrix6, Point2, Point3, RowVector3, RowVector6, SMatrix, SVector, Translation3,
     UnitQuaternion, Vector3, Vector6,
 };
 use rand::{RngExt, SeedableRng};
@@ -106,6 +106,35 @@ pub fn scaled(motion: &Isometry3<f64>, ratio: f64) -> Isometry3<f64> {
         Translation3::from(motion.translation.vector * ratio),
         UnitQuaternion::from_scaled_axis(motion.rotation.scaled_axis() * ratio),
     )
+}
+
+/// The turn between two left images from where they show the same points (before and now,
+/// px), as if every point were far: what is known of a frame's motion
+/// before any velocity is (the first frame, or after a loss). Robust to mismatches and near
+/// points, whose parallax is no turn: reweighted by their angular residual (Tukey). `None`
+/// with fewer than 3 points.
+pub fn turn_between(camera: &Camera, pairs: &[(Point2<f64>, Point2<f64>)]) -> Option<UnitQuaternion<f64>> {
+    if pairs.len() < 3 {
+        return None;
+    }
+    let bearing =
+        |p: &Point2<f64>| Vector3::new((p.x - camera.cu) / camera.f, (p.y - camera.cv) / camera.f, 1.0).normalize();
+    let bearings: Vec<(Vector3<f64>, Vector3<f64>)> = pairs.iter().map(|(b, n)| (bearing(b), bearing(n))).collect();
+    let mut weights = vec![1.0; bearings.len()];
+    let mut turn = UnitQuaternion::identity();
+    for _ in 0..4 {
+        // Wahba's problem: the rotation that best takes the weighed bearings before to those now.
+        let correlation: Matrix3<f64> = bearings.iter().zip(&weights).map(|((b, n), w)| *w * n * b.transpose()).sum();
+        let svd = correlation.svd(true, true);
+        let (u, v_t) = (svd.u?, svd.v_t?);
+        let handedness = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, (u * v_t).determinant().signum()));
+        turn = UnitQuaternion::from_matrix(&(u * handedness * v_t));
+        let residuals: Vec<f64> = bearings.iter().map(|(b, n)| (turn * b).angle(n)).collect();
+        // A tenth of a pixel at least, so that a handful of agreeing points claim no perfect fit.
+        let scale = super::skew::TUKEY * (1.4826 * super::skew::median(residuals.clone())?).max(0.1 / camera.f);
+        weights = residuals.iter().map(|r| (1.0 - (r / scale).powi(2)).max(0.0).powi(2)).collect();
+    }
+    Some(turn)
 }
 
 /// The four cameras of two frames under one motion: the left ones at their
@@ -270,7 +299,8 @@ pub enum SkewFit {
 pub struct Motion {
     /// Takes points from the previous camera's axes to the current camera's.
     pub transform: Isometry3<f64>,
-    /// Indices of the inliers.
+    /// Indices of the inliers: the correspondences whose points, placed under the motion
+    /// found, it projects within `inlier_px` of where they are seen now.
     pub inliers: Vec<usize>,
     /// With [`Estimator::measure_offset`]: this frame's disparity offset and its variance, px and px².
     pub disparity_offset: Option<(f64, f64)>,
@@ -279,10 +309,10 @@ pub struct Motion {
     pub skew_before: Option<(f64, f64)>,
 }
 
-/// Squared reprojection error of one correspondence under `frames`' motion.
-fn error2(frames: &Frames, c: &Correspondence) -> f64 {
-    match frames.now(&c.point) {
-        Some(p) => frames.residual_now(&c.now, &p).norm_squared(),
+/// Squared reprojection error of a point (the previous frame's axes) seen `now`, under `frames`' motion.
+fn error2(frames: &Frames, point: &Point3<f64>, now: &Observation) -> f64 {
+    match frames.now(point) {
+        Some(p) => frames.residual_now(now, &p).norm_squared(),
         None => f64::INFINITY,
     }
 }
@@ -390,7 +420,7 @@ pub fn refine_jointly(
     freed: Freed,
 ) -> Option<Adjusted> {
     let (mut t, mut camera) = (start, *camera);
-    let mut points: Vec<Point3<f64>> = chosen.iter().map(|&i| all[i].point).collect();
+    let mut points: Vec<InverseDepth> = chosen.iter().map(|&i| InverseDepth::of(&all[i].point)).collect();
     let held: Vec<usize> = [(OFFSET, freed.offset), (SKEW_BEFORE, freed.skew_before.is_some())]
         .into_iter()
         .filter_map(|(index, free)| (!free).then_some(index))
@@ -403,7 +433,7 @@ pub fn refine_jointly(
         let mut blocks: Vec<Option<PointBlock>> = Vec::with_capacity(points.len());
         let frames = Frames::new(&camera, t);
         for (k, &i) in chosen.iter().enumerate() {
-            let (x, c) = (points[k], &all[i]);
+            let (x, c) = (points[k].point(), &all[i]);
             let (Some(before), Some(now)) = (frames.sight_before(&x), frames.sight_now(&x)) else {
                 blocks.push(None);
                 continue;
@@ -412,7 +442,8 @@ pub fn refine_jointly(
             let (w0, w1) = (huber(&r0, huber_px), huber(&r1, huber_px));
             (squared, used) = (squared + w0 * r0.norm_squared() + w1 * r1.norm_squared(), used + 1);
             coordinates += if camera.skew.now.is_some() { 6 } else { 5 };
-            let (j0, j1) = (before.by_point, now.by_point);
+            let by_parameters = points[k].jacobian();
+            let (j0, j1) = (before.by_point * by_parameters, now.by_point * by_parameters);
             let (jt0, jt1) = (joint_jacobian(&before, true), joint_jacobian(&now, false));
             let hpp = w0 * j0.transpose() * j0 + w1 * j1.transpose() * j1;
             let hpt = w0 * j0.transpose() * jt0 + w1 * j1.transpose() * jt1;
@@ -450,7 +481,7 @@ pub fn refine_jointly(
         camera.skew.before += delta[SKEW_BEFORE];
         for (x, block) in points.iter_mut().zip(&blocks) {
             if let Some((inverse, hpt, gp)) = block {
-                *x += inverse * (gp - hpt * delta);
+                x.step(&(inverse * (gp - hpt * delta)));
             }
         }
         if delta.norm() < 1e-10 {
@@ -462,6 +493,36 @@ pub fn refine_jointly(
         disparity_offset: freed.offset.then_some((camera.disparity_offset, variances[OFFSET])),
         skew_before: freed.skew_before.map(|_| (camera.skew.before, variances[SKEW_BEFORE])),
     })
+}
+
+/// A point as the two-frame adjustment moves it: its left ray (x/z, y/z) and its inverse
+/// depth 1/z. A disparity is linear in 1/z, so a far point's depth is as well posed as a near
+/// one's; moved in metres, a point near infinity ran off to 10⁶-10¹² m and lost the frame.
+#[derive(Debug, Clone, Copy)]
+struct InverseDepth(Vector3<f64>);
+
+/// The least inverse depth, 1/m: a point pushed past infinity stays this far.
+const LEAST_INVERSE_DEPTH: f64 = 1e-6;
+
+impl InverseDepth {
+    fn of(x: &Point3<f64>) -> Self {
+        Self(Vector3::new(x.x / x.z, x.y / x.z, 1.0 / x.z))
+    }
+
+    fn point(&self) -> Point3<f64> {
+        Point3::new(self.0.x, self.0.y, 1.0) / self.0.z
+    }
+
+    /// How the point moves with the ray and the inverse depth.
+    fn jacobian(&self) -> Matrix3<f64> {
+        let z = 1.0 / self.0.z;
+        Matrix3::new(z, 0.0, -self.0.x * z * z, 0.0, z, -self.0.y * z * z, 0.0, 0.0, -z * z)
+    }
+
+    fn step(&mut self, delta: &Vector3<f64>) {
+        self.0 += delta;
+        self.0.z = self.0.z.max(LEAST_INVERSE_DEPTH);
+    }
 }
 
 /// A sighting's derivative with respect to the joint parameters; the offset moves every right
@@ -519,7 +580,7 @@ impl Estimator {
         let threshold2 = self.inlier_px * self.inlier_px;
         let inliers_of = |t: &Isometry3<f64>| -> Vec<usize> {
             let frames = Frames::new(camera, *t);
-            (0..all.len()).filter(|&i| error2(&frames, &all[i]) < threshold2).collect()
+            (0..all.len()).filter(|&i| error2(&frames, &all[i].point, &all[i].now) < threshold2).collect()
         };
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
         let mut best: Vec<usize> = inliers_of(&prior);
@@ -559,10 +620,13 @@ impl Estimator {
             let adjust = |skew_before| {
                 refine_jointly(camera, all, &inliers, t, 6, self.inlier_px, Freed { skew_before, offset: false })
             };
-            // Where the skew cannot be told (the adjustment degenerate), it is held.
-            let adjusted = adjust(adjusted_skew).or_else(|| adjust(None))?;
-            (t, skew_before) = (adjusted.transform, adjusted.skew_before);
-            inliers = inliers_of(&t);
+            // Where the skew cannot be told (the adjustment degenerate), it is held; where the
+            // adjustment diverges (a far point's step throws the rest behind the cameras), the
+            // motion alone stands.
+            if let Some(adjusted) = adjust(adjusted_skew).or_else(|| adjust(None)) {
+                (t, skew_before) = (adjusted.transform, adjusted.skew_before);
+                inliers = inliers_of(&t);
+            }
             let measured = |freed| refine_jointly(camera, all, &inliers, t, 6, self.inlier_px, freed);
             if self.measure_offset && inliers.len() >= 3 {
                 disparity_offset =
@@ -575,6 +639,14 @@ impl Estimator {
                     .and_then(|a| a.skew_before);
             }
         }
+        // The tracks kept are those that fit the motion found with their points placed under it
+        // (a skewed pair's points were placed under the prior).
+        let placed = Frames::new(camera, t);
+        let inliers = all
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| error2(&placed, &placed.triangulate(&c.before), &c.now) < threshold2);
+        let inliers = inliers.map(|(i, _)| i).collect();
         Some(Motion { transform: t, inliers, disparity_offset, skew_before })
     }
 }
@@ -721,6 +793,58 @@ mod tests {
                 ),
             }
         }
+    }
+
+    #[test]
+    fn points_near_infinity_do_not_lose_the_frame() {
+        // A third of the points 1-5 km away: their disparity (0.1-0.4 px) is within the noise,
+        // so the previous pair may even put them beyond infinity.
+        let motion = scaled(&car_like_motion(), 0.3);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let all: Vec<Correspondence> = (0..150)
+            .map(|i| {
+                let far = i % 3 == 0;
+                let z = if far { rng.random_range(1e3..5e3) } else { rng.random_range(4.0..60.0) };
+                let point = Point3::new(rng.random_range(-0.3..0.3) * z, rng.random_range(-0.1..0.1) * z, z);
+                let (mut before, mut now) =
+                    (CAMERA.project(&point).unwrap(), CAMERA.project(&(motion * point)).unwrap());
+                for o in [&mut before, &mut now] {
+                    o.ul += rng.random_range(-0.25..0.25);
+                    o.ur += rng.random_range(-0.25..0.25);
+                }
+                Correspondence::new(&Frames::new(&CAMERA, motion), before, now)
+            })
+            .collect();
+        let chosen: Vec<usize> = (0..all.len()).collect();
+        let adjusted = refine_jointly(&CAMERA, &all, &chosen, motion, 6, 2.0, Freed::default()).expect("a motion");
+        let error = adjusted.transform * motion.inverse();
+        assert!(error.translation.vector.norm() < 0.01, "translation error {} m", error.translation.vector.norm());
+        assert!(error.rotation.angle() < 1e-3, "rotation error {}", error.rotation.angle());
+    }
+
+    #[test]
+    fn the_left_images_tell_the_turn() {
+        // A car's frame: 0.3 m on and 1.2° round, 40 points near and far, 5 of them mismatched.
+        let motion = Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, -0.3),
+            UnitQuaternion::from_euler_angles(0.002, 1.2f64.to_radians(), 0.0),
+        );
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let seen: Vec<(Point2<f64>, Point2<f64>)> = (0..40)
+            .map(|i| {
+                let z = rng.random_range(8.0..200.0);
+                let point = Point3::new(rng.random_range(-0.5..0.5) * z, rng.random_range(-0.3..0.3) * z, z);
+                let (before, mut now) = (CAMERA.project(&point).unwrap(), CAMERA.project(&(motion * point)).unwrap());
+                if i < 5 {
+                    now.ul += 30.0;
+                }
+                (Point2::new(before.ul, before.v), Point2::new(now.ul, now.v))
+            })
+            .collect();
+        let turn = turn_between(&CAMERA, &seen).unwrap();
+        let error = (turn * motion.rotation.inverse()).angle().to_degrees();
+        assert!(error < 0.15, "{error}° off a 1.2° turn");
+        assert_eq!(turn_between(&CAMERA, &seen[..2]), None);
     }
 
     #[test]

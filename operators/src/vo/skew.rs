@@ -77,7 +77,7 @@ const ROWS_ERROR_PER_SCATTER: f64 = 8.0;
 
 /// Tukey's biweight constant, in robust standard deviations: 95% efficiency
 /// on normal noise, and a row off by more (a mismatch) weighs nothing.
-const TUKEY: f64 = 4.685;
+pub(super) const TUKEY: f64 = 4.685;
 
 /// The skews searched, fractions of a frame interval either way: a pair
 /// further apart is not a pair.
@@ -137,16 +137,6 @@ pub(super) fn median(mut values: Vec<f64>) -> Option<f64> {
     }
     let middle = values.len() / 2;
     Some(*values.select_nth_unstable_by(middle, f64::total_cmp).1)
-}
-
-/// Two independent measurements (value, variance) of one quantity as one; one that is not
-/// finite, or claims no variance, is none.
-pub fn combined(a: Option<(f64, f64)>, b: Option<(f64, f64)>) -> Option<(f64, f64)> {
-    let valid = |m: Option<(f64, f64)>| m.filter(|(x, v)| x.is_finite() && v.is_finite() && *v > 0.0);
-    match (valid(a), valid(b)) {
-        (Some((x, u)), Some((y, v))) => Some(((x * v + y * u) / (u + v), u * v / (u + v))),
-        (one, None) | (None, one) => one,
-    }
 }
 
 /// Pairs over which the cameras' offset is averaged: free-running cameras
