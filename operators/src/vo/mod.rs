@@ -21,7 +21,7 @@ use flow_engine::{
     BuildContext, BuildError, BuiltinOperator, Message, MessageKind, NodeError, NodeImpl, NodeKind, Outputs, Payload,
     PortSpec, PortType, Ports, Problems, Transform,
 };
-use nalgebra::{Isometry3, Point2};
+use nalgebra::{Isometry3, Point2, Translation3};
 use opencv::core::Point2f;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -624,15 +624,14 @@ impl Odometry {
         let settling = self.settle_previous_skew(time, &mut camera, &mut followed);
         // No velocity yet to predict the motion: the left images' turn is the better guess (a
         // car's 35°/s in a frame is 1.2°, and a skewed pair's right camera turns with it).
-        let prior = match self.velocity {
-            None => {
-                let seen: Vec<_> = followed
-                    .iter()
-                    .map(|(t, p)| (Point2::new(t.at.ul, t.at.v), Point2::new(f64::from(p.x), f64::from(p.y))))
-                    .collect();
-                turn_between(&camera, &seen).map_or(prior, |turn| Isometry3::from_parts(Default::default(), turn))
-            }
-            Some(_) => prior,
+        let prior = if self.velocity.is_some() {
+            prior
+        } else {
+            let seen: Vec<_> = followed
+                .iter()
+                .map(|(t, p)| (Point2::new(t.at.ul, t.at.v), Point2::new(f64::from(p.x), f64::from(p.y))))
+                .collect();
+            turn_between(&camera, &seen).map_or(prior, |turn| Isometry3::from_parts(Translation3::identity(), turn))
         };
         let existing: Vec<Point2f> = followed.iter().map(|(_, p)| *p).collect();
         // Detection costs as much as tracking: only when the tracks have thinned.
