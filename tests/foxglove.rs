@@ -353,8 +353,9 @@ fn the_live_view_serves_foxglove_clients() {
     // Headings in radians; every node's rates.
     let heading = topics["/phone/gps"]["max_heading"].as_f64().unwrap();
     assert!(heading > 0.0 && heading <= std::f64::consts::TAU, "{heading}");
-    let nodes = topics["/flow/metrics"]["last"]["nodes"].as_array().unwrap();
-    assert!(nodes.iter().any(|n| n["name"] == "vo" && n["in_hz"].as_f64().unwrap() > 0.0), "{nodes:?}");
+    let metrics = &topics["/flow/metrics"];
+    assert!(metrics["last"]["nodes"].as_array().unwrap().iter().any(|n| n["name"] == "vo"), "{metrics}");
+    assert!(metrics["max_in_hz"]["vo"].as_f64().unwrap_or(0.0) > 0.0, "{metrics}");
 }
 
 #[test]

@@ -91,6 +91,12 @@ function record(channel, message) {
     case "foxglove.CameraCalibration":
       topic.last = { frame_id: frameOf(message), K: message.K, P: message.P, width: message.width };
       break;
+    case "flow.Metrics":
+      // A run's last periods can be idle: the busiest each node ever was.
+      topic.max_in_hz ??= {};
+      for (const node of message.nodes) topic.max_in_hz[node.name] = Math.max(topic.max_in_hz[node.name] ?? 0, node.in_hz);
+      topic.last = message;
+      break;
     default:
       topic.last = message;
   }

@@ -385,6 +385,12 @@ impl Publisher {
                     for topic in [topics::LEFT.name, topics::RIGHT.name] {
                         self.image_channel(topic);
                     }
+                    // Made now so a viewer is subscribed before the first pair describes the
+                    // cameras (a channel made then would miss it until the next second's).
+                    for topic in [topics::LEFT_CALIBRATION.name, topics::RIGHT_CALIBRATION.name] {
+                        drop(self.channels.of::<foxglove::messages::CameraCalibration>(topic));
+                    }
+                    self.channels.of::<FrameTransforms>(topics::TF.name);
                 }
                 In::Image => self.image_channel(topics::IMAGE.name),
                 In::Disparity => drop(self.channels.of::<RawImage>(DISPARITY_TOPIC)),
