@@ -388,7 +388,7 @@ impl Publisher {
                     // Made now so a viewer is subscribed before the first pair describes the
                     // cameras (a channel made then would miss it until the next second's).
                     for topic in [topics::LEFT_CALIBRATION.name, topics::RIGHT_CALIBRATION.name] {
-                        drop(self.channels.of::<foxglove::messages::CameraCalibration>(topic));
+                        self.channels.of::<foxglove::messages::CameraCalibration>(topic);
                     }
                     self.channels.of::<FrameTransforms>(topics::TF.name);
                 }

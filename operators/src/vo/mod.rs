@@ -26,7 +26,9 @@ use opencv::core::Point2f;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use self::motion::{Camera, Correspondence, Estimator, Frames, Observation, Skew, SkewFit, scaled, turn_between};
+use self::motion::{
+    Camera, Correspondence, Estimator, Frames, Motion, Observation, Skew, SkewFit, scaled, turn_between,
+};
 use self::offset::OffsetEstimate;
 use self::skew::{PairSkew, RowShift, SkewEstimate};
 use self::tracker::{Pyramid, TrackerConfig};
@@ -157,6 +159,10 @@ impl Default for StereoVo {
 /// and 460 px focal length, 0.1 ms is 0.02 px).
 const SYNCHRONISED_NS: i64 = 100_000;
 
+/// How far a motion may land from the constant-velocity prediction, m, beyond the
+/// prediction's own length, while the velocity is fresh.
+const SURPRISE_FLOOR_M: f64 = 0.5;
+
 /// An estimated skew this well known (one standard deviation, ns) and within
 /// [`SYNCHRONISED_NS`] makes its pair synchronised. Before the images have told it (the
 /// cameras' prior is ±20 ms), a pair is not: a late right image taken as synchronised at the
@@ -247,6 +253,7 @@ impl BuiltinOperator for StereoVo {
             seed: 0x5eed,
             measure_offset: self.calibrate_offset,
             skew_before: SkewFit::Held,
+            surprise_m: f64::INFINITY,
         };
         Ok(NodeImpl::Transform(Box::new(Odometry {
             offset: OffsetEstimate::new(self.disparity_offset_px),
@@ -664,15 +671,40 @@ impl Odometry {
             // would place it: it counts next frame, as the previous pair.
             let counts = self.config.skew == SkewSource::Ignored || synchronised;
             camera.skew.now = counts.then(|| time.of_interval(skew_ns));
-            let expected = Frames::new(&camera, prior);
-            let correspondences: Vec<Correspondence> =
-                pairs.iter().map(|(before, now)| Correspondence::new(&expected, *before, now.at)).collect();
+            // While the velocity is fresh, a motion far off its prediction is a blow-up, not
+            // the rig (the pedestrian's or the car's acceleration moves a frame by centimetres).
+            let gated = self.velocity.is_some() && self.lost_streak < self.config.coast_frames;
             let estimator = Estimator {
                 measure_offset: self.estimator.measure_offset && both,
                 skew_before: self.skew_fit(time, settling.as_ref()),
+                surprise_m: if gated { SURPRISE_FLOOR_M + prior.translation.vector.norm() } else { f64::INFINITY },
                 ..self.estimator
             };
-            match estimator.estimate(&camera, &correspondences, prior) {
+            let plausible =
+                |m: &Motion| (m.transform.translation.vector - prior.translation.vector).norm() <= estimator.surprise_m;
+            let estimate = |camera: &Camera, placed_under: Isometry3<f64>| {
+                let expected = Frames::new(camera, placed_under);
+                let correspondences: Vec<Correspondence> =
+                    pairs.iter().map(|(before, now)| Correspondence::new(&expected, *before, now.at)).collect();
+                estimator.estimate(camera, &correspondences, placed_under)
+            };
+            let mut motion = estimate(&camera, prior);
+            // A skewed pair's points lie where its right camera was, which the motion (and an
+            // adjusted skew) moves: placed under the prior they are off by its error, placed
+            // again under what was found they tell it better. Where placing and motion feed each
+            // other (a pair nearly a frame late), the second estimate runs off and the first holds.
+            if camera.skew.before != 0.0
+                && let Some(first) = &motion
+            {
+                let mut placed = camera;
+                if let (SkewFit::Adjusted(..), Some((fraction, _))) = (estimator.skew_before, first.skew_before) {
+                    placed.skew.before = fraction;
+                }
+                if let Some(again) = estimate(&placed, first.transform).filter(|again| plausible(again)) {
+                    motion = Some(again);
+                }
+            }
+            match motion {
                 None => outcome.lost = Some("too few matches to estimate the motion"),
                 Some(m) if m.inliers.len() < self.config.min_inliers => {
                     outcome.inliers = m.inliers.len();
@@ -681,6 +713,10 @@ impl Odometry {
                 Some(m) if m.transform.translation.vector.norm() > self.config.max_step_m => {
                     outcome.inliers = m.inliers.len();
                     outcome.lost = Some("implausible motion (above max_step_m)");
+                }
+                Some(m) if !plausible(&m) => {
+                    outcome.inliers = m.inliers.len();
+                    outcome.lost = Some("implausible motion (far from the constant-velocity prediction)");
                 }
                 Some(m) => {
                     outcome.inliers = m.inliers.len();

@@ -280,6 +280,9 @@ pub struct Estimator {
     pub measure_offset: bool,
     /// What becomes of the previous pair's skew.
     pub skew_before: SkewFit,
+    /// How far from the prior's translation a hypothesis may lie, m (a sample of points
+    /// placed far off can fit a motion of tens of metres); infinite: anywhere.
+    pub surprise_m: f64,
 }
 
 /// What the motion's estimate does with the previous pair's skew.
@@ -595,7 +598,11 @@ impl Estimator {
                     break s;
                 }
             };
-            let Some(t) = refine(camera, all, &sample, prior, 12, 0.0) else { continue };
+            let Some(t) = refine(camera, all, &sample, prior, 12, 0.0)
+                .filter(|t| (t.translation.vector - prior.translation.vector).norm() <= self.surprise_m)
+            else {
+                continue;
+            };
             let inliers = inliers_of(&t);
             if inliers.len() > best.len() {
                 (best, best_t) = (inliers, t);
@@ -711,14 +718,47 @@ mod tests {
     fn recovers_a_car_like_motion_despite_outliers() {
         let motion = car_like_motion();
         let all = scene(&motion, 40);
-        let estimator =
-            Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: false, skew_before: SkewFit::Held };
+        let estimator = Estimator {
+            iterations: 100,
+            inlier_px: 2.0,
+            seed: 1,
+            measure_offset: false,
+            skew_before: SkewFit::Held,
+            surprise_m: f64::INFINITY,
+        };
         let found = estimator.estimate(&CAMERA, &all, Isometry3::identity()).unwrap();
         let error = found.transform * motion.inverse();
         assert!(error.translation.vector.norm() < 0.01, "translation error {}", error.translation.vector.norm());
         assert!(error.rotation.angle() < 1e-3, "rotation error {}", error.rotation.angle());
         assert!(found.inliers.iter().all(|&i| i >= 40), "no outlier is an inlier");
         assert!(found.inliers.len() > 150, "{} inliers", found.inliers.len());
+    }
+
+    #[test]
+    fn a_motion_far_from_the_prior_is_no_hypothesis() {
+        // 80 matches tell the car's 0.3 m; 120 points placed far off (as a skewed pair's can
+        // be) fit a 2 m leap better. Only the gate around the prediction keeps the car's.
+        let (motion, leap) = (scaled(&car_like_motion(), 0.3), Isometry3::translation(0.0, 0.0, -2.0));
+        let all: Vec<Correspondence> =
+            scene(&motion, 0).into_iter().take(80).chain(scene(&leap, 0).into_iter().skip(80)).collect();
+        let prior = scaled(&motion, 0.9);
+        let found = |surprise_m| {
+            let estimator = Estimator {
+                iterations: 100,
+                inlier_px: 2.0,
+                seed: 1,
+                measure_offset: false,
+                skew_before: SkewFit::Held,
+                surprise_m,
+            };
+            estimator.estimate(&CAMERA, &all, prior).unwrap()
+        };
+        let (gated, free) = (found(0.5 + prior.translation.vector.norm()), found(f64::INFINITY));
+        let error = |m: &Motion| (m.transform * motion.inverse()).translation.vector.norm();
+        assert!(error(&gated) < 0.01, "{} m off with the gate", error(&gated));
+        let car = gated.inliers.iter().filter(|&&i| i < 80).count();
+        assert!(car >= 75, "{car} of the car's 80 matches are inliers");
+        assert!(error(&free) > 1.0, "without the gate the leap wins ({} m off): the test's premise", error(&free));
     }
 
     /// 200 points seen by pairs whose right images were taken `skew` of the frame interval
@@ -744,8 +784,14 @@ mod tests {
         // Right images 40% and 70% of a frame late while a car drives 0.3 m a frame (9 m/s at 30 fps).
         let (motion, skew) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: Some(0.7) });
         let observed = skewed_scene(&motion, skew);
-        let estimator =
-            Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: false, skew_before: SkewFit::Held };
+        let estimator = Estimator {
+            iterations: 100,
+            inlier_px: 2.0,
+            seed: 1,
+            measure_offset: false,
+            skew_before: SkewFit::Held,
+            surprise_m: f64::INFINITY,
+        };
         // The prediction VO starts from: the last frame's motion, 10% off.
         let prior = scaled(&motion, 0.9);
         let error_with = |camera: Camera| {
@@ -772,8 +818,14 @@ mod tests {
         let camera = Camera { skew: Skew { before: 0.3, now: None }, ..CAMERA };
         let expected = Frames::new(&camera, motion);
         let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
-        let estimator =
-            |skew_before| Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: false, skew_before };
+        let estimator = |skew_before| Estimator {
+            iterations: 100,
+            inlier_px: 2.0,
+            seed: 1,
+            measure_offset: false,
+            skew_before,
+            surprise_m: f64::INFINITY,
+        };
         let translation_error = |found: &Motion| (found.transform * motion.inverse()).translation.vector.norm();
         let held = estimator(SkewFit::Held).estimate(&camera, &all, motion).unwrap();
         assert_eq!(held.skew_before, None);
@@ -854,8 +906,14 @@ mod tests {
         let camera = Camera { skew: Skew { before: 3e3, now: Some(-3e3) }, ..CAMERA };
         let expected = Frames::new(&camera, Isometry3::identity());
         let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
-        let estimator =
-            Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: true, skew_before: SkewFit::Held };
+        let estimator = Estimator {
+            iterations: 100,
+            inlier_px: 2.0,
+            seed: 1,
+            measure_offset: true,
+            skew_before: SkewFit::Held,
+            surprise_m: f64::INFINITY,
+        };
         if let Some(found) = estimator.estimate(&camera, &all, Isometry3::identity()) {
             assert!(found.transform.to_homogeneous().iter().all(|v| v.is_finite()), "{}", found.transform);
         }
@@ -873,8 +931,14 @@ mod tests {
     #[test]
     fn too_few_points_is_no_motion() {
         let all = scene(&Isometry3::identity(), 0);
-        let estimator =
-            Estimator { iterations: 10, inlier_px: 2.0, seed: 1, measure_offset: false, skew_before: SkewFit::Held };
+        let estimator = Estimator {
+            iterations: 10,
+            inlier_px: 2.0,
+            seed: 1,
+            measure_offset: false,
+            skew_before: SkewFit::Held,
+            surprise_m: f64::INFINITY,
+        };
         assert!(estimator.estimate(&CAMERA, &all[..2], Isometry3::identity()).is_none());
     }
 
@@ -884,8 +948,14 @@ mod tests {
         let truth = Camera { disparity_offset: 0.3, ..CAMERA };
         let motion = car_like_motion();
         let all = scene_through(&truth, &motion, 0);
-        let estimator =
-            Estimator { iterations: 100, inlier_px: 2.0, seed: 1, measure_offset: true, skew_before: SkewFit::Held };
+        let estimator = Estimator {
+            iterations: 100,
+            inlier_px: 2.0,
+            seed: 1,
+            measure_offset: true,
+            skew_before: SkewFit::Held,
+            surprise_m: f64::INFINITY,
+        };
         let found = estimator.estimate(&CAMERA, &all, Isometry3::identity()).unwrap();
         let (offset, variance) = found.disparity_offset.unwrap();
         assert!(
