@@ -37,6 +37,10 @@ pub struct Weights {
     pub vo_rotation_variance_per_m: f64,
     /// The phone's orientation error's variance, rad².
     pub phone_rotation_variance: f64,
+    /// How long the phone's orientation error stays the same, s.
+    pub phone_correlation_s: f64,
+    /// How long a GPS fix's error stays the same, s.
+    pub gps_correlation_s: f64,
     /// The phone's heading is trusted while its turn over the window differs from VO's by
     /// less than this, radians, or less than several times their usual difference.
     pub rotation_gate_rad: f64,
@@ -53,6 +57,8 @@ pub struct Weights {
 pub struct FrameInput {
     /// VO's motion: previous camera axes to current.
     pub motion: Isometry3<f64>,
+    /// The frame's time, s.
+    pub time_s: f64,
     /// The camera's orientation in ENU from the phone at this frame, if known.
     pub phone: Option<UnitQuaternion<f64>>,
     /// A GPS fix that arrived since the previous frame: ENU position and accuracy, m.
@@ -73,6 +79,9 @@ pub struct Estimator {
     /// VO's motions alone, chained from the start: what the phone's turns are checked against.
     vo_orientation: Option<UnitQuaternion<f64>>,
     heading_check: HeadingCheck,
+    /// When the phone's orientation and a GPS fix last updated the weighted mode, s.
+    phone_at_s: Option<f64>,
+    fix_at_s: Option<f64>,
     /// Frames where the weighted mode refused the phone's heading.
     pub rejected_rotations: u64,
 }
@@ -91,6 +100,8 @@ impl Estimator {
             start,
             vo_orientation: None,
             heading_check: HeadingCheck::new(weights.rotation_gate_rad, weights.rotation_window),
+            phone_at_s: None,
+            fix_at_s: None,
             rejected_rotations: 0,
         }
     }
@@ -105,10 +116,12 @@ impl Estimator {
                     (Some(start), _, _) => start,
                     (None, Mode::Gps | Mode::Full | Mode::Weighted, Some((fix, accuracy))) => {
                         self.variance = self.accuracy(accuracy).powi(2);
+                        self.fix_at_s = Some(input.time_s);
                         Vector3::new(fix.x, fix.y, 0.0)
                     }
                     (None, _, _) => Vector3::zeros(),
                 };
+                self.phone_at_s = input.phone.map(|_| input.time_s);
                 Isometry3::from_parts(
                     Translation3::from(position),
                     input.phone.unwrap_or_else(UnitQuaternion::identity),
@@ -153,14 +166,17 @@ impl Estimator {
                 with_heading(&phone, &pose.rotation)
             };
             // A scalar Kalman update of the orientation: the share of the way toward the phone.
-            let gain = self.rotation_variance / (self.rotation_variance + self.weights.phone_rotation_variance);
+            let measurement = self.weights.phone_rotation_variance
+                * correlated(&mut self.phone_at_s, input.time_s, self.weights.phone_correlation_s);
+            let gain = self.rotation_variance / (self.rotation_variance + measurement);
             pose.rotation = pose.rotation.slerp(&target, gain);
             self.rotation_variance *= 1.0 - gain;
         }
         self.variance += (self.weights.vo_drift * travelled).powi(2);
         if let Some((fix, accuracy)) = input.fix {
             // A scalar Kalman update of the horizontal position.
-            let measurement = self.accuracy(accuracy).powi(2);
+            let measurement = self.accuracy(accuracy).powi(2)
+                * correlated(&mut self.fix_at_s, input.time_s, self.weights.gps_correlation_s);
             let gain = self.variance / (self.variance + measurement);
             let horizontal = Vector2::new(pose.translation.vector.x, pose.translation.vector.y);
             let corrected = horizontal + gain * (Vector2::new(fix.x, fix.y) - horizontal);
@@ -172,6 +188,17 @@ impl Estimator {
     }
 }
 
+/// How many times its own variance a reading at `now_s` counts with, when its error stays the
+/// same over `correlation_s` and the last reading was at `last_s` (updated to now): readings
+/// closer together than that share their error, so together they tell no more than one. The
+/// first reading's error is the start's own.
+fn correlated(last_s: &mut Option<f64>, now_s: f64, correlation_s: f64) -> f64 {
+    match last_s.replace(now_s) {
+        Some(last) if correlation_s > 0.0 => (correlation_s / (now_s - last).max(0.0)).max(1.0),
+        _ => 1.0,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -179,6 +206,8 @@ mod tests {
     const WEIGHTS: Weights = Weights {
         vo_rotation_variance_per_m: 0.01,
         phone_rotation_variance: 0.001,
+        phone_correlation_s: 0.0,
+        gps_correlation_s: 0.0,
         rotation_gate_rad: 0.05,
         rotation_window: 10,
         vo_drift: 0.05,
@@ -201,7 +230,7 @@ mod tests {
         let east = crate::geo::camera_in_device(0.0) * UnitQuaternion::identity();
         let east = UnitQuaternion::from_euler_angles(0.0, 0.0, -std::f64::consts::FRAC_PI_2) * east;
         let inputs: Vec<FrameInput> =
-            (0..4).map(|_| FrameInput { motion: forward(1.0), phone: Some(east), fix: None }).collect();
+            (0..4).map(|_| FrameInput { motion: forward(1.0), time_s: 0.0, phone: Some(east), fix: None }).collect();
         let poses = run(Mode::VoRotation, &inputs);
         let end = poses[3].translation.vector;
         assert!((end - Vector3::new(3.0, 0.0, 0.0)).norm() < 1e-9, "{end}");
@@ -211,7 +240,7 @@ mod tests {
     fn full_mode_resets_to_fixes_and_weighted_mode_averages_them() {
         let north = crate::geo::camera_in_device(0.0);
         let mut inputs: Vec<FrameInput> =
-            (0..11).map(|_| FrameInput { motion: forward(1.0), phone: Some(north), fix: None }).collect();
+            (0..11).map(|_| FrameInput { motion: forward(1.0), time_s: 0.0, phone: Some(north), fix: None }).collect();
         inputs[10].fix = Some((Vector3::new(4.0, 10.0, 0.0), Some(3.0)));
         let full = run(Mode::Full, &inputs)[10].translation.vector;
         assert!((full.x - 4.0).abs() < 1e-9 && (full.y - 10.0).abs() < 1e-9, "reset: {full}");
@@ -229,8 +258,13 @@ mod tests {
         let north = crate::geo::camera_in_device(0.0);
         let off = UnitQuaternion::from_euler_angles(0.0, 0.0, 1f64.to_radians()) * north;
         let pulled = |step_m: f64| {
-            let mut inputs = vec![FrameInput { motion: forward(step_m), phone: Some(north), fix: None }];
-            inputs.extend((0..10).map(|_| FrameInput { motion: forward(step_m), phone: Some(off), fix: None }));
+            let mut inputs = vec![FrameInput { motion: forward(step_m), time_s: 0.0, phone: Some(north), fix: None }];
+            inputs.extend((0..10).map(|_| FrameInput {
+                motion: forward(step_m),
+                time_s: 0.0,
+                phone: Some(off),
+                fix: None,
+            }));
             run(Mode::Weighted, &inputs)[10].rotation.angle_to(&north).to_degrees()
         };
         let (still, walking, driving) = (pulled(0.0), pulled(0.05), pulled(1.0));
@@ -240,12 +274,45 @@ mod tests {
     }
 
     #[test]
+    fn readings_whose_error_persists_count_as_one() {
+        // 10 s of walking at 30 frames/s, the phone 1° off and a fix 5 m east every second;
+        // first as if every error were fresh, then as errors that last a minute and 30 s.
+        let north = crate::geo::camera_in_device(0.0);
+        let off = UnitQuaternion::from_euler_angles(0.0, 0.0, 1f64.to_radians()) * north;
+        let end = |phone_correlation_s, gps_correlation_s| {
+            // VO's heading good to 0.5° per 100 m against the phone's 10°; its position poor
+            // (all of each step), so that the fixes pull.
+            let weights = Weights {
+                vo_rotation_variance_per_m: 0.5f64.to_radians().powi(2) / 100.0,
+                phone_rotation_variance: 10f64.to_radians().powi(2),
+                vo_drift: 1.0,
+                phone_correlation_s,
+                gps_correlation_s,
+                ..WEIGHTS
+            };
+            let mut estimator = Estimator::new(Mode::Weighted, weights, Some(Vector3::zeros()));
+            let poses = (0..300).map(|i| {
+                let phone = Some(if i == 0 { north } else { off });
+                let fix = (i % 30 == 29).then(|| (Vector3::new(5.0, 0.05 * f64::from(i + 1), 0.0), Some(5.0)));
+                estimator.frame(&FrameInput { motion: forward(0.05), time_s: f64::from(i) / 30.0, phone, fix })
+            });
+            let end = poses.last().unwrap();
+            (end.rotation.angle_to(&north).to_degrees(), end.translation.vector.x)
+        };
+        let ((fresh_turn, fresh_east), (lasting_turn, lasting_east)) = (end(0.0, 0.0), end(60.0, 30.0));
+        assert!(fresh_turn > 0.9, "fresh errors average out: pulled {fresh_turn:.3}° of 1°");
+        // Ten seconds of a minute's error are a sixth of a reading, against the start's one.
+        assert!(lasting_turn < 0.2, "a lasting error is one reading: {lasting_turn:.4}°");
+        assert!(lasting_east < fresh_east / 10.0, "and one fix: {lasting_east:.4} m against {fresh_east:.4} m");
+    }
+
+    #[test]
     fn a_disturbed_phone_is_not_followed() {
         let north = crate::geo::camera_in_device(0.0);
         // The magnetometer swings 30° away while VO says the rig drives straight.
         let pulled = UnitQuaternion::from_euler_angles(0.0, 0.0, 30f64.to_radians()) * north;
         let mut inputs: Vec<FrameInput> =
-            (0..20).map(|_| FrameInput { motion: forward(1.0), phone: Some(north), fix: None }).collect();
+            (0..20).map(|_| FrameInput { motion: forward(1.0), time_s: 0.0, phone: Some(north), fix: None }).collect();
         for input in &mut inputs[5..] {
             input.phone = Some(pulled);
         }

@@ -63,6 +63,15 @@ pub struct Fusion {
     /// heading near metal and traffic is off by several degrees for minutes at a time).
     #[schemars(range(min = 0.001, max = 180.0))]
     pub phone_orientation_sigma_deg: f64,
+    /// `weighted`: over how long the phone's orientation error stays the same, s (a
+    /// magnetometer's heading wanders over minutes): its readings within that time count as
+    /// one, not as independent measurements.
+    #[schemars(range(min = 0.0, max = 100000.0))]
+    pub phone_correlation_s: f64,
+    /// `weighted`: the same for the GPS fixes' error, s (a phone's fix wanders over tens of
+    /// seconds).
+    #[schemars(range(min = 0.0, max = 100000.0))]
+    pub gps_correlation_s: f64,
     /// `weighted`: the phone's heading is ignored (its tilt still used) while it turned about the
     /// vertical differently from VO by more than this over `rotation_window` frames, or by more
     /// than 4.5 times their usual difference where VO drifts more, degrees.
@@ -93,6 +102,8 @@ impl Default for Fusion {
             date: String::new(),
             vo_rotation_drift_deg: 0.5,
             phone_orientation_sigma_deg: 10.0,
+            phone_correlation_s: 60.0,
+            gps_correlation_s: 30.0,
             rotation_gate_deg: 3.0,
             rotation_window: 30,
             vo_drift: 0.02,
@@ -168,6 +179,8 @@ impl BuiltinOperator for Fusion {
         let weights = Weights {
             vo_rotation_variance_per_m: self.vo_rotation_drift_deg.to_radians().powi(2) / 100.0,
             phone_rotation_variance: self.phone_orientation_sigma_deg.to_radians().powi(2),
+            phone_correlation_s: self.phone_correlation_s,
+            gps_correlation_s: self.gps_correlation_s,
             rotation_gate_rad: self.rotation_gate_deg.to_radians(),
             rotation_window: self.rotation_window,
             vo_drift: self.vo_drift,
@@ -296,7 +309,7 @@ impl Fuser {
             if fix.is_some() {
                 self.fix = None;
             }
-            let input = FrameInput { motion, phone: self.phone_at(stamp.nanos), fix };
+            let input = FrameInput { motion, time_s: stamp.nanos as f64 / 1e9, phone: self.phone_at(stamp.nanos), fix };
             let pose = self.estimator.frame(&input);
             self.send(out, &header, pose)?;
             // Orientations older than this frame's neighbours are no longer needed.

@@ -662,6 +662,16 @@ impl Estimator {
 mod tests {
     use super::*;
 
+    /// The estimator the tests vary: 100 samples, a 2 px inlier threshold, no gate.
+    const ESTIMATOR: Estimator = Estimator {
+        iterations: 100,
+        inlier_px: 2.0,
+        seed: 1,
+        measure_offset: false,
+        skew_before: SkewFit::Held,
+        surprise_m: f64::INFINITY,
+    };
+
     const CAMERA: Camera = Camera {
         f: 700.0,
         cu: 600.0,
@@ -718,14 +728,7 @@ mod tests {
     fn recovers_a_car_like_motion_despite_outliers() {
         let motion = car_like_motion();
         let all = scene(&motion, 40);
-        let estimator = Estimator {
-            iterations: 100,
-            inlier_px: 2.0,
-            seed: 1,
-            measure_offset: false,
-            skew_before: SkewFit::Held,
-            surprise_m: f64::INFINITY,
-        };
+        let estimator = ESTIMATOR;
         let found = estimator.estimate(&CAMERA, &all, Isometry3::identity()).unwrap();
         let error = found.transform * motion.inverse();
         assert!(error.translation.vector.norm() < 0.01, "translation error {}", error.translation.vector.norm());
@@ -743,14 +746,7 @@ mod tests {
             scene(&motion, 0).into_iter().take(80).chain(scene(&leap, 0).into_iter().skip(80)).collect();
         let prior = scaled(&motion, 0.9);
         let found = |surprise_m| {
-            let estimator = Estimator {
-                iterations: 100,
-                inlier_px: 2.0,
-                seed: 1,
-                measure_offset: false,
-                skew_before: SkewFit::Held,
-                surprise_m,
-            };
+            let estimator = Estimator { surprise_m, ..ESTIMATOR };
             estimator.estimate(&CAMERA, &all, prior).unwrap()
         };
         let (gated, free) = (found(0.5 + prior.translation.vector.norm()), found(f64::INFINITY));
@@ -784,14 +780,7 @@ mod tests {
         // Right images 40% and 70% of a frame late while a car drives 0.3 m a frame (9 m/s at 30 fps).
         let (motion, skew) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: Some(0.7) });
         let observed = skewed_scene(&motion, skew);
-        let estimator = Estimator {
-            iterations: 100,
-            inlier_px: 2.0,
-            seed: 1,
-            measure_offset: false,
-            skew_before: SkewFit::Held,
-            surprise_m: f64::INFINITY,
-        };
+        let estimator = ESTIMATOR;
         // The prediction VO starts from: the last frame's motion, 10% off.
         let prior = scaled(&motion, 0.9);
         let error_with = |camera: Camera| {
@@ -818,14 +807,7 @@ mod tests {
         let camera = Camera { skew: Skew { before: 0.3, now: None }, ..CAMERA };
         let expected = Frames::new(&camera, motion);
         let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
-        let estimator = |skew_before| Estimator {
-            iterations: 100,
-            inlier_px: 2.0,
-            seed: 1,
-            measure_offset: false,
-            skew_before,
-            surprise_m: f64::INFINITY,
-        };
+        let estimator = |skew_before| Estimator { skew_before, ..ESTIMATOR };
         let translation_error = |found: &Motion| (found.transform * motion.inverse()).translation.vector.norm();
         let held = estimator(SkewFit::Held).estimate(&camera, &all, motion).unwrap();
         assert_eq!(held.skew_before, None);
@@ -906,14 +888,7 @@ mod tests {
         let camera = Camera { skew: Skew { before: 3e3, now: Some(-3e3) }, ..CAMERA };
         let expected = Frames::new(&camera, Isometry3::identity());
         let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
-        let estimator = Estimator {
-            iterations: 100,
-            inlier_px: 2.0,
-            seed: 1,
-            measure_offset: true,
-            skew_before: SkewFit::Held,
-            surprise_m: f64::INFINITY,
-        };
+        let estimator = Estimator { measure_offset: true, ..ESTIMATOR };
         if let Some(found) = estimator.estimate(&camera, &all, Isometry3::identity()) {
             assert!(found.transform.to_homogeneous().iter().all(|v| v.is_finite()), "{}", found.transform);
         }
@@ -931,14 +906,7 @@ mod tests {
     #[test]
     fn too_few_points_is_no_motion() {
         let all = scene(&Isometry3::identity(), 0);
-        let estimator = Estimator {
-            iterations: 10,
-            inlier_px: 2.0,
-            seed: 1,
-            measure_offset: false,
-            skew_before: SkewFit::Held,
-            surprise_m: f64::INFINITY,
-        };
+        let estimator = Estimator { iterations: 10, ..ESTIMATOR };
         assert!(estimator.estimate(&CAMERA, &all[..2], Isometry3::identity()).is_none());
     }
 
@@ -948,14 +916,7 @@ mod tests {
         let truth = Camera { disparity_offset: 0.3, ..CAMERA };
         let motion = car_like_motion();
         let all = scene_through(&truth, &motion, 0);
-        let estimator = Estimator {
-            iterations: 100,
-            inlier_px: 2.0,
-            seed: 1,
-            measure_offset: true,
-            skew_before: SkewFit::Held,
-            surprise_m: f64::INFINITY,
-        };
+        let estimator = Estimator { measure_offset: true, ..ESTIMATOR };
         let found = estimator.estimate(&CAMERA, &all, Isometry3::identity()).unwrap();
         let (offset, variance) = found.disparity_offset.unwrap();
         assert!(
