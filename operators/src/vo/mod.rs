@@ -680,8 +680,7 @@ impl Odometry {
                 surprise_m: if gated { SURPRISE_FLOOR_M + prior.translation.vector.norm() } else { f64::INFINITY },
                 ..self.estimator
             };
-            let plausible =
-                |m: &Motion| (m.transform.translation.vector - prior.translation.vector).norm() <= estimator.surprise_m;
+            let plausible = |m: &Motion| estimator.admits(&m.transform, &prior);
             let estimate = |camera: &Camera, placed_under: Isometry3<f64>| {
                 let expected = Frames::new(camera, placed_under);
                 let correspondences: Vec<Correspondence> =

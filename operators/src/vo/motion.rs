@@ -574,6 +574,11 @@ pub fn refine(
 }
 
 impl Estimator {
+    /// Whether `motion` lands within [`Estimator::surprise_m`] of `prior`'s translation.
+    pub fn admits(&self, motion: &Isometry3<f64>, prior: &Isometry3<f64>) -> bool {
+        (motion.translation.vector - prior.translation.vector).norm() <= self.surprise_m
+    }
+
     /// The motion that most correspondences agree with, refined on all of
     /// them; `prior` (e.g. the last frame's motion) seeds every sample.
     pub fn estimate(&self, camera: &Camera, all: &[Correspondence], prior: Isometry3<f64>) -> Option<Motion> {
@@ -598,9 +603,7 @@ impl Estimator {
                     break s;
                 }
             };
-            let Some(t) = refine(camera, all, &sample, prior, 12, 0.0)
-                .filter(|t| (t.translation.vector - prior.translation.vector).norm() <= self.surprise_m)
-            else {
+            let Some(t) = refine(camera, all, &sample, prior, 12, 0.0).filter(|t| self.admits(t, &prior)) else {
                 continue;
             };
             let inliers = inliers_of(&t);
