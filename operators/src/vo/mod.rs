@@ -27,7 +27,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use self::motion::{
-    Camera, Correspondence, Estimator, Frames, Motion, Observation, Skew, SkewFit, scaled, turn_between,
+    Camera, Correspondence, Estimator, Frames, Motion, Observation, RightNow, Skew, SkewFit, scaled, turn_between,
 };
 use self::offset::OffsetEstimate;
 use self::skew::{PairSkew, RowShift, SkewEstimate};
@@ -269,6 +269,7 @@ impl BuiltinOperator for StereoVo {
             last_synchronised: false,
             last_skew_ns: 0,
             lost_streak: 0,
+            unrevised: None,
         })))
     }
 }
@@ -325,6 +326,16 @@ struct Odometry {
     last_skew_ns: i64,
     /// Lost frames in a row.
     lost_streak: u32,
+    /// The last motion found without its pair's right image, to be revised with it.
+    unrevised: Option<Estimated>,
+}
+
+/// A motion estimated, with what it was estimated from.
+struct Estimated {
+    /// The cameras as the estimate placed them (the previous pair's skew as adjusted).
+    camera: Camera,
+    correspondences: Vec<Correspondence>,
+    motion: Motion,
 }
 
 /// The median of `values` (0 for none).
@@ -371,6 +382,8 @@ struct Outcome {
     skew_ns: i64,
     /// The images' estimate of the previous pair's skew.
     previous_skew: Option<PairSkew>,
+    /// The previous frame's motion as found and as revised with its pair's right image.
+    revised: Option<(Isometry3<f64>, Isometry3<f64>)>,
 }
 
 /// Whether a right match is on the row its left point's skewed pair predicts: the left row
@@ -657,6 +670,7 @@ impl Odometry {
             inliers: 0,
             skew_ns,
             previous_skew: None,
+            revised: None,
         };
         let mut skew_by_motion = None;
         let mut next = matches.fresh;
@@ -668,9 +682,10 @@ impl Odometry {
         let both = std::mem::replace(&mut self.last_synchronised, synchronised) && synchronised;
         if self.previous.is_some() {
             // A skewed right image lies beyond this frame's interval, where only extrapolation
-            // would place it: it counts next frame, as the previous pair.
+            // would place it: it counts next frame, as the previous pair, and this frame's motion
+            // is revised with it then.
             let counts = self.config.skew == SkewSource::Ignored || synchronised;
-            camera.skew.now = counts.then(|| time.of_interval(skew_ns));
+            camera.skew.now = if counts { RightNow::Along(time.of_interval(skew_ns)) } else { RightNow::LeftOut };
             // While the velocity is fresh, a motion far off its prediction is a blow-up, not
             // the rig (the pedestrian's or the car's acceleration moves a frame by centimetres).
             let gated = self.velocity.is_some() && self.lost_streak < self.config.coast_frames;
@@ -685,39 +700,42 @@ impl Odometry {
                 let expected = Frames::new(camera, placed_under);
                 let correspondences: Vec<Correspondence> =
                     pairs.iter().map(|(before, now)| Correspondence::new(&expected, *before, now.at)).collect();
-                estimator.estimate(camera, &correspondences, placed_under)
+                let motion = estimator.estimate(camera, &correspondences, placed_under)?;
+                // Where the motion adjusted the previous pair's skew, its cameras sit there.
+                let mut camera = *camera;
+                if let (SkewFit::Adjusted(..), Some((fraction, _))) = (estimator.skew_before, motion.skew_before) {
+                    camera.skew.before = fraction;
+                }
+                Some(Estimated { camera, correspondences, motion })
             };
-            let mut motion = estimate(&camera, prior);
+            let mut estimated = estimate(&camera, prior);
             // A skewed pair's points lie where its right camera was, which the motion (and an
             // adjusted skew) moves: placed under the prior they are off by its error, placed
             // again under what was found they tell it better. Where placing and motion feed each
             // other (a pair nearly a frame late), the second estimate runs off and the first holds.
             if camera.skew.before != 0.0
-                && let Some(first) = &motion
+                && let Some(first) = &estimated
+                && let Some(again) =
+                    estimate(&first.camera, first.motion.transform).filter(|again| plausible(&again.motion))
             {
-                let mut placed = camera;
-                if let (SkewFit::Adjusted(..), Some((fraction, _))) = (estimator.skew_before, first.skew_before) {
-                    placed.skew.before = fraction;
-                }
-                if let Some(again) = estimate(&placed, first.transform).filter(|again| plausible(again)) {
-                    motion = Some(again);
-                }
+                estimated = Some(again);
             }
-            match motion {
+            let unrevised = self.unrevised.take();
+            match estimated.as_ref().map(|e| (&e.motion, &e.camera)) {
                 None => outcome.lost = Some("too few matches to estimate the motion"),
-                Some(m) if m.inliers.len() < self.config.min_inliers => {
+                Some((m, _)) if m.inliers.len() < self.config.min_inliers => {
                     outcome.inliers = m.inliers.len();
                     outcome.lost = Some("too few inliers");
                 }
-                Some(m) if m.transform.translation.vector.norm() > self.config.max_step_m => {
+                Some((m, _)) if m.transform.translation.vector.norm() > self.config.max_step_m => {
                     outcome.inliers = m.inliers.len();
                     outcome.lost = Some("implausible motion (above max_step_m)");
                 }
-                Some(m) if !plausible(&m) => {
+                Some((m, _)) if !plausible(m) => {
                     outcome.inliers = m.inliers.len();
                     outcome.lost = Some("implausible motion (far from the constant-velocity prediction)");
                 }
-                Some(m) => {
+                Some((m, placed)) => {
                     outcome.inliers = m.inliers.len();
                     outcome.motion = Some(m.transform);
                     if let Some((measured, variance)) = m.disparity_offset {
@@ -726,6 +744,17 @@ impl Odometry {
                     skew_by_motion = m.skew_before;
                     // Inliers carry on; outliers are dropped, fresh corners take their place.
                     next.extend(m.inliers.iter().map(|&i| pairs[i].1));
+                    outcome.revised = unrevised.and_then(|previous| {
+                        // The previous pair's right image lay beyond that frame's interval and
+                        // within this one, where this motion places it.
+                        let right_now = scaled(&m.transform, placed.skew.before);
+                        let found = previous.motion.transform;
+                        let (all, inliers) = (&previous.correspondences, &previous.motion.inliers);
+                        estimator.revise(&previous.camera, all, inliers, found, right_now).map(|r| (found, r))
+                    });
+                    if camera.skew.now == RightNow::LeftOut {
+                        self.unrevised = estimated;
+                    }
                 }
             }
         }
@@ -751,7 +780,7 @@ impl Transform for Odometry {
             cv: geometry.cv,
             baseline: geometry.baseline_m,
             disparity_offset: self.offset.value(),
-            skew: Skew { before: time.of_interval(self.last_skew_ns), now: None },
+            skew: Skew { before: time.of_interval(self.last_skew_ns), now: RightNow::LeftOut },
         };
         let (left_mat, right_mat) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
         let left = self.tracker.pyramid(&left_mat)?;
@@ -773,7 +802,9 @@ impl Transform for Odometry {
             Some(m) => {
                 self.velocity = Some((m, dt));
                 self.lost_streak = 0;
-                m
+                // The previous pose was placed by the motion as first found: replaced by its
+                // revision, through this frame's step, so that the motions still add up.
+                outcome.revised.map_or(m, |(found, revised)| m * revised * found.inverse())
             }
             None => {
                 // Start afresh from this frame's corners; the rig is assumed to keep moving for a while.

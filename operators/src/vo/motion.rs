@@ -42,14 +42,26 @@ pub struct Camera {
 pub struct Skew {
     /// The previous pair's.
     pub before: f64,
-    /// The current pair's; `None` while it is not known (it is read off the next frame's
-    /// rows): the current right image is then left out of the motion's estimate.
-    pub now: Option<f64>,
+    /// The current pair's right camera.
+    pub now: RightNow,
+}
+
+/// Where the current pair's right camera is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RightNow {
+    /// Moved along the motion by this fraction of the frame interval (0: with the left one).
+    Along(f64),
+    /// Not known: its skew is read off the next frame's rows, and only extrapolation could
+    /// place it beyond the interval. The right image is left out of the motion's estimate.
+    LeftOut,
+    /// Where the next frame's motion put it (points from the left camera's axes to its axes
+    /// at the right image's time): the right image counts, and does not move with this motion.
+    Placed(Isometry3<f64>),
 }
 
 impl Default for Skew {
     fn default() -> Self {
-        Self { before: 0.0, now: Some(0.0) }
+        Self { before: 0.0, now: RightNow::Along(0.0) }
     }
 }
 
@@ -168,7 +180,11 @@ impl Frames {
     /// The cameras under `motion`, placed by `camera`'s skew.
     pub fn new(camera: &Camera, motion: Isometry3<f64>) -> Self {
         let shift = |fraction: f64| (fraction != 0.0).then(|| scaled(&motion, fraction));
-        let right_now = camera.skew.now.and_then(shift);
+        let right_now = match camera.skew.now {
+            RightNow::Along(fraction) => shift(fraction),
+            RightNow::LeftOut => None,
+            RightNow::Placed(placed) => Some(placed),
+        };
         Self { camera: *camera, motion, right_before: shift(camera.skew.before), right_now }
     }
 
@@ -186,14 +202,17 @@ impl Frames {
         self.camera.project_pair(&p, &self.right_now.map_or(p, |shift| shift * p))
     }
 
-    /// [`Frames::now`] and its derivatives; with the current skew not known, the right
+    /// [`Frames::now`] and its derivatives; with the current right image left out, the right
     /// column neither moves nor counts.
     fn sight_now(&self, x: &Point3<f64>) -> Option<Sighting> {
         let p = self.motion * x;
         let rotation = self.motion.rotation.to_rotation_matrix().into_inner();
-        let mut sighting =
-            self.sight(p, rotation, perturbation(&p), self.right_now.as_ref(), self.camera.skew.now.unwrap_or(0.0))?;
-        if self.camera.skew.now.is_none() {
+        let fraction = match self.camera.skew.now {
+            RightNow::Along(fraction) => fraction,
+            RightNow::LeftOut | RightNow::Placed(_) => 0.0,
+        };
+        let mut sighting = self.sight(p, rotation, perturbation(&p), self.right_now.as_ref(), fraction)?;
+        if self.camera.skew.now == RightNow::LeftOut {
             sighting.by_point.set_row(2, &RowVector3::zeros());
             sighting.by_motion.set_row(2, &RowVector6::zeros());
             (sighting.by_offset, sighting.by_skew) = (0.0, 0.0);
@@ -202,10 +221,10 @@ impl Frames {
     }
 
     /// What the current pair's observation `o` differs from its sighting `q` by: the right
-    /// column counts only when the current skew is known.
+    /// column counts unless the right image is left out.
     fn residual_now(&self, o: &Observation, q: &Observation) -> Vector3<f64> {
         let mut r = residual(o, q);
-        if self.camera.skew.now.is_none() {
+        if self.camera.skew.now == RightNow::LeftOut {
             r[2] = 0.0;
         }
         r
@@ -444,7 +463,7 @@ pub fn refine_jointly(
             let (r0, r1) = (residual(&c.before, &before.observation), frames.residual_now(&c.now, &now.observation));
             let (w0, w1) = (huber(&r0, huber_px), huber(&r1, huber_px));
             (squared, used) = (squared + w0 * r0.norm_squared() + w1 * r1.norm_squared(), used + 1);
-            coordinates += if camera.skew.now.is_some() { 6 } else { 5 };
+            coordinates += if camera.skew.now == RightNow::LeftOut { 5 } else { 6 };
             let by_parameters = points[k].jacobian();
             let (j0, j1) = (before.by_point * by_parameters, now.by_point * by_parameters);
             let (jt0, jt1) = (joint_jacobian(&before, true), joint_jacobian(&now, false));
@@ -579,6 +598,24 @@ impl Estimator {
         (motion.translation.vector - prior.translation.vector).norm() <= self.surprise_m
     }
 
+    /// The previous frame's motion, `found` without its pair's right image (which lay beyond
+    /// that frame's interval), again with the image placed by this frame's motion
+    /// (`right_now`): a two-frame adjustment on the same inliers. `None` where the adjustment
+    /// fails or lands outside the gate.
+    pub fn revise(
+        &self,
+        camera: &Camera,
+        all: &[Correspondence],
+        inliers: &[usize],
+        found: Isometry3<f64>,
+        right_now: Isometry3<f64>,
+    ) -> Option<Isometry3<f64>> {
+        let camera = Camera { skew: Skew { now: RightNow::Placed(right_now), ..camera.skew }, ..*camera };
+        refine_jointly(&camera, all, inliers, found, 6, self.inlier_px, Freed::default())
+            .map(|adjusted| adjusted.transform)
+            .filter(|revised| self.admits(revised, &found))
+    }
+
     /// The motion that most correspondences agree with, refined on all of
     /// them; `prior` (e.g. the last frame's motion) seeds every sample.
     pub fn estimate(&self, camera: &Camera, all: &[Correspondence], prior: Isometry3<f64>) -> Option<Motion> {
@@ -681,7 +718,7 @@ mod tests {
         cv: 180.0,
         baseline: 0.54,
         disparity_offset: 0.0,
-        skew: Skew { before: 0.0, now: Some(0.0) },
+        skew: Skew { before: 0.0, now: RightNow::Along(0.0) },
     };
 
     /// 1 m forward and a 2° turn: the previous frame's points come 1 m closer.
@@ -763,7 +800,11 @@ mod tests {
     /// 200 points seen by pairs whose right images were taken `skew` of the frame interval
     /// after their left ones, while the rig moved by `motion` in each interval.
     fn skewed_scene(motion: &Isometry3<f64>, skew: Skew) -> Vec<(Observation, Observation)> {
-        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        skewed_scene_drawn(motion, skew, 11)
+    }
+
+    fn skewed_scene_drawn(motion: &Isometry3<f64>, skew: Skew, seed: u64) -> Vec<(Observation, Observation)> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let truth = Frames::new(&Camera { skew, ..CAMERA }, *motion);
         std::iter::repeat_with(|| {
             let point =
@@ -781,7 +822,7 @@ mod tests {
     #[test]
     fn the_skew_of_unsynchronised_pairs_costs_no_accuracy_once_modelled() {
         // Right images 40% and 70% of a frame late while a car drives 0.3 m a frame (9 m/s at 30 fps).
-        let (motion, skew) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: Some(0.7) });
+        let (motion, skew) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: RightNow::Along(0.7) });
         let observed = skewed_scene(&motion, skew);
         let estimator = ESTIMATOR;
         // The prediction VO starts from: the last frame's motion, 10% off.
@@ -797,17 +838,40 @@ mod tests {
         assert!(aware < 0.005, "translation error {aware} m with the skew modelled");
         assert!(aware * 10.0 < blind, "{aware} m modelled, {blind} m as if synchronised");
         // The current skew not known yet: its right image left out, the left one still pins the motion.
-        let unseen = error_with(Camera { skew: Skew { now: None, ..skew }, ..CAMERA });
+        let unseen = error_with(Camera { skew: Skew { now: RightNow::LeftOut, ..skew }, ..CAMERA });
         assert!(unseen < 0.01, "translation error {unseen} m without the current right image");
+    }
+
+    #[test]
+    fn the_next_motion_places_the_right_image_the_estimate_left_out() {
+        // A walker's step, and the next frame turning otherwise (the gait): the current right
+        // image, 70% of a frame late, lies in the next interval.
+        let motion = Isometry3::from_parts(
+            Translation3::new(0.002, -0.003, -0.05),
+            UnitQuaternion::from_euler_angles(0.004, 0.003, -0.002),
+        );
+        let next = Isometry3::from_parts(motion.translation, UnitQuaternion::from_euler_angles(-0.004, -0.003, 0.002));
+        let right_now = scaled(&next, 0.7);
+        let observed = skewed_scene(&motion, Skew { before: 0.4, now: RightNow::Placed(right_now) });
+        let camera = Camera { skew: Skew { before: 0.4, now: RightNow::LeftOut }, ..CAMERA };
+        let expected = Frames::new(&camera, motion);
+        let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
+        let found = ESTIMATOR.estimate(&camera, &all, motion).unwrap();
+        let revise = |right_now| ESTIMATOR.revise(&camera, &all, &found.inliers, found.transform, right_now).unwrap();
+        let error = |t: Isometry3<f64>| (t * motion.inverse()).translation.vector.norm();
+        let (revised, misplaced) = (error(revise(right_now)), error(revise(scaled(&motion, 0.7))));
+        assert!(revised < 0.001, "translation error {revised} m revised");
+        // The right image counts: placed by this motion rather than the next, it pulls the motion off.
+        assert!(misplaced > 3.0 * revised, "{misplaced} m misplaced, {revised} m placed by the next motion");
     }
 
     #[test]
     fn the_previous_pairs_skew_is_read_off_the_disparities() {
         // Right images 40% of a frame late while a car drives 0.3 m and turns 0.6° a frame; the
         // rows put the previous pair's skew at 30%, give or take 20%.
-        let (motion, truth) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: Some(0.7) });
+        let (motion, truth) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: RightNow::Along(0.7) });
         let observed = skewed_scene(&motion, truth);
-        let camera = Camera { skew: Skew { before: 0.3, now: None }, ..CAMERA };
+        let camera = Camera { skew: Skew { before: 0.3, now: RightNow::LeftOut }, ..CAMERA };
         let expected = Frames::new(&camera, motion);
         let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
         let estimator = |skew_before| Estimator { skew_before, ..ESTIMATOR };
@@ -887,8 +951,8 @@ mod tests {
     #[test]
     fn a_wild_skew_gives_a_finite_motion_or_none() {
         // A driver's stamp seconds off: the skew is thousands of frame intervals.
-        let observed = skewed_scene(&scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: Some(0.7) });
-        let camera = Camera { skew: Skew { before: 3e3, now: Some(-3e3) }, ..CAMERA };
+        let observed = skewed_scene(&scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: RightNow::Along(0.7) });
+        let camera = Camera { skew: Skew { before: 3e3, now: RightNow::Along(-3e3) }, ..CAMERA };
         let expected = Frames::new(&camera, Isometry3::identity());
         let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
         let estimator = Estimator { measure_offset: true, ..ESTIMATOR };
