@@ -380,10 +380,10 @@ fn huber(r: &Vector3<f64>, huber_px: f64) -> f64 {
 
 /// A step of the joint parameters: the motion's left perturbation (ω, τ), the disparity
 /// offset, the previous pair's skew.
-type JointStep = SVector<f64, 8>;
+type JointStep = SVector<f64, JOINT>;
 
 /// The derivative of a projection (ul, v, ur) with respect to the joint parameters.
-type JointJacobian = SMatrix<f64, 3, 8>;
+type JointJacobian = SMatrix<f64, 3, JOINT>;
 
 /// A point's part of the normal equations: its 3x3 block inverted, its coupling to the joint parameters, its gradient.
 type PointBlock = (Matrix3<f64>, JointJacobian, Vector3<f64>);
@@ -391,6 +391,8 @@ type PointBlock = (Matrix3<f64>, JointJacobian, Vector3<f64>);
 /// Where the disparity offset and the previous pair's skew sit among the joint parameters.
 const OFFSET: usize = 6;
 const SKEW_BEFORE: usize = 7;
+const RIGHT_NOW_SHIFT: usize = 8;
+const JOINT: usize = 9;
 
 /// What a joint adjustment may change besides the motion and the points.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -400,6 +402,9 @@ pub struct Freed {
     /// The previous pair's skew, from a prior (fraction of this frame's interval, variance):
     /// what its rows say.
     pub skew_before: Option<(f64, f64)>,
+    /// A shift of the current right image's columns alone: placed by another motion, it is off
+    /// by that motion's error, whose turn shifts its columns alike.
+    pub right_now_shift: bool,
 }
 
 /// How much further off the adjustment's measurement of a pair's skew is than its residuals
@@ -443,13 +448,15 @@ pub fn refine_jointly(
 ) -> Option<Adjusted> {
     let (mut t, mut camera) = (start, *camera);
     let mut points: Vec<InverseDepth> = chosen.iter().map(|&i| InverseDepth::of(&all[i].point)).collect();
-    let held: Vec<usize> = [(OFFSET, freed.offset), (SKEW_BEFORE, freed.skew_before.is_some())]
-        .into_iter()
-        .filter_map(|(index, free)| (!free).then_some(index))
-        .collect();
+    let held: Vec<usize> =
+        [(OFFSET, freed.offset), (SKEW_BEFORE, freed.skew_before.is_some()), (RIGHT_NOW_SHIFT, freed.right_now_shift)]
+            .into_iter()
+            .filter_map(|(index, free)| (!free).then_some(index))
+            .collect();
     let mut variances = JointStep::from_element(f64::NAN);
+    let mut right_now_shift = 0.0;
     for _ in 0..steps {
-        let mut s = SMatrix::<f64, 8, 8>::zeros();
+        let mut s = SMatrix::<f64, JOINT, JOINT>::zeros();
         let mut b = JointStep::zeros();
         let (mut squared, mut used, mut coordinates) = (0.0, 0usize, 0usize);
         let mut blocks: Vec<Option<PointBlock>> = Vec::with_capacity(points.len());
@@ -460,7 +467,9 @@ pub fn refine_jointly(
                 blocks.push(None);
                 continue;
             };
-            let (r0, r1) = (residual(&c.before, &before.observation), frames.residual_now(&c.now, &now.observation));
+            let (r0, mut r1) =
+                (residual(&c.before, &before.observation), frames.residual_now(&c.now, &now.observation));
+            r1[2] -= now.by_offset * right_now_shift;
             let (w0, w1) = (huber(&r0, huber_px), huber(&r1, huber_px));
             (squared, used) = (squared + w0 * r0.norm_squared() + w1 * r1.norm_squared(), used + 1);
             coordinates += if camera.skew.now == RightNow::LeftOut { 5 } else { 6 };
@@ -478,7 +487,7 @@ pub fn refine_jointly(
             blocks.push(Some((inverse, hpt, gp)));
         }
         // Residual variance per coordinate: each point's coordinates less its 3 and the shared ones.
-        let dof = coordinates.saturating_sub(3 * used + 8 - held.len()).max(1) as f64;
+        let dof = coordinates.saturating_sub(3 * used + JOINT - held.len()).max(1) as f64;
         let noise2 = squared / dof;
         if let Some((mean, variance)) = freed.skew_before {
             // The prior weighs against the adjustment's own measurement of the skew, whose error
@@ -489,7 +498,7 @@ pub fn refine_jointly(
         }
         // A held parameter's row says only that it stays.
         for &index in &held {
-            s.set_row(index, &SMatrix::<f64, 1, 8>::zeros());
+            s.set_row(index, &SMatrix::<f64, 1, JOINT>::zeros());
             s.set_column(index, &JointStep::zeros());
             s[(index, index)] = 1.0;
             b[index] = 0.0;
@@ -501,6 +510,7 @@ pub fn refine_jointly(
         t = stepped(t, &delta.fixed_rows::<6>(0).into_owned())?;
         camera.disparity_offset += delta[OFFSET];
         camera.skew.before += delta[SKEW_BEFORE];
+        right_now_shift += delta[RIGHT_NOW_SHIFT];
         for (x, block) in points.iter_mut().zip(&blocks) {
             if let Some((inverse, hpt, gp)) = block {
                 x.step(&(inverse * (gp - hpt * delta)));
@@ -555,6 +565,8 @@ fn joint_jacobian(sighting: &Sighting, previous_pair: bool) -> JointJacobian {
     j[(2, OFFSET)] = sighting.by_offset;
     if previous_pair {
         j[(2, SKEW_BEFORE)] = sighting.by_skew;
+    } else {
+        j[(2, RIGHT_NOW_SHIFT)] = sighting.by_offset;
     }
     j
 }
@@ -611,7 +623,9 @@ impl Estimator {
         right_now: Isometry3<f64>,
     ) -> Option<Isometry3<f64>> {
         let camera = Camera { skew: Skew { now: RightNow::Placed(right_now), ..camera.skew }, ..*camera };
-        refine_jointly(&camera, all, inliers, found, 6, self.inlier_px, Freed::default())
+        // This motion's turn error shifts the right image's columns alike: free, it does not pass on.
+        let freed = Freed { right_now_shift: true, ..Freed::default() };
+        refine_jointly(&camera, all, inliers, found, 6, self.inlier_px, freed)
             .map(|adjusted| adjusted.transform)
             .filter(|revised| self.admits(revised, &found))
     }
@@ -665,7 +679,7 @@ impl Estimator {
                 _ => None,
             };
             let adjust = |skew_before| {
-                refine_jointly(camera, all, &inliers, t, 6, self.inlier_px, Freed { skew_before, offset: false })
+                refine_jointly(camera, all, &inliers, t, 6, self.inlier_px, Freed { skew_before, ..Freed::default() })
             };
             // Where the skew cannot be told (the adjustment degenerate), it is held; where the
             // adjustment diverges (a far point's step throws the rest behind the cameras), the
@@ -863,6 +877,25 @@ mod tests {
         assert!(revised < 0.001, "translation error {revised} m revised");
         // The right image counts: placed by this motion rather than the next, it pulls the motion off.
         assert!(misplaced > 3.0 * revised, "{misplaced} m misplaced, {revised} m placed by the next motion");
+        // The next motion's turn 3 mrad off: its column shift is freed, so the revised turn
+        // takes little of it.
+        let turned_off =
+            Isometry3::from_parts(next.translation, UnitQuaternion::from_euler_angles(0.0, 0.003, 0.0) * next.rotation);
+        let placed_off = scaled(&turned_off, 0.7);
+        let turn_error = |t: Isometry3<f64>| (t * motion.inverse()).rotation.angle();
+        let freed = turn_error(revise(placed_off));
+        let camera_off = Camera { skew: Skew { now: RightNow::Placed(placed_off), ..camera.skew }, ..camera };
+        let held = refine_jointly(
+            &camera_off,
+            &all,
+            &found.inliers,
+            found.transform,
+            6,
+            ESTIMATOR.inlier_px,
+            Freed::default(),
+        );
+        let held = turn_error(held.unwrap().transform);
+        assert!(freed * 2.0 < held, "turn error {freed} rad with the shift freed, {held} rad held");
     }
 
     #[test]
