@@ -379,7 +379,7 @@ fn huber(r: &Vector3<f64>, huber_px: f64) -> f64 {
 }
 
 /// A step of the joint parameters: the motion's left perturbation (ω, τ), the disparity
-/// offset, the previous pair's skew.
+/// offset, the previous pair's skew, the current right image's column shift.
 type JointStep = SVector<f64, JOINT>;
 
 /// The derivative of a projection (ul, v, ur) with respect to the joint parameters.
@@ -388,7 +388,8 @@ type JointJacobian = SMatrix<f64, 3, JOINT>;
 /// A point's part of the normal equations: its 3x3 block inverted, its coupling to the joint parameters, its gradient.
 type PointBlock = (Matrix3<f64>, JointJacobian, Vector3<f64>);
 
-/// Where the disparity offset and the previous pair's skew sit among the joint parameters.
+/// Where the disparity offset, the previous pair's skew and the current right image's column
+/// shift sit among the joint parameters, and how many there are.
 const OFFSET: usize = 6;
 const SKEW_BEFORE: usize = 7;
 const RIGHT_NOW_SHIFT: usize = 8;
