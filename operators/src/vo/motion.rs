@@ -815,11 +815,7 @@ mod tests {
     /// 200 points seen by pairs whose right images were taken `skew` of the frame interval
     /// after their left ones, while the rig moved by `motion` in each interval.
     fn skewed_scene(motion: &Isometry3<f64>, skew: Skew) -> Vec<(Observation, Observation)> {
-        skewed_scene_drawn(motion, skew, 11)
-    }
-
-    fn skewed_scene_drawn(motion: &Isometry3<f64>, skew: Skew, seed: u64) -> Vec<(Observation, Observation)> {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
         let truth = Frames::new(&Camera { skew, ..CAMERA }, *motion);
         std::iter::repeat_with(|| {
             let point =
