@@ -642,15 +642,15 @@ impl Odometry {
         let mut followed = self.follow(&camera, prior, left)?;
         let tracked = followed.len();
         let settling = self.settle_previous_skew(time, &mut camera, &mut followed);
+        let seen: Vec<_> = followed
+            .iter()
+            .map(|(t, p)| (Point2::new(t.at.ul, t.at.v), Point2::new(f64::from(p.x), f64::from(p.y))))
+            .collect();
         // No velocity yet to predict the motion: the left images' turn is the better guess (a
         // car's 35°/s in a frame is 1.2°, and a skewed pair's right camera turns with it).
         let prior = if self.velocity.is_some() {
             prior
         } else {
-            let seen: Vec<_> = followed
-                .iter()
-                .map(|(t, p)| (Point2::new(t.at.ul, t.at.v), Point2::new(f64::from(p.x), f64::from(p.y))))
-                .collect();
             turn_between(&camera, &seen).map_or(prior, |turn| Isometry3::from_parts(Translation3::identity(), turn))
         };
         let existing: Vec<Point2f> = followed.iter().map(|(_, p)| *p).collect();
@@ -709,6 +709,19 @@ impl Odometry {
                 Some(Estimated { camera, correspondences, motion })
             };
             let mut estimated = estimate(&camera, prior);
+            // Where the prediction missed a bump (the car's seed-22 frame 357: its turn 0.24° off
+            // in pitch and in yaw, the previous pair 98% of a frame late), no point fitted under
+            // it and the frame was lost: started from the left images' own turn, 188 did.
+            let inliers = |e: &Option<Estimated>| e.as_ref().map_or(0, |e| e.motion.inliers.len());
+            if self.velocity.is_some()
+                && inliers(&estimated) < self.config.min_inliers
+                && let Some(turn) = turn_between(&camera, &seen)
+            {
+                let again = estimate(&camera, Isometry3::from_parts(prior.translation, turn));
+                if inliers(&again) > inliers(&estimated) {
+                    estimated = again;
+                }
+            }
             // A skewed pair's points lie where its right camera was, which the motion (and an
             // adjusted skew) moves: placed under the prior they are off by its error, placed
             // again under what was found they tell it better. Where placing and motion feed each
