@@ -334,6 +334,8 @@ struct Odometry {
 struct Estimated {
     /// The cameras as the estimate placed them (the previous pair's skew as adjusted).
     camera: Camera,
+    /// How the estimate took the previous pair's skew (adjusted: as it left it).
+    skew_fit: SkewFit,
     correspondences: Vec<Correspondence>,
     motion: Motion,
 }
@@ -701,12 +703,14 @@ impl Odometry {
                 let correspondences: Vec<Correspondence> =
                     pairs.iter().map(|(before, now)| Correspondence::new(&expected, *before, now.at)).collect();
                 let motion = estimator.estimate(camera, &correspondences, placed_under)?;
-                // Where the motion adjusted the previous pair's skew, its cameras sit there.
-                let mut camera = *camera;
-                if let (SkewFit::Adjusted(..), Some((fraction, _))) = (estimator.skew_before, motion.skew_before) {
+                // Where the motion adjusted the previous pair's skew, its cameras sit there, and
+                // the revision adjusts it again from what this estimate made of it.
+                let (mut camera, mut skew_fit) = (*camera, estimator.skew_before);
+                if let (SkewFit::Adjusted(..), Some((fraction, variance))) = (skew_fit, motion.skew_before) {
                     camera.skew.before = fraction;
+                    skew_fit = SkewFit::Adjusted(fraction, variance);
                 }
-                Some(Estimated { camera, correspondences, motion })
+                Some(Estimated { camera, skew_fit, correspondences, motion })
             };
             let mut estimated = estimate(&camera, prior);
             // Where the prediction missed a bump (the car's seed-22 frame 357: its turn 0.24° off
@@ -763,6 +767,7 @@ impl Odometry {
                         let right_now = scaled(&m.transform, placed.skew.before);
                         let found = previous.motion.transform;
                         let (all, inliers) = (&previous.correspondences, &previous.motion.inliers);
+                        let estimator = Estimator { skew_before: previous.skew_fit, ..estimator };
                         estimator.revise(&previous.camera, all, inliers, found, right_now).map(|r| (found, r))
                     });
                     if camera.skew.now == RightNow::LeftOut {

@@ -613,8 +613,8 @@ impl Estimator {
 
     /// The previous frame's motion, `found` without its pair's right image (which lay beyond
     /// that frame's interval), again with the image placed by this frame's motion
-    /// (`right_now`): a two-frame adjustment on the same inliers. `None` where the adjustment
-    /// fails or lands outside the gate.
+    /// (`right_now`): a two-frame adjustment on the same inliers, with the skew fit that
+    /// frame's estimate had. `None` where the adjustment fails or lands outside the gate.
     pub fn revise(
         &self,
         camera: &Camera,
@@ -625,7 +625,13 @@ impl Estimator {
     ) -> Option<Isometry3<f64>> {
         let camera = Camera { skew: Skew { now: RightNow::Placed(right_now), ..camera.skew }, ..*camera };
         // This motion's turn error shifts the right image's columns alike: free, it does not pass on.
-        let freed = Freed { right_now_shift: true, ..Freed::default() };
+        // An adjusted skew of the previous pair is adjusted again: in a turn it shifts that pair's
+        // right columns alike, which the points' depths absorbed while this image was left out.
+        let skew_before = match self.skew_before {
+            SkewFit::Adjusted(mean, variance) => Some((mean, variance)),
+            _ => None,
+        };
+        let freed = Freed { right_now_shift: true, skew_before, ..Freed::default() };
         refine_jointly(&camera, all, inliers, found, 6, self.inlier_px, freed)
             .map(|adjusted| adjusted.transform)
             .filter(|revised| self.admits(revised, &found))
@@ -893,6 +899,30 @@ mod tests {
         );
         let held = turn_error(held.unwrap().transform);
         assert!(freed * 2.0 < held, "turn error {freed} rad with the shift freed, {held} rad held");
+    }
+
+    #[test]
+    fn the_revision_adjusts_the_previous_pairs_skew_again() {
+        // A car turning 0.7° a frame, the previous right image half a frame late and taken as
+        // 3% of a frame (1 ms) later still: in a turn that shifts its columns alike.
+        let motion = Isometry3::from_parts(
+            Translation3::new(0.0, 0.0, -0.27),
+            UnitQuaternion::from_euler_angles(0.0, 0.7f64.to_radians(), 0.0),
+        );
+        let right_now = scaled(&motion, 0.6);
+        let observed = skewed_scene(&motion, Skew { before: 0.5, now: RightNow::Placed(right_now) });
+        let camera = Camera { skew: Skew { before: 0.53, now: RightNow::LeftOut }, ..CAMERA };
+        let expected = Frames::new(&camera, motion);
+        let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
+        let found = ESTIMATOR.estimate(&camera, &all, motion).unwrap();
+        let revised = |skew_before| {
+            let estimator = Estimator { skew_before, ..ESTIMATOR };
+            estimator.revise(&camera, &all, &found.inliers, found.transform, right_now).unwrap()
+        };
+        let error = |t: Isometry3<f64>| (t * motion.inverse()).translation.vector.norm();
+        // What the rows said, as loosely as a vibrating rig's: 0.53 ± 0.05 of a frame.
+        let (held, adjusted) = (error(revised(SkewFit::Held)), error(revised(SkewFit::Adjusted(0.53, 0.05 * 0.05))));
+        assert!(adjusted * 2.0 < held, "translation error {adjusted} m adjusted again, {held} m held");
     }
 
     #[test]
