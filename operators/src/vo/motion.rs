@@ -836,6 +836,12 @@ mod tests {
         .collect()
     }
 
+    /// The correspondences of `observed` with their points placed by `camera` under `motion`.
+    fn placed(observed: &[(Observation, Observation)], camera: &Camera, motion: Isometry3<f64>) -> Vec<Correspondence> {
+        let expected = Frames::new(camera, motion);
+        observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect()
+    }
+
     #[test]
     fn the_skew_of_unsynchronised_pairs_costs_no_accuracy_once_modelled() {
         // Right images 40% and 70% of a frame late while a car drives 0.3 m a frame (9 m/s at 30 fps).
@@ -845,9 +851,7 @@ mod tests {
         // The prediction VO starts from: the last frame's motion, 10% off.
         let prior = scaled(&motion, 0.9);
         let error_with = |camera: Camera| {
-            let expected = Frames::new(&camera, prior);
-            let all: Vec<Correspondence> =
-                observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
+            let all = placed(&observed, &camera, prior);
             let found = estimator.estimate(&camera, &all, prior).unwrap();
             (found.transform * motion.inverse()).translation.vector.norm()
         };
@@ -871,8 +875,7 @@ mod tests {
         let right_now = scaled(&next, 0.7);
         let observed = skewed_scene(&motion, Skew { before: 0.4, now: RightNow::Placed(right_now) });
         let camera = Camera { skew: Skew { before: 0.4, now: RightNow::LeftOut }, ..CAMERA };
-        let expected = Frames::new(&camera, motion);
-        let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
+        let all = placed(&observed, &camera, motion);
         let found = ESTIMATOR.estimate(&camera, &all, motion).unwrap();
         let revise = |right_now| ESTIMATOR.revise(&camera, &all, &found.inliers, found.transform, right_now).unwrap();
         let error = |t: Isometry3<f64>| (t * motion.inverse()).translation.vector.norm();
@@ -912,8 +915,7 @@ mod tests {
         let right_now = scaled(&motion, 0.6);
         let observed = skewed_scene(&motion, Skew { before: 0.5, now: RightNow::Placed(right_now) });
         let camera = Camera { skew: Skew { before: 0.53, now: RightNow::LeftOut }, ..CAMERA };
-        let expected = Frames::new(&camera, motion);
-        let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
+        let all = placed(&observed, &camera, motion);
         let found = ESTIMATOR.estimate(&camera, &all, motion).unwrap();
         let revised = |skew_before| {
             let estimator = Estimator { skew_before, ..ESTIMATOR };
@@ -932,8 +934,7 @@ mod tests {
         let (motion, truth) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: RightNow::Along(0.7) });
         let observed = skewed_scene(&motion, truth);
         let camera = Camera { skew: Skew { before: 0.3, now: RightNow::LeftOut }, ..CAMERA };
-        let expected = Frames::new(&camera, motion);
-        let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
+        let all = placed(&observed, &camera, motion);
         let estimator = |skew_before| Estimator { skew_before, ..ESTIMATOR };
         let translation_error = |found: &Motion| (found.transform * motion.inverse()).translation.vector.norm();
         let held = estimator(SkewFit::Held).estimate(&camera, &all, motion).unwrap();
@@ -1013,8 +1014,7 @@ mod tests {
         // A driver's stamp seconds off: the skew is thousands of frame intervals.
         let observed = skewed_scene(&scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: RightNow::Along(0.7) });
         let camera = Camera { skew: Skew { before: 3e3, now: RightNow::Along(-3e3) }, ..CAMERA };
-        let expected = Frames::new(&camera, Isometry3::identity());
-        let all: Vec<Correspondence> = observed.iter().map(|(b, n)| Correspondence::new(&expected, *b, *n)).collect();
+        let all = placed(&observed, &camera, Isometry3::identity());
         let estimator = Estimator { measure_offset: true, ..ESTIMATOR };
         if let Some(found) = estimator.estimate(&camera, &all, Isometry3::identity()) {
             assert!(found.transform.to_homogeneous().iter().all(|v| v.is_finite()), "{}", found.transform);
