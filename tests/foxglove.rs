@@ -297,9 +297,12 @@ fn the_live_view_serves_foxglove_clients() {
              [nodes.log]\nop = \"debug.json\"\npath = \"sent.json\"\n\
              inputs.in0 = {{ from = \"rectify.stereo\", capacity = 64 }}\ninputs.in1 = \"fusion.pose\"\n"
         );
-    // Two viewers at once: both get everything. How many images come in the
-    // window depends on the machine's speed, so the second is held to the first.
-    let (viewers, _) = watch(dir.path(), &graph, port, &["", ""], Duration::ZERO, Duration::from_millis(2500));
+    // Two viewers at once, each listening until the run ends: both get every
+    // channel. How many images a viewer keeps up with depends on the
+    // machine's speed, so the second is held to the first.
+    let until_end = "--until-close";
+    let (viewers, _) =
+        watch(dir.path(), &graph, port, &[until_end, until_end], Duration::ZERO, Duration::from_secs(30));
     let images = |viewer: &Value| viewer["topics"]["/camera/left/image"]["count"].as_u64().unwrap_or(0);
     let (first, other) = (images(&viewers[0]), images(&viewers[1]));
     assert!(other > 0 && other * 2 >= first, "the second viewer got {other} images, the first {first}");

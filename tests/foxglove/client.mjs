@@ -6,8 +6,11 @@
 // written to DIR/<topic>.raw (slashes as _) for the test to compare.
 // With --stall it subscribes to everything and then reads nothing (the
 // socket paused), as a viewer that hangs: scripts/bench-live measures that.
+// With --until-close it prints as soon as the server closes the connection
+// (the run ended), MS being only the longest it waits: what it saw then is
+// all the run sent, however slow the machine.
 //
-//   node client.mjs ws://127.0.0.1:8765 MS [DIR] [--stall]
+//   node client.mjs ws://127.0.0.1:8765 MS [DIR] [--stall] [--until-close]
 import { writeFileSync } from "node:fs";
 import { join } from "node:path";
 
@@ -18,8 +21,10 @@ import WebSocket from "ws";
 
 const { FoxgloveClient } = wsProtocol;
 const SDK_SUBPROTOCOL = "foxglove.sdk.v1";
+const flags = ["--stall", "--until-close"];
 const stall = process.argv.includes("--stall");
-const [url, ms = "3000", dir] = process.argv.slice(2).filter((a) => a !== "--stall");
+const untilClose = process.argv.includes("--until-close");
+const [url, ms = "3000", dir] = process.argv.slice(2).filter((a) => !flags.includes(a));
 const summary = { advertised: [], topics: {}, tree: {}, first_message_ms: null };
 const started = Date.now();
 const channels = new Map();
@@ -109,6 +114,7 @@ function connect() {
   client.on("error", () => {});
   client.on("close", () => {
     if (summary.advertised.length === 0 && Date.now() - started < Number(ms)) setTimeout(connect, 100);
+    else if (untilClose) finish();
   });
   client.on("advertise", (advertised) => {
     for (const channel of advertised) {
@@ -131,9 +137,10 @@ function connect() {
   return ws;
 }
 
-const socket = connect();
-setTimeout(() => {
+function finish() {
   process.stdout.write(JSON.stringify(summary));
-  socket.terminate?.();
   process.exit(summary.errors ? 1 : 0);
-}, Number(ms));
+}
+
+connect();
+setTimeout(finish, Number(ms));
