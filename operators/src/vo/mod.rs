@@ -644,16 +644,19 @@ impl Odometry {
         let mut followed = self.follow(&camera, prior, left)?;
         let tracked = followed.len();
         let settling = self.settle_previous_skew(time, &mut camera, &mut followed);
-        let seen: Vec<_> = followed
-            .iter()
-            .map(|(t, p)| (Point2::new(t.at.ul, t.at.v), Point2::new(f64::from(p.x), f64::from(p.y))))
-            .collect();
+        // The left images' track pairs, for their own turn: only the first frame and a retry need them.
+        let seen = || -> Vec<_> {
+            followed
+                .iter()
+                .map(|(t, p)| (Point2::new(t.at.ul, t.at.v), Point2::new(f64::from(p.x), f64::from(p.y))))
+                .collect()
+        };
         // No velocity yet to predict the motion: the left images' turn is the better guess (a
         // car's 35°/s in a frame is 1.2°, and a skewed pair's right camera turns with it).
         let prior = if self.velocity.is_some() {
             prior
         } else {
-            turn_between(&camera, &seen).map_or(prior, |turn| Isometry3::from_parts(Translation3::identity(), turn))
+            turn_between(&camera, &seen()).map_or(prior, |turn| Isometry3::from_parts(Translation3::identity(), turn))
         };
         let existing: Vec<Point2f> = followed.iter().map(|(_, p)| *p).collect();
         // Detection costs as much as tracking: only when the tracks have thinned.
@@ -719,7 +722,7 @@ impl Odometry {
             let inliers = |e: &Option<Estimated>| e.as_ref().map_or(0, |e| e.motion.inliers.len());
             if self.velocity.is_some()
                 && inliers(&estimated) < self.config.min_inliers
-                && let Some(turn) = turn_between(&camera, &seen)
+                && let Some(turn) = turn_between(&camera, &seen())
             {
                 let again = estimate(&camera, Isometry3::from_parts(prior.translation, turn));
                 if inliers(&again) > inliers(&estimated) {
