@@ -30,7 +30,7 @@ use self::motion::{
     Camera, Correspondence, Estimator, Frames, Motion, Observation, RightNow, Skew, SkewFit, scaled, turn_between,
 };
 use self::offset::OffsetEstimate;
-use self::skew::{PairSkew, RowShift, SkewEstimate};
+use self::skew::{PairSkew, RowShift, RowsMeter, SkewEstimate};
 use self::tracker::{Pyramid, TrackerConfig};
 use crate::calib::StereoCalibration;
 use crate::cv::gray_mat;
@@ -258,6 +258,7 @@ impl BuiltinOperator for StereoVo {
         Ok(NodeImpl::Transform(Box::new(Odometry {
             offset: OffsetEstimate::new(self.disparity_offset_px),
             skew: SkewEstimate::default(),
+            rows: RowsMeter::default(),
             config: self,
             tracker,
             estimator,
@@ -314,6 +315,8 @@ struct Odometry {
     fallback: Option<StereoGeometry>,
     offset: OffsetEstimate,
     skew: SkewEstimate,
+    /// Reads the previous pair's skew off its rows.
+    rows: RowsMeter,
     previous: Option<Previous>,
     /// The left camera's pose in the first frame's axes.
     pose: Isometry3<f64>,
@@ -359,9 +362,10 @@ impl PairTime {
     }
 
     /// The skew `rows` measure over this frame interval, and its variance (ns, ns²).
-    fn measure(&self, rows: &[RowShift]) -> Option<(f64, f64)> {
+    fn measure(&self, meter: &mut RowsMeter, rows: &[RowShift]) -> Option<(f64, f64)> {
         let interval = self.interval_ns as f64;
-        skew::measure(rows)
+        meter
+            .measure(rows)
             .filter(|_| self.interval_ns > 0)
             .map(|m| (m.fraction * interval, m.variance * interval * interval))
     }
@@ -494,7 +498,7 @@ impl Odometry {
             RowShift::between(t.flow_px.unwrap_or(flow * ratio), flow, ratio, shift_px)
         };
         let rows: Vec<RowShift> = followed.iter().map(|(t, p)| path(t, p, f64::from(t.right_drop_px))).collect();
-        let settling = Settling { by_rows: time.measure(&rows), stamped_ns: previous.stamped_skew_ns };
+        let settling = Settling { by_rows: time.measure(&mut self.rows, &rows), stamped_ns: previous.stamped_skew_ns };
         if self.config.skew != SkewSource::Ignored && self.stamped(settling.stamped_ns).is_none() {
             camera.skew.before = time.of_interval(self.skew.estimate(settling.by_rows).round() as i64);
             let fraction = camera.skew.before;

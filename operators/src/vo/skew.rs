@@ -3,11 +3,13 @@
 //! clock offset). A rectified right image taken late shows each point on the
 //! row the image motion has carried it to by then: a track's right row lies
 //! on its left row's path to the next frame, the skew's fraction of the frame
-//! interval along ([`measure`]). Rows are the observable because they hold
+//! interval along ([`RowsMeter`]). Rows are the observable because they hold
 //! nothing else: a disparity mixes the skew with the depth. Forward motion
 //! spreads the rows away from the horizon and a walker's gait or a car's
 //! pitch moves them all, so a moving rig's rows pin its skew down, and a
-//! still one's skew does not matter. Each pair's measurement is folded with
+//! still one's skew does not matter. What the rows' paths share beyond their
+//! model (a car's vibration) is left to a shift common to the pair's rows, as
+//! large as the recent pairs have shown it. Each pair's measurement is folded with
 //! the cameras' slowly drifting offset ([`SkewEstimate`]), by how well each
 //! is known.
 
@@ -70,10 +72,17 @@ const LEAST_TRACKS: usize = 8;
 const LEAST_ROW_NOISE_PX: f64 = 0.05;
 
 /// How much further off a pair's measurement is than its rows' scatter says (standard
-/// deviations): the rows share one error, their path's model (a gait or a car's pitch is no
-/// parabola), so their mean is not as good as that of independent rows. Against the
-/// simulator's true skews the scatter's sigma was 8-17 times too small (median over a run).
-const ROWS_ERROR_PER_SCATTER: f64 = 8.0;
+/// deviations): the rows' mean is not as good as that of independent rows, their paths' model
+/// still missing some of what they share. Against the simulator's true skews, on the three
+/// default 20 s runs (not the seeds the results are reported on), the scatter's sigma was 2.2-2.4
+/// times too small (median over a run).
+const ROWS_ERROR_PER_SCATTER: f64 = 2.2;
+
+/// What the rows' common misfit is taken as before any pair has shown it, px: as good as free.
+const START_COMMON_PX: f64 = 1.0;
+
+/// How many pairs' worth that start is: a guess the first pairs overrule.
+const START_COMMON_PAIRS: f64 = 0.01;
 
 /// Tukey's biweight constant, in robust standard deviations: 95% efficiency
 /// on normal noise, and a row off by more (a mismatch) weighs nothing.
@@ -89,45 +98,102 @@ const STEP: f64 = 0.02;
 /// Gauss-Newton steps after the search, each at most [`STEP`].
 const REFINEMENTS: usize = 6;
 
-/// The skew that best explains the rows' shifts under [`RowShift::moved`],
-/// robustly (Tukey's biweight). A parabola is met twice by a row, so a local
-/// fit can settle on the wrong meeting: the whole range is searched first,
-/// then the best is refined by Gauss-Newton. `None` when too few tracks move
-/// vertically to tell.
-pub fn measure(rows: &[RowShift]) -> Option<Measurement> {
+/// Reads pairs' skews off their rows ([`RowsMeter::measure`]), learning how far the rows of
+/// a pair are off their paths' parabola together. That shared misfit is what a three-frame
+/// parabola cannot follow (a car's 4 and 9 Hz pitch is a period every 3-8 frames), and a pitch
+/// moves every row alike: read as skew, it was 2.2 ms RMS off the car's truth, with a +0.8 ms
+/// bias. So each pair's rows are given a common shift of their own, as large as the recent
+/// pairs' misfits have been: where the path is smooth (a walk) the shift is held near none and
+/// the rows' common motion measures the skew too; where it is not (the car) the skew is measured
+/// by how the shifts differ with the rows' rates, forward motion spreading the rows from the
+/// horizon.
+#[derive(Debug, Clone, Copy)]
+pub struct RowsMeter {
+    /// Mean square of the pairs' common misfit, px².
+    common: FadingMean,
+}
+
+impl Default for RowsMeter {
+    fn default() -> Self {
+        Self { common: FadingMean::new(START_COMMON_PX * START_COMMON_PX, 1.0 / START_COMMON_PAIRS, MEMORY_PAIRS) }
+    }
+}
+
+impl RowsMeter {
+    /// The skew that best explains the rows' shifts under [`RowShift::moved`] plus a common
+    /// shift, robustly (Tukey's biweight). A parabola is met twice by a row, so a local fit
+    /// can settle on the wrong meeting: the whole range is searched first, then the best is
+    /// refined by Gauss-Newton. `None` when too few tracks move vertically to tell.
+    pub fn measure(&mut self, rows: &[RowShift]) -> Option<Measurement> {
+        let (measurement, misfit_px) = fit(rows, self.common.value())?;
+        self.common.add(misfit_px * misfit_px, 1.0);
+        Some(measurement)
+    }
+}
+
+/// The skew of [`RowsMeter::measure`] with the common shift known to `common_variance` (px²)
+/// about none, and the rows' common misfit at that skew, px.
+fn fit(rows: &[RowShift], common_variance: f64) -> Option<(Measurement, f64)> {
     if rows.iter().filter(|r| r.flow_px.abs() >= LEAST_FLOW_PX).count() < LEAST_TRACKS {
         return None;
     }
-    let residuals = |fraction: f64| rows.iter().map(move |r| r.shift_px - r.moved(fraction));
+    let shifted = |fraction: f64| rows.iter().map(move |r| r.shift_px - r.moved(fraction));
+    let misfit = |fraction: f64| median(shifted(fraction).collect()).unwrap_or(0.0);
     let steps = (SEARCHED / STEP).round() as i32;
     let searched: Vec<f64> = (-steps..=steps).map(|i| f64::from(i) * STEP).collect();
-    // The rows' noise: their scatter about the skew that fits them best.
-    let scatter = |fraction: f64| median(residuals(fraction).map(f64::abs).collect()).unwrap_or(f64::INFINITY);
+    // The rows' noise: their scatter about the skew and common shift that fit them best.
+    let scatter = |fraction: f64| {
+        let common = misfit(fraction);
+        median(shifted(fraction).map(|r| (r - common).abs()).collect()).unwrap_or(f64::INFINITY)
+    };
     let least = searched.iter().map(|&f| scatter(f)).fold(f64::INFINITY, f64::min);
     let scale = (1.4826 * least).max(LEAST_ROW_NOISE_PX);
     let limit = TUKEY * scale;
+    let weight = |residual: f64| (1.0 - (residual / limit).powi(2)).max(0.0).powi(2);
+    // The common shift's prior, in rows' weights: a misfit is not known better than the mean
+    // of the rows' noise, so it is never held tighter than that.
+    let n = rows.len() as f64;
+    let held = (scale * scale / common_variance).min(n);
+    let kept = n / (n + held);
     let cost = |fraction: f64| -> f64 {
-        residuals(fraction).map(|r| 1.0 - (1.0 - (r / limit).powi(2).min(1.0)).powi(3)).sum()
+        let common = kept * misfit(fraction);
+        shifted(fraction).map(|r| 1.0 - (1.0 - ((r - common) / limit).powi(2).min(1.0)).powi(3)).sum()
     };
     let costs: Vec<(f64, f64)> = searched.iter().map(|&f| (cost(f), f)).collect();
     let mut fraction = costs.iter().min_by(|a, b| a.0.total_cmp(&b.0))?.1;
+    let mut common = kept * misfit(fraction);
     let mut information = 0.0;
     for _ in 0..REFINEMENTS {
-        let (mut along, mut across) = (0.0, 0.0);
-        for (r, residual) in rows.iter().zip(residuals(fraction)) {
-            let w = (1.0 - (residual / limit).powi(2)).max(0.0).powi(2);
+        // Normal equations in (skew, common shift), the shift's prior added to its own.
+        let (mut ss, mut s1, mut c1, mut sr, mut cr) = (0.0, 0.0, held, 0.0, -held * common);
+        for (r, shifted) in rows.iter().zip(shifted(fraction)) {
+            let residual = shifted - common;
+            let w = weight(residual);
             let slope = r.flow_px + 2.0 * fraction * r.bend_px;
-            along += w * slope * residual;
-            across += w * slope * slope;
+            ss += w * slope * slope;
+            s1 += w * slope;
+            c1 += w;
+            sr += w * slope * residual;
+            cr += w * residual;
         }
-        if across <= 0.0 {
+        let det = ss * c1 - s1 * s1;
+        if det.is_nan() || det <= 0.0 {
             return None;
         }
-        fraction += (along / across).clamp(-STEP, STEP);
-        information = across;
+        fraction += ((sr * c1 - s1 * cr) / det).clamp(-STEP, STEP);
+        common += (ss * cr - s1 * sr) / det;
+        // What the rows tell of the skew, the common shift left to them.
+        information = det / c1;
     }
+    let (mut total, mut weighted) = (0.0, 0.0);
+    for shifted in shifted(fraction) {
+        let w = weight(shifted - common);
+        total += w;
+        weighted += w * shifted;
+    }
+    let misfit_px = if total > 0.0 { weighted / total } else { 0.0 };
     let variance = (ROWS_ERROR_PER_SCATTER * scale).powi(2) / information;
-    Some(Measurement { fraction, variance }).filter(|m| m.fraction.is_finite())
+    Some((Measurement { fraction, variance }, misfit_px)).filter(|(m, _)| m.fraction.is_finite())
 }
 
 /// The median (`None` for no values).
@@ -282,7 +348,7 @@ mod tests {
     #[test]
     fn rows_measure_the_skew_despite_mismatches() {
         for fraction in [-0.3, 0.0, 0.45, 0.9] {
-            let m = measure(&rows(fraction, 300)).expect("a measurement");
+            let m = RowsMeter::default().measure(&rows(fraction, 300)).expect("a measurement");
             assert!((m.fraction - fraction).abs() < 0.01, "{} for {fraction}", m.fraction);
             assert!(
                 m.variance > 0.0 && m.variance.sqrt() < ROWS_ERROR_PER_SCATTER * 0.01,
@@ -290,6 +356,47 @@ mod tests {
                 m.variance.sqrt()
             );
         }
+    }
+
+    /// 200 rows of a pair `fraction` of a frame late moving `flow_px(i)` a frame, with a little
+    /// noise, all `misfit_px` off their parabola.
+    fn shared(fraction: f64, flow_px: impl Fn(usize) -> f64, misfit_px: f64) -> Vec<RowShift> {
+        (0..200)
+            .map(|i| {
+                let row = RowShift { flow_px: flow_px(i), bend_px: 0.1, shift_px: 0.0 };
+                let noise = ((i * 53 % 17) as f64 - 8.0) / 160.0;
+                RowShift { shift_px: row.moved(fraction) + misfit_px + noise, ..row }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_misfit_the_rows_share_is_not_read_as_skew() {
+        // A car's vibration: every pair's rows 0.3 px off together, either way; forward motion
+        // spreads their rates over 1-3 px a frame. Read as skew, the misfit alone would be
+        // 0.3 / 2 = 0.15 of a frame.
+        let spread = |i: usize| 1.0 + (i * 37 % 41) as f64 / 20.0;
+        let mut meter = RowsMeter::default();
+        for pair in 0..100 {
+            let misfit = if pair % 2 == 0 { 0.3 } else { -0.3 };
+            let m = meter.measure(&shared(0.4, spread, misfit)).expect("a measurement");
+            assert!((m.fraction - 0.4).abs() < 0.02, "pair {pair}: {}", m.fraction);
+        }
+    }
+
+    #[test]
+    fn rows_on_a_smooth_path_measure_the_skew_by_their_common_motion_too() {
+        // A walker's pitch moves every row alike: 2 px a frame, spread by 0.1 px at most. The
+        // rows' common motion is what tells the skew, once the pairs have shown that their
+        // paths are parabolas.
+        let alike = |i: usize| 2.0 + (i % 3) as f64 / 20.0;
+        let mut meter = RowsMeter::default();
+        let mut last = None;
+        for _ in 0..100 {
+            last = meter.measure(&shared(0.4, alike, 0.0));
+        }
+        let m = last.expect("a measurement");
+        assert!((m.fraction - 0.4).abs() < 0.01 && m.variance.sqrt() < 0.05, "{m:?}");
     }
 
     #[test]
@@ -311,10 +418,11 @@ mod tests {
     fn rows_that_do_not_move_measure_nothing() {
         let still: Vec<RowShift> =
             (0..100).map(|i| RowShift { flow_px: 0.1, bend_px: 0.0, shift_px: i as f64 / 100.0 }).collect();
-        assert_eq!(measure(&still), None);
-        assert_eq!(measure(&rows(0.5, 5)), None, "too few tracks");
+        let mut meter = RowsMeter::default();
+        assert_eq!(meter.measure(&still), None);
+        assert_eq!(meter.measure(&rows(0.5, 5)), None, "too few tracks");
         let nan = vec![RowShift { flow_px: f64::NAN, bend_px: 0.0, shift_px: 1.0 }; 20];
-        assert_eq!(measure(&nan), None);
+        assert_eq!(meter.measure(&nan), None);
     }
 
     #[test]
