@@ -316,6 +316,16 @@ pub enum SkewFit {
     Adjusted(f64, f64),
 }
 
+impl SkewFit {
+    /// The prior (fraction, variance) a skew that is adjusted starts from; `None` otherwise.
+    fn adjusted_prior(&self) -> Option<(f64, f64)> {
+        match *self {
+            SkewFit::Adjusted(mean, variance) => Some((mean, variance)),
+            _ => None,
+        }
+    }
+}
+
 /// The motion found and the correspondences that agree with it.
 #[derive(Debug, Clone)]
 pub struct Motion {
@@ -627,11 +637,7 @@ impl Estimator {
         // This motion's turn error shifts the right image's columns alike: free, it does not pass on.
         // An adjusted skew of the previous pair is adjusted again: in a turn it shifts that pair's
         // right columns alike, which the points' depths absorbed while this image was left out.
-        let skew_before = match self.skew_before {
-            SkewFit::Adjusted(mean, variance) => Some((mean, variance)),
-            _ => None,
-        };
-        let freed = Freed { right_now_shift: true, skew_before, ..Freed::default() };
+        let freed = Freed { right_now_shift: true, skew_before: self.skew_before.adjusted_prior(), ..Freed::default() };
         refine_jointly(&camera, all, inliers, found, 6, self.inlier_px, freed)
             .map(|adjusted| adjusted.transform)
             .filter(|revised| self.admits(revised, &found))
@@ -681,10 +687,7 @@ impl Estimator {
         let mut inliers = inliers_of(&t);
         let (mut disparity_offset, mut skew_before) = (None, None);
         if inliers.len() >= 3 {
-            let adjusted_skew = match self.skew_before {
-                SkewFit::Adjusted(mean, variance) => Some((mean, variance)),
-                _ => None,
-            };
+            let adjusted_skew = self.skew_before.adjusted_prior();
             let adjust = |skew_before| {
                 refine_jointly(camera, all, &inliers, t, 6, self.inlier_px, Freed { skew_before, ..Freed::default() })
             };

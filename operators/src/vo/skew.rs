@@ -140,13 +140,14 @@ fn fit(rows: &[RowShift], common_variance: f64) -> Option<(Measurement, f64)> {
     let shifted = |fraction: f64| rows.iter().map(move |r| r.shift_px - r.moved(fraction));
     let misfit = |fraction: f64| median(shifted(fraction).collect()).unwrap_or(0.0);
     let steps = (SEARCHED / STEP).round() as i32;
-    let searched: Vec<f64> = (-steps..=steps).map(|i| f64::from(i) * STEP).collect();
+    // Each skew searched, with the common shift that fits the rows best there.
+    let searched: Vec<(f64, f64)> =
+        (-steps..=steps).map(|i| f64::from(i) * STEP).map(|fraction| (fraction, misfit(fraction))).collect();
     // The rows' noise: their scatter about the skew and common shift that fit them best.
-    let scatter = |fraction: f64| {
-        let common = misfit(fraction);
+    let scatter = |fraction: f64, common: f64| {
         median(shifted(fraction).map(|r| (r - common).abs()).collect()).unwrap_or(f64::INFINITY)
     };
-    let least = searched.iter().map(|&f| scatter(f)).fold(f64::INFINITY, f64::min);
+    let least = searched.iter().map(|&(f, common)| scatter(f, common)).fold(f64::INFINITY, f64::min);
     let scale = (1.4826 * least).max(LEAST_ROW_NOISE_PX);
     let limit = TUKEY * scale;
     let weight = |residual: f64| (1.0 - (residual / limit).powi(2)).max(0.0).powi(2);
@@ -155,13 +156,12 @@ fn fit(rows: &[RowShift], common_variance: f64) -> Option<(Measurement, f64)> {
     let n = rows.len() as f64;
     let held = (scale * scale / common_variance).min(n);
     let kept = n / (n + held);
-    let cost = |fraction: f64| -> f64 {
-        let common = kept * misfit(fraction);
+    let cost = |fraction: f64, common: f64| -> f64 {
         shifted(fraction).map(|r| 1.0 - (1.0 - ((r - common) / limit).powi(2).min(1.0)).powi(3)).sum()
     };
-    let costs: Vec<(f64, f64)> = searched.iter().map(|&f| (cost(f), f)).collect();
-    let mut fraction = costs.iter().min_by(|a, b| a.0.total_cmp(&b.0))?.1;
-    let mut common = kept * misfit(fraction);
+    let costs: Vec<(f64, f64, f64)> =
+        searched.iter().map(|&(f, misfit)| (cost(f, kept * misfit), f, kept * misfit)).collect();
+    let (_, mut fraction, mut common) = *costs.iter().min_by(|a, b| a.0.total_cmp(&b.0))?;
     let mut information = 0.0;
     for _ in 0..REFINEMENTS {
         // Normal equations in (skew, common shift), the shift's prior added to its own.
