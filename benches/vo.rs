@@ -42,6 +42,7 @@ fn main() {
         seed: None,
         skew: Some(flow_operators::sim::scenario::SkewMode::Hardware),
         max_skew_ms: None,
+        min_skew_ms: None,
         skew_jitter_ms: None,
         skew_bias_ms: None,
     };

@@ -38,11 +38,15 @@ pub struct SimArgs {
     /// Largest software-sync skew, ms.
     #[arg(long)]
     max_skew_ms: Option<f64>,
+    /// Smallest software-sync skew, ms: negative for right images taken before the left ones
+    /// (nearest-frame pairing gives minus to plus half a frame).
+    #[arg(long, allow_negative_numbers = true)]
+    min_skew_ms: Option<f64>,
     /// Error of each reported skew, uniform within ± this, ms (the images keep the true skew).
     #[arg(long)]
     skew_jitter_ms: Option<f64>,
     /// Constant error of every reported skew, ms.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     skew_bias_ms: Option<f64>,
     /// Store images as png (lossless, smaller) or raw.
     #[arg(long, default_value = "png", value_parser = ["png", "raw"])]
@@ -65,6 +69,7 @@ pub fn sim(registry: &Registry, args: &SimArgs) -> anyhow::Result<ExitCode> {
         seed: args.seed,
         skew: args.sync.as_deref().map(|s| if s == "hardware" { SkewMode::Hardware } else { SkewMode::Software }),
         max_skew_ms: args.max_skew_ms,
+        min_skew_ms: args.min_skew_ms,
         skew_jitter_ms: args.skew_jitter_ms,
         skew_bias_ms: args.skew_bias_ms,
     };

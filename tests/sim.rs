@@ -62,6 +62,34 @@ fn software_sync_skews_up_to_a_frame_and_hardware_sync_not_at_all() {
 }
 
 #[test]
+fn nearest_frame_skews_go_both_ways_and_a_recording_keeps_them() {
+    // Pairing each frame with the other camera's nearest: right images up to half a frame early or late.
+    let dir = tempfile::tempdir().unwrap();
+    let half_frame = ["--min-skew-ms", "-16.6", "--max-skew-ms", "16.6"];
+    common::simulate(dir.path(), "parking-loop", "1", (96, 64), &half_frame);
+    let replay = "[nodes.replay]\nop = \"mcap.replay\"\npath = \"walk.mcap\"\n\
+                  [nodes.log]\nop = \"debug.json\"\npath = \"out.json\"\ninputs.in0 = \"replay.stereo\"\n";
+    let replayed = run(dir.path(), replay);
+    let skews: Vec<i64> = of(&replayed, "in0").iter().map(|r| r["value"]["skew_ns"].as_i64().unwrap()).collect();
+    assert!(skews.iter().all(|s| (-16_600_000..=16_600_000).contains(s)), "{skews:?}");
+    assert!(
+        skews.iter().filter(|&&s| s < 0).count() >= 5 && skews.iter().filter(|&&s| s > 0).count() >= 5,
+        "{skews:?}"
+    );
+    // The same skews as the simulator sent, the first pair's too: its early right image was
+    // taken after the clock's zero, which is all a recording's stamps can hold.
+    let simulated =
+        run(dir.path(), &sim_graph("parking-loop", "duration_s = 1.0\nmin_skew_ms = -16.6\nmax_skew_ms = 16.6"));
+    let sent: Vec<i64> = of(&simulated, "in0").iter().map(|r| r["value"]["skew_ns"].as_i64().unwrap()).collect();
+    assert_eq!(skews, sent);
+    for (extra, field) in [("min_skew_ms = 40.0", "min_skew_ms"), ("max_skew_ms = nan", "max_skew_ms")] {
+        std::fs::write(dir.path().join("bad.toml"), sim_graph("parking-loop", extra)).unwrap();
+        let output = flow_in(dir.path(), &["check", "bad.toml"]);
+        assert!(!output.status.success() && stderr(&output).contains(field), "{extra}: {}", stderr(&output));
+    }
+}
+
+#[test]
 fn the_reported_skew_errs_by_the_jitter_and_bias_asked_for_and_the_images_do_not() {
     let dir = tempfile::tempdir().unwrap();
     let pairs = |extra: &str| {

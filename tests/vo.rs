@@ -184,6 +184,40 @@ fn statuses(dir: &Path, variants: usize) -> Vec<Vec<serde_json::Value>> {
         .collect()
 }
 
+/// Runs `variants` over `dir`'s walk ([`skew_graph`]; the first three evaluated: measured,
+/// estimated, ignored) and checks that VO with the skew measured or estimated is at least 3×
+/// closer to the true distance than VO taking the pairs as synchronised.
+fn at_least_triple_the_distance_accuracy(dir: &Path, variants: &[(&str, &str)]) {
+    std::fs::write(dir.join("vo.toml"), skew_graph(variants)).unwrap();
+    let run = flow_in(dir, &["run", "--quiet", "vo.toml"]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let mut args = vec!["eval", "--truth", "truth.tum", "-o", "eval"];
+    let estimates: Vec<String> = variants[..3].iter().map(|(name, _)| format!("{name}={name}.tum")).collect();
+    for estimate in &estimates {
+        args.extend(["--estimate", estimate]);
+    }
+    let eval = flow_in(dir, &args);
+    assert!(eval.status.success(), "{}", stderr(&eval));
+    println!("{}", stdout(&eval));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("eval/report.json")).unwrap()).unwrap();
+    let distance_error = |name: &str| {
+        let t = report["trajectories"].as_array().unwrap().iter().find(|t| t[0] == name).unwrap();
+        let accuracy = &t[1]["accuracy"];
+        (accuracy["estimated_distance_m"].as_f64().unwrap() / accuracy["distance_m"].as_f64().unwrap() - 1.0).abs()
+    };
+    let blind = distance_error(variants[2].0);
+    for (name, _) in &variants[..2] {
+        let error = distance_error(name);
+        assert!(
+            error * 3.0 <= blind && error < 0.01,
+            "distance error {:.2}% {name}, {:.2}% as if synchronised",
+            error * 100.0,
+            blind * 100.0
+        );
+    }
+}
+
 #[test]
 fn skew_aware_vo_on_software_synced_pairs_at_least_triples_the_distance_accuracy_with_the_skew_measured_or_estimated() {
     // Free-running cameras: every pair's right image up to a frame late. The same frames,
@@ -192,34 +226,7 @@ fn skew_aware_vo_on_software_synced_pairs_at_least_triples_the_distance_accuracy
     let dir = tempfile::tempdir().unwrap();
     common::simulate(dir.path(), "parking-loop", "20", (640, 360), &["--sync", "software"]);
     let variants = [("aware", "measured"), ("estimated", "estimated"), ("blind", "ignored"), ("filtered", "measured")];
-    std::fs::write(dir.path().join("vo.toml"), skew_graph(&variants)).unwrap();
-    let run = flow_in(dir.path(), &["run", "--quiet", "vo.toml"]);
-    assert!(run.status.success(), "{}", stderr(&run));
-    let mut args = vec!["eval", "--truth", "truth.tum", "-o", "eval"];
-    let estimates: Vec<String> = variants[..3].iter().map(|(name, _)| format!("{name}={name}.tum")).collect();
-    for estimate in &estimates {
-        args.extend(["--estimate", estimate]);
-    }
-    let eval = flow_in(dir.path(), &args);
-    assert!(eval.status.success(), "{}", stderr(&eval));
-    println!("{}", stdout(&eval));
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("eval/report.json")).unwrap()).unwrap();
-    let distance_error = |name: &str| {
-        let t = report["trajectories"].as_array().unwrap().iter().find(|t| t[0] == name).unwrap();
-        let accuracy = &t[1]["accuracy"];
-        (accuracy["estimated_distance_m"].as_f64().unwrap() / accuracy["distance_m"].as_f64().unwrap() - 1.0).abs()
-    };
-    let blind = distance_error("blind");
-    for name in ["aware", "estimated"] {
-        let error = distance_error(name);
-        assert!(
-            error * 3.0 <= blind,
-            "distance error {:.2}% {name}, {:.2}% as if synchronised",
-            error * 100.0,
-            blind * 100.0
-        );
-    }
+    at_least_triple_the_distance_accuracy(dir.path(), &variants);
     // The images' estimate of each pair's skew, against the true one (the simulator's stamps
     // are exact here): the estimated VO uses every frame.
     let [aware, estimated, _, filtered] = <[_; 4]>::try_from(statuses(dir.path(), 4)).unwrap();
@@ -246,6 +253,19 @@ fn skew_aware_vo_on_software_synced_pairs_at_least_triples_the_distance_accuracy
     let disagreement = filtered.last().unwrap()["skew_disagreement_ms"].as_f64().unwrap();
     println!("disagreement on {} filtered frames: {disagreement:+.2} ms", filtered.len());
     assert!(filtered.len() < aware.len() && disagreement.abs() < 0.5, "{disagreement:+.2} ms on exact stamps");
+}
+
+#[test]
+fn a_car_on_nearest_frame_pairs_keeps_its_distance_with_right_images_early_and_late() {
+    // Each frame paired with the other camera's nearest: right images up to half a frame early
+    // or late. An early one was taken within the interval before, and lies along its motion
+    // (placed along the next one, the car's 20 s came out 1.2% long).
+    let dir = tempfile::tempdir().unwrap();
+    common::simulate(dir.path(), "car-loop", "10", (640, 360), &["--min-skew-ms", "-16.6", "--max-skew-ms", "16.6"]);
+    at_least_triple_the_distance_accuracy(
+        dir.path(),
+        &[("aware", "measured"), ("estimated", "estimated"), ("blind", "ignored")],
+    );
 }
 
 #[test]

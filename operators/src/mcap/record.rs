@@ -436,7 +436,17 @@ impl TopicWriter {
     /// calibrations and where they sit on the rig.
     fn pair(&mut self, stamp: i64, pair: &StereoPair) -> Result<(), Box<dyn std::error::Error>> {
         self.image(LEFT.name, stamp, stamp, &pair.left)?;
-        self.image(RIGHT.name, stamp, stamp + pair.skew_ns.unwrap_or(0), &pair.right)?;
+        let right_ns = stamp + pair.skew_ns.unwrap_or(0);
+        if right_ns < 0 {
+            // Foxglove's stamps count from 0: the capture time is stored as 0, so the skew is lost.
+            tracing::warn!(
+                stamp_ns = stamp,
+                right_ns,
+                "mcap.record: a right image captured before its clock's zero is stored at 0; it replays with a skew of {} ms",
+                -stamp as f64 / 1e6
+            );
+        }
+        self.image(RIGHT.name, stamp, right_ns, &pair.right)?;
         if self.described_at.is_some_and(|at| (at..at + DESCRIBE_EVERY_NS).contains(&stamp)) {
             return Ok(());
         }

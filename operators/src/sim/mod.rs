@@ -52,7 +52,12 @@ pub struct SimRig {
     /// Synchronisation (default: the scenario's).
     pub skew: Option<SkewMode>,
     /// Largest software-sync skew, ms (default: the scenario's, or one frame).
+    #[schemars(range(min = 0.0, max = 1000.0))]
     pub max_skew_ms: Option<f64>,
+    /// Smallest software-sync skew, ms (default: the scenario's, or 0); negative for right
+    /// images taken before the left ones, as nearest-frame pairing gives.
+    #[schemars(range(min = -1000.0, max = 1000.0))]
+    pub min_skew_ms: Option<f64>,
     /// Error of each reported skew, uniform within ± this, ms (default: the scenario's, none);
     /// the images keep the true skew.
     #[schemars(range(min = 0.0, max = 1000.0))]
@@ -109,6 +114,7 @@ impl SimRig {
         rig.height = self.height.unwrap_or(rig.height);
         rig.skew = self.skew.unwrap_or(rig.skew);
         rig.max_skew_ms = self.max_skew_ms.unwrap_or(rig.max_skew_ms);
+        rig.min_skew_ms = self.min_skew_ms.unwrap_or(rig.min_skew_ms);
         rig.skew_jitter_ms = self.skew_jitter_ms.unwrap_or(rig.skew_jitter_ms);
         rig.skew_bias_ms = self.skew_bias_ms.unwrap_or(rig.skew_bias_ms);
         if let Some(seed) = self.seed {
@@ -118,13 +124,24 @@ impl SimRig {
             scenario.scenario.duration_s = duration;
         }
         // Here, not only in the graph's checks: a scenario file or `flow sim` may set them too.
-        for (name, value, range) in
-            [("skew_jitter_ms", rig.skew_jitter_ms, 0.0..=1000.0), ("skew_bias_ms", rig.skew_bias_ms, -1000.0..=1000.0)]
-        {
+        for (name, value, range) in [
+            ("max_skew_ms", rig.max_skew_ms, 0.0..=1000.0),
+            ("min_skew_ms", rig.min_skew_ms, -1000.0..=1000.0),
+            ("skew_jitter_ms", rig.skew_jitter_ms, 0.0..=1000.0),
+            ("skew_bias_ms", rig.skew_bias_ms, -1000.0..=1000.0),
+        ] {
             if !range.contains(&value) {
                 let rule = format!("`{name}` must be {} to {} ms, got {value}", range.start(), range.end());
                 return Err(BuildError::param(name, rule));
             }
+        }
+        let skews = rig.skew_range_ms();
+        if skews.start >= skews.end {
+            let rule = format!(
+                "`min_skew_ms` ({} ms) must be below the largest skew ({:.1} ms: `max_skew_ms`, 0 meaning one frame)",
+                skews.start, skews.end
+            );
+            return Err(BuildError::param("min_skew_ms", rule));
         }
         if rig.width < 16 || rig.height < 16 || rig.width > 8192 || rig.height > 8192 {
             return Err(BuildError::param(
@@ -296,6 +313,9 @@ struct Simulation {
     /// The reported skews' errors: their own stream, so that the true skews do not depend on them.
     stamp_rng: ChaCha8Rng,
     duration_s: f64,
+    /// When the first pair is taken, s: late enough that no right image (taken up to
+    /// `min_skew_ms` early) falls before the clock's zero, which recordings cannot hold.
+    first_frame_s: f64,
     /// Magnetic declination at the scenario's place, degrees east.
     declination_deg: f64,
     frame: u64,
@@ -331,6 +351,10 @@ impl Simulation {
             board,
             phone,
             duration_s,
+            first_frame_s: match scenario.rig.skew {
+                SkewMode::Software => (-scenario.rig.skew_range_ms().start / 1000.0).max(0.0),
+                SkewMode::Hardware => 0.0,
+            },
             declination_deg: declination,
             frame: 0,
             imu_sample: 0,
@@ -356,8 +380,8 @@ impl Simulation {
         match rig.skew {
             SkewMode::Hardware => 0,
             SkewMode::Software => {
-                let max_ms = if rig.max_skew_ms > 0.0 { rig.max_skew_ms } else { 1000.0 / rig.fps };
-                (self.rng.random::<f64>() * max_ms * 1e6) as i64
+                let range = rig.skew_range_ms();
+                ((range.start + self.rng.random::<f64>() * (range.end - range.start)) * 1e6) as i64
             }
         }
     }
@@ -428,7 +452,7 @@ impl Source for Simulation {
         let phone = &self.scenario.phone;
         let offset_ns = (phone.clock_offset_ms * 1e6) as i64;
         // The next event of each stream, as (stamp on its own clock, true time).
-        let frame_t = self.frame as f64 / rig_fps;
+        let frame_t = self.first_frame_s + self.frame as f64 / rig_fps;
         let imu_t = self.imu_sample as f64 / phone.imu_hz;
         let gps_t = self.gps_sample as f64 / phone.gps_hz;
         let candidates = [

@@ -64,7 +64,7 @@ fn default_date() -> String {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Deserialize, Serialize, JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum SkewMode {
-    /// Software sync: uniform between 0 and `max_skew_ms` (one frame by default).
+    /// Software sync: uniform between `min_skew_ms` and `max_skew_ms` (0 to one frame by default).
     #[default]
     Software,
     /// Hardware sync: no skew.
@@ -103,11 +103,22 @@ pub struct Rig {
     pub skew: SkewMode,
     /// Largest software-sync skew, ms (0: one frame).
     pub max_skew_ms: f64,
+    /// Smallest software-sync skew, ms: negative for right images taken before the left
+    /// ones, as pairing each frame with its nearest gives (minus to plus half a frame).
+    pub min_skew_ms: f64,
     /// Error of each reported skew, uniform within ± this, ms (cheap webcams' driver stamps);
     /// the images keep the true skew.
     pub skew_jitter_ms: f64,
     /// Constant error of every reported skew, ms.
     pub skew_bias_ms: f64,
+}
+
+impl Rig {
+    /// The software-sync skews' range, ms: `min_skew_ms` to `max_skew_ms` (or one frame).
+    pub fn skew_range_ms(&self) -> std::ops::Range<f64> {
+        let max = if self.max_skew_ms > 0.0 { self.max_skew_ms } else { 1000.0 / self.fps };
+        self.min_skew_ms..max
+    }
 }
 
 impl Default for Rig {
@@ -127,6 +138,7 @@ impl Default for Rig {
             exposure: 1.0,
             skew: SkewMode::Software,
             max_skew_ms: 0.0,
+            min_skew_ms: 0.0,
             skew_jitter_ms: 0.0,
             skew_bias_ms: 0.0,
         }

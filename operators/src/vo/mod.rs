@@ -769,9 +769,10 @@ impl Odometry {
                     // Inliers carry on; outliers are dropped, fresh corners take their place.
                     next.extend(m.inliers.iter().map(|&i| pairs[i].1));
                     outcome.revised = unrevised.and_then(|previous| {
-                        // The previous pair's right image lay beyond that frame's interval and
-                        // within this one, where this motion places it.
-                        let right_now = scaled(&m.transform, placed.skew.before);
+                        // The previous pair's right image lay beyond that frame's interval: a
+                        // late one within this one, where this motion places it, an early one
+                        // within the interval before, along its motion.
+                        let right_now = placed.skew.right_before(&m.transform);
                         let found = previous.motion.transform;
                         let (all, inliers) = (&previous.correspondences, &previous.motion.inliers);
                         let estimator = Estimator { skew_before: previous.skew_fit, ..estimator };
@@ -798,6 +799,12 @@ impl Transform for Odometry {
         let dt = self.last_stamp_ns.map_or(0, |last| stamp - last);
         self.last_stamp_ns = Some(stamp);
         let time = PairTime { interval_ns: dt, stamped_skew_ns: pair.skew_ns };
+        // Constant velocity over this frame's time: the prior, and the motion of a lost frame.
+        let predicted = self
+            .velocity
+            .filter(|(_, took)| *took > 0)
+            .map(|(v, took)| scaled(&v, dt as f64 / took as f64))
+            .unwrap_or_else(Isometry3::identity);
         // The pair's own skew is settled in `step`, once its rows are seen.
         let camera = Camera {
             f: geometry.focal_px,
@@ -805,18 +812,16 @@ impl Transform for Odometry {
             cv: geometry.cv,
             baseline: geometry.baseline_m,
             disparity_offset: self.offset.value(),
-            skew: Skew { before: time.of_interval(self.last_skew_ns), now: RightNow::LeftOut },
+            skew: Skew {
+                before: time.of_interval(self.last_skew_ns),
+                previous_motion: self.velocity.is_some_and(|(_, took)| took > 0).then_some(predicted),
+                now: RightNow::LeftOut,
+            },
         };
         let (left_mat, right_mat) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
         let left = self.tracker.pyramid(&left_mat)?;
         let right = self.tracker.pyramid(&right_mat)?;
         let first = self.previous.is_none();
-        // Constant velocity over this frame's time: the prior, and the motion of a lost frame.
-        let predicted = self
-            .velocity
-            .filter(|(_, took)| *took > 0)
-            .map(|(v, took)| scaled(&v, dt as f64 / took as f64))
-            .unwrap_or_else(Isometry3::identity);
         let (outcome, tracks) = self.step(time, predicted, &camera, &left, &right, &left_mat)?;
         self.last_skew_ns = outcome.skew_ns;
         let coasting = outcome.motion.is_none()

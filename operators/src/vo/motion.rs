@@ -42,6 +42,10 @@ pub struct Camera {
 pub struct Skew {
     /// The previous pair's.
     pub before: f64,
+    /// The previous frame's motion at this interval's rate, where known: an early previous
+    /// right image (`before` < 0) lies along it, within that frame's interval, and a late one
+    /// along this frame's motion.
+    pub previous_motion: Option<Isometry3<f64>>,
     /// The current pair's right camera.
     pub now: RightNow,
 }
@@ -61,7 +65,20 @@ pub enum RightNow {
 
 impl Default for Skew {
     fn default() -> Self {
-        Self { before: 0.0, now: RightNow::Along(0.0) }
+        Self { before: 0.0, previous_motion: None, now: RightNow::Along(0.0) }
+    }
+}
+
+impl Skew {
+    /// The motion the previous pair's right camera lies along where it is not this frame's.
+    fn before_along(&self) -> Option<&Isometry3<f64>> {
+        self.previous_motion.as_ref().filter(|_| self.before < 0.0)
+    }
+
+    /// Takes points from the previous left camera's axes to its axes at the previous right
+    /// image's time, with this frame's `motion`.
+    pub fn right_before(&self, motion: &Isometry3<f64>) -> Isometry3<f64> {
+        scaled(self.before_along().unwrap_or(motion), self.before)
     }
 }
 
@@ -179,13 +196,13 @@ struct Sighting {
 impl Frames {
     /// The cameras under `motion`, placed by `camera`'s skew.
     pub fn new(camera: &Camera, motion: Isometry3<f64>) -> Self {
-        let shift = |fraction: f64| (fraction != 0.0).then(|| scaled(&motion, fraction));
         let right_now = match camera.skew.now {
-            RightNow::Along(fraction) => shift(fraction),
+            RightNow::Along(fraction) => (fraction != 0.0).then(|| scaled(&motion, fraction)),
             RightNow::LeftOut => None,
             RightNow::Placed(placed) => Some(placed),
         };
-        Self { camera: *camera, motion, right_before: shift(camera.skew.before), right_now }
+        let right_before = (camera.skew.before != 0.0).then(|| camera.skew.right_before(&motion));
+        Self { camera: *camera, motion, right_before, right_now }
     }
 
     /// Where the previous pair's observation `o` puts its point (the previous left camera's axes).
@@ -211,7 +228,7 @@ impl Frames {
             RightNow::Along(fraction) => fraction,
             RightNow::LeftOut | RightNow::Placed(_) => 0.0,
         };
-        let mut sighting = self.sight(p, rotation, perturbation(&p), self.right_now.as_ref(), fraction)?;
+        let mut sighting = self.sight(p, rotation, perturbation(&p), self.right_now.as_ref(), fraction, None)?;
         if self.camera.skew.now == RightNow::LeftOut {
             sighting.by_point.set_row(2, &RowVector3::zeros());
             sighting.by_motion.set_row(2, &RowVector6::zeros());
@@ -230,13 +247,23 @@ impl Frames {
         r
     }
 
-    /// Where the previous pair saw point `x`, and the derivatives: its right camera moves with the motion.
+    /// Where the previous pair saw point `x`, and the derivatives: its right camera moves with
+    /// the motion, unless taken early (along the motion before).
     fn sight_before(&self, x: &Point3<f64>) -> Option<Sighting> {
-        self.sight(*x, Matrix3::identity(), Matrix3x6::zeros(), self.right_before.as_ref(), self.camera.skew.before)
+        let skew = &self.camera.skew;
+        self.sight(
+            *x,
+            Matrix3::identity(),
+            Matrix3x6::zeros(),
+            self.right_before.as_ref(),
+            skew.before,
+            skew.before_along(),
+        )
     }
 
     /// A pair's projection of a point its left camera sees at `p`, given how `p` moves with the
-    /// point and the motion; its right camera sees `shift · p`, `shift` being `fraction` of the motion.
+    /// point and the motion; its right camera sees `shift · p`, `shift` being `fraction` of the
+    /// motion, or of `along` (which this motion does not move).
     fn sight(
         &self,
         p: Point3<f64>,
@@ -244,19 +271,24 @@ impl Frames {
         p_by_motion: Matrix3x6<f64>,
         shift: Option<&Isometry3<f64>>,
         fraction: f64,
+        along: Option<&Isometry3<f64>>,
     ) -> Option<Sighting> {
         let left = projection_jacobian(&self.camera, &p);
         let (mut by_point, mut by_motion) = (left * p_by_point, left * p_by_motion);
-        // The right camera at skew s is (R(sω), s·t) of the motion (ω, t): it moves by ω × (q - s·t) + t.
-        let (turn_axis, moved) = (self.motion.rotation.scaled_axis(), self.motion.translation.vector);
+        // The right camera at skew s is (R(sω), s·t) of the motion (ω, t) it lies along (this
+        // frame's unless `along` says otherwise): it moves by ω × (q - s·t) + t.
+        let along_motion = along.unwrap_or(&self.motion);
+        let (turn_axis, moved) = (along_motion.rotation.scaled_axis(), along_motion.translation.vector);
         let along_skew = |q: &Point3<f64>| turn_axis.cross(&(q.coords - fraction * moved)) + moved;
+        // Only a right camera placed along this frame's motion moves with it.
+        let with_motion = if along.is_some() { 0.0 } else { fraction };
         let (q, by_skew) = match shift {
             None => (p, (left.row(2) * along_skew(&p))[0]),
             Some(shift) => {
                 let q = shift * p;
                 let turn = shift.rotation.to_rotation_matrix().into_inner();
                 // Perturbing the motion by δ perturbs its fraction by fraction·δ.
-                let q_by_motion = turn * p_by_motion + fraction * perturbation(&q);
+                let q_by_motion = turn * p_by_motion + with_motion * perturbation(&q);
                 let right = projection_jacobian(&self.camera, &q).row(2).into_owned();
                 by_point.set_row(2, &(right * turn * p_by_point));
                 by_motion.set_row(2, &(right * q_by_motion));
@@ -742,7 +774,7 @@ mod tests {
         cv: 180.0,
         baseline: 0.54,
         disparity_offset: 0.0,
-        skew: Skew { before: 0.0, now: RightNow::Along(0.0) },
+        skew: Skew { before: 0.0, previous_motion: None, now: RightNow::Along(0.0) },
     };
 
     /// 1 m forward and a 2° turn: the previous frame's points come 1 m closer.
@@ -848,7 +880,8 @@ mod tests {
     #[test]
     fn the_skew_of_unsynchronised_pairs_costs_no_accuracy_once_modelled() {
         // Right images 40% and 70% of a frame late while a car drives 0.3 m a frame (9 m/s at 30 fps).
-        let (motion, skew) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: RightNow::Along(0.7) });
+        let (motion, skew) =
+            (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, previous_motion: None, now: RightNow::Along(0.7) });
         let observed = skewed_scene(&motion, skew);
         let estimator = ESTIMATOR;
         // The prediction VO starts from: the last frame's motion, 10% off.
@@ -867,6 +900,31 @@ mod tests {
     }
 
     #[test]
+    fn an_early_right_image_lies_along_the_motion_of_the_interval_it_was_taken_in() {
+        // A walker's step after one turning otherwise (the gait); the previous pair's right
+        // image 40% of a frame early, so taken within that earlier step.
+        let motion = Isometry3::from_parts(
+            Translation3::new(0.002, -0.003, -0.05),
+            UnitQuaternion::from_euler_angles(0.004, 0.003, -0.002),
+        );
+        let previous =
+            Isometry3::from_parts(motion.translation, UnitQuaternion::from_euler_angles(-0.004, -0.003, 0.002));
+        let skew = Skew { before: -0.4, previous_motion: Some(previous), now: RightNow::Along(0.0) };
+        let observed = skewed_scene(&motion, skew);
+        let error_with = |skew: Skew| {
+            let camera = Camera { skew, ..CAMERA };
+            let found = ESTIMATOR.estimate(&camera, &placed(&observed, &camera, motion), motion).unwrap();
+            (found.transform * motion.inverse()).translation.vector.norm()
+        };
+        let (own, this) = (error_with(skew), error_with(Skew { previous_motion: None, ..skew }));
+        println!("translation error {own} m placed along its own step, {this} m along this one");
+        assert!(own < 0.001 && own * 3.0 < this, "{own} m along its own step, {this} m along this one");
+        // A late right image still lies along this frame's motion, whatever the one before.
+        let late = Skew { before: 0.4, ..skew };
+        assert_eq!(late.right_before(&motion), scaled(&motion, 0.4));
+    }
+
+    #[test]
     fn the_next_motion_places_the_right_image_the_estimate_left_out() {
         // A walker's step, and the next frame turning otherwise (the gait): the current right
         // image, 70% of a frame late, lies in the next interval.
@@ -876,8 +934,9 @@ mod tests {
         );
         let next = Isometry3::from_parts(motion.translation, UnitQuaternion::from_euler_angles(-0.004, -0.003, 0.002));
         let right_now = scaled(&next, 0.7);
-        let observed = skewed_scene(&motion, Skew { before: 0.4, now: RightNow::Placed(right_now) });
-        let camera = Camera { skew: Skew { before: 0.4, now: RightNow::LeftOut }, ..CAMERA };
+        let observed =
+            skewed_scene(&motion, Skew { before: 0.4, previous_motion: None, now: RightNow::Placed(right_now) });
+        let camera = Camera { skew: Skew { before: 0.4, previous_motion: None, now: RightNow::LeftOut }, ..CAMERA };
         let all = placed(&observed, &camera, motion);
         let found = ESTIMATOR.estimate(&camera, &all, motion).unwrap();
         let revise = |right_now| ESTIMATOR.revise(&camera, &all, &found.inliers, found.transform, right_now).unwrap();
@@ -916,8 +975,9 @@ mod tests {
             UnitQuaternion::from_euler_angles(0.0, 0.7f64.to_radians(), 0.0),
         );
         let right_now = scaled(&motion, 0.6);
-        let observed = skewed_scene(&motion, Skew { before: 0.5, now: RightNow::Placed(right_now) });
-        let camera = Camera { skew: Skew { before: 0.53, now: RightNow::LeftOut }, ..CAMERA };
+        let observed =
+            skewed_scene(&motion, Skew { before: 0.5, previous_motion: None, now: RightNow::Placed(right_now) });
+        let camera = Camera { skew: Skew { before: 0.53, previous_motion: None, now: RightNow::LeftOut }, ..CAMERA };
         let all = placed(&observed, &camera, motion);
         let found = ESTIMATOR.estimate(&camera, &all, motion).unwrap();
         let revised = |skew_before| {
@@ -934,9 +994,10 @@ mod tests {
     fn the_previous_pairs_skew_is_read_off_the_disparities() {
         // Right images 40% of a frame late while a car drives 0.3 m and turns 0.6° a frame; the
         // rows put the previous pair's skew at 30%, give or take 20%.
-        let (motion, truth) = (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: RightNow::Along(0.7) });
+        let (motion, truth) =
+            (scaled(&car_like_motion(), 0.3), Skew { before: 0.4, previous_motion: None, now: RightNow::Along(0.7) });
         let observed = skewed_scene(&motion, truth);
-        let camera = Camera { skew: Skew { before: 0.3, now: RightNow::LeftOut }, ..CAMERA };
+        let camera = Camera { skew: Skew { before: 0.3, previous_motion: None, now: RightNow::LeftOut }, ..CAMERA };
         let all = placed(&observed, &camera, motion);
         let estimator = |skew_before| Estimator { skew_before, ..ESTIMATOR };
         let translation_error = |found: &Motion| (found.transform * motion.inverse()).translation.vector.norm();
@@ -1015,8 +1076,11 @@ mod tests {
     #[test]
     fn a_wild_skew_gives_a_finite_motion_or_none() {
         // A driver's stamp seconds off: the skew is thousands of frame intervals.
-        let observed = skewed_scene(&scaled(&car_like_motion(), 0.3), Skew { before: 0.4, now: RightNow::Along(0.7) });
-        let camera = Camera { skew: Skew { before: 3e3, now: RightNow::Along(-3e3) }, ..CAMERA };
+        let observed = skewed_scene(
+            &scaled(&car_like_motion(), 0.3),
+            Skew { before: 0.4, previous_motion: None, now: RightNow::Along(0.7) },
+        );
+        let camera = Camera { skew: Skew { before: 3e3, previous_motion: None, now: RightNow::Along(-3e3) }, ..CAMERA };
         let all = placed(&observed, &camera, Isometry3::identity());
         let estimator = Estimator { measure_offset: true, ..ESTIMATOR };
         if let Some(found) = estimator.estimate(&camera, &all, Isometry3::identity()) {
