@@ -361,11 +361,12 @@ impl PairTime {
         if self.interval_ns > 0 { ns as f64 / self.interval_ns as f64 } else { 0.0 }
     }
 
-    /// The skew `rows` measure over this frame interval, and its variance (ns, ns²).
-    fn measure(&self, meter: &mut RowsMeter, rows: &[RowShift]) -> Option<(f64, f64)> {
+    /// The skew the rows measure over this frame interval ([`RowsMeter::measure`]), and its
+    /// variance (ns, ns²).
+    fn measure(&self, meter: &mut RowsMeter, tracked: &[RowShift], fresh: &[RowShift]) -> Option<(f64, f64)> {
         let interval = self.interval_ns as f64;
         meter
-            .measure(rows)
+            .measure(tracked, fresh)
             .filter(|_| self.interval_ns > 0)
             .map(|m| (m.fraction * interval, m.variance * interval * interval))
     }
@@ -497,8 +498,15 @@ impl Odometry {
             // A fresh corner's row is taken as moving at the same rate before.
             RowShift::between(t.flow_px.unwrap_or(flow * ratio), flow, ratio, shift_px)
         };
-        let rows: Vec<RowShift> = followed.iter().map(|(t, p)| path(t, p, f64::from(t.right_drop_px))).collect();
-        let settling = Settling { by_rows: time.measure(&mut self.rows, &rows), stamped_ns: previous.stamped_skew_ns };
+        let (tracked, fresh): (Vec<RowShift>, Vec<RowShift>) = {
+            let rows = |tracked: bool| {
+                let of_kind = followed.iter().filter(move |(t, _)| t.flow_px.is_some() == tracked);
+                of_kind.map(|(t, p)| path(t, p, f64::from(t.right_drop_px))).collect()
+            };
+            (rows(true), rows(false))
+        };
+        let by_rows = time.measure(&mut self.rows, &tracked, &fresh);
+        let settling = Settling { by_rows, stamped_ns: previous.stamped_skew_ns };
         if self.config.skew != SkewSource::Ignored && self.stamped(settling.stamped_ns).is_none() {
             camera.skew.before = time.of_interval(self.skew.estimate(settling.by_rows).round() as i64);
             let fraction = camera.skew.before;

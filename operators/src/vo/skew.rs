@@ -124,8 +124,21 @@ impl RowsMeter {
     /// shift, robustly (Tukey's biweight). A parabola is met twice by a row, so a local fit
     /// can settle on the wrong meeting: the whole range is searched first, then the best is
     /// refined by Gauss-Newton. `None` when too few tracks move vertically to tell.
-    pub fn measure(&mut self, rows: &[RowShift]) -> Option<Measurement> {
-        let (measurement, misfit_px) = fit(rows, self.common.value())?;
+    ///
+    /// `tracked` are the rows of tracks seen moving into the pair's frame, `fresh` those of
+    /// corners found in it, whose path before it is only extrapolated (at the rate after).
+    /// A right image taken early lies on that part of the path, so an early skew is measured
+    /// again on the tracked rows alone where enough of them move: with the fresh ones a
+    /// walker's gait, which turns the rows' motion round within a frame, pulled an open-field
+    /// run's early skews 0.8 ms towards 0 on average.
+    pub fn measure(&mut self, tracked: &[RowShift], fresh: &[RowShift]) -> Option<Measurement> {
+        let (mut measurement, mut misfit_px) = fit(&[tracked, fresh].concat(), self.common.value())?;
+        if measurement.fraction < 0.0
+            && !fresh.is_empty()
+            && let Some(refit) = fit(tracked, self.common.value())
+        {
+            (measurement, misfit_px) = refit;
+        }
         self.common.add(misfit_px * misfit_px, 1.0);
         Some(measurement)
     }
@@ -346,9 +359,32 @@ mod tests {
     }
 
     #[test]
+    fn an_early_skew_is_measured_on_the_rows_tracked_into_the_frame() {
+        // Fresh corners' rows, their path before the frame taken as their rate after it: wrong
+        // where the rows' motion bends (a walker's gait), which an early right image shows.
+        let as_fresh = |rows: Vec<RowShift>| -> Vec<RowShift> {
+            rows.into_iter().map(|r| RowShift { flow_px: r.flow_px + r.bend_px, bend_px: 0.0, ..r }).collect()
+        };
+        let early = -0.4;
+        let (tracked, fresh) = (rows(early, 150), as_fresh(rows(early, 150)));
+        let told_apart = RowsMeter::default().measure(&tracked, &fresh).expect("a measurement");
+        let mixed = RowsMeter::default().measure(&[tracked, fresh].concat(), &[]).expect("a measurement");
+        println!(
+            "early skew {early}: {} on the tracked rows, {} with the fresh ones",
+            told_apart.fraction, mixed.fraction
+        );
+        assert!((told_apart.fraction - early).abs() < 0.01 && (mixed.fraction - early).abs() > 0.03);
+        // A late right image lies where the fresh rows' path is seen: they count.
+        let late = 0.4;
+        let (tracked, fresh) = (rows(late, 150), as_fresh(rows(late, 150)));
+        let both = RowsMeter::default().measure(&tracked, &fresh).expect("a measurement");
+        assert_eq!(both, RowsMeter::default().measure(&[tracked, fresh].concat(), &[]).unwrap());
+    }
+
+    #[test]
     fn rows_measure_the_skew_despite_mismatches() {
         for fraction in [-0.3, 0.0, 0.45, 0.9] {
-            let m = RowsMeter::default().measure(&rows(fraction, 300)).expect("a measurement");
+            let m = RowsMeter::default().measure(&rows(fraction, 300), &[]).expect("a measurement");
             assert!((m.fraction - fraction).abs() < 0.01, "{} for {fraction}", m.fraction);
             assert!(
                 m.variance > 0.0 && m.variance.sqrt() < ROWS_ERROR_PER_SCATTER * 0.01,
@@ -379,7 +415,7 @@ mod tests {
         let mut meter = RowsMeter::default();
         for pair in 0..100 {
             let misfit = if pair % 2 == 0 { 0.3 } else { -0.3 };
-            let m = meter.measure(&shared(0.4, spread, misfit)).expect("a measurement");
+            let m = meter.measure(&shared(0.4, spread, misfit), &[]).expect("a measurement");
             assert!((m.fraction - 0.4).abs() < 0.02, "pair {pair}: {}", m.fraction);
         }
     }
@@ -393,7 +429,7 @@ mod tests {
         let mut meter = RowsMeter::default();
         let mut last = None;
         for _ in 0..100 {
-            last = meter.measure(&shared(0.4, alike, 0.0));
+            last = meter.measure(&shared(0.4, alike, 0.0), &[]);
         }
         let m = last.expect("a measurement");
         assert!((m.fraction - 0.4).abs() < 0.01 && m.variance.sqrt() < 0.05, "{m:?}");
@@ -419,10 +455,10 @@ mod tests {
         let still: Vec<RowShift> =
             (0..100).map(|i| RowShift { flow_px: 0.1, bend_px: 0.0, shift_px: i as f64 / 100.0 }).collect();
         let mut meter = RowsMeter::default();
-        assert_eq!(meter.measure(&still), None);
-        assert_eq!(meter.measure(&rows(0.5, 5)), None, "too few tracks");
+        assert_eq!(meter.measure(&still, &[]), None);
+        assert_eq!(meter.measure(&rows(0.5, 5), &[]), None, "too few tracks");
         let nan = vec![RowShift { flow_px: f64::NAN, bend_px: 0.0, shift_px: 1.0 }; 20];
-        assert_eq!(meter.measure(&nan), None);
+        assert_eq!(meter.measure(&nan, &[]), None);
     }
 
     #[test]
