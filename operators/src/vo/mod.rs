@@ -807,12 +807,11 @@ impl Transform for Odometry {
         let dt = self.last_stamp_ns.map_or(0, |last| stamp - last);
         self.last_stamp_ns = Some(stamp);
         let time = PairTime { interval_ns: dt, stamped_skew_ns: pair.skew_ns };
-        // Constant velocity over this frame's time: the prior, and the motion of a lost frame.
-        let predicted = self
-            .velocity
-            .filter(|(_, took)| *took > 0)
-            .map(|(v, took)| scaled(&v, dt as f64 / took as f64))
-            .unwrap_or_else(Isometry3::identity);
+        // The last motion at this frame's rate; constant velocity makes it the prior, and the
+        // motion of a lost frame.
+        let previous_motion =
+            self.velocity.filter(|(_, took)| *took > 0).map(|(v, took)| scaled(&v, dt as f64 / took as f64));
+        let predicted = previous_motion.unwrap_or_else(Isometry3::identity);
         // The pair's own skew is settled in `step`, once its rows are seen.
         let camera = Camera {
             f: geometry.focal_px,
@@ -820,11 +819,7 @@ impl Transform for Odometry {
             cv: geometry.cv,
             baseline: geometry.baseline_m,
             disparity_offset: self.offset.value(),
-            skew: Skew {
-                before: time.of_interval(self.last_skew_ns),
-                previous_motion: self.velocity.is_some_and(|(_, took)| took > 0).then_some(predicted),
-                now: RightNow::LeftOut,
-            },
+            skew: Skew { before: time.of_interval(self.last_skew_ns), previous_motion, now: RightNow::LeftOut },
         };
         let (left_mat, right_mat) = (gray_mat(&pair.left)?, gray_mat(&pair.right)?);
         let left = self.tracker.pyramid(&left_mat)?;
